@@ -1,0 +1,116 @@
+"""Rigid-transform helpers in numpy, used by the readers, the zoo and the exporters.
+
+Quaternions are ``(x, y, z, w)`` (glTF's order). Every function takes any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EULER_AXES = {"X": 0, "Y": 1, "Z": 2}
+
+
+def quaternion_to_matrix(quaternion: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw quaternions (normalised here) -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(quaternion, dtype=np.float64)
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-300)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    out = np.empty(q.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - z * w)
+    out[..., 0, 2] = 2 * (x * z + y * w)
+    out[..., 1, 0] = 2 * (x * y + z * w)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - x * w)
+    out[..., 2, 0] = 2 * (x * z - y * w)
+    out[..., 2, 1] = 2 * (y * z + x * w)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) xyzw unit quaternions with w >= 0."""
+    m = np.asarray(matrix, dtype=np.float64)
+    # Shepperd's method, choosing per element the largest of the four diagonal combinations.
+    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cands = np.stack(
+        [
+            np.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
+            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
+            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
+        ],
+        axis=-2,
+    )
+    diag = np.stack([m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], trace], -1)
+    best = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors -> (..., 3, 3), stable near zero angle (Rodrigues)."""
+    v = np.asarray(axis_angle, dtype=np.float64)
+    angle = np.linalg.norm(v, axis=-1)[..., None, None]
+    k = np.zeros(v.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
+    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
+    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1 - angle**2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - angle**2 / 24, (1 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def euler_to_matrix(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """(..., 3) angles in degrees, applied in ``order`` (e.g. ``"ZXY"``) -> (..., 3, 3).
+
+    BVH convention: the channel listed first is the outermost rotation, ``R = R_a0 R_a1 R_a2``.
+    """
+    angles = np.radians(np.asarray(angles_deg, dtype=np.float64))
+    out = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
+    for i, axis in enumerate(order.upper()):
+        out = out @ axis_rotation(angles[..., i], EULER_AXES[axis])
+    return out
+
+
+def axis_rotation(angle_rad: np.ndarray, axis: int) -> np.ndarray:
+    """(...,) angles about one coordinate axis -> (..., 3, 3)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    out = np.zeros(np.shape(angle_rad) + (3, 3))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    out[..., axis, axis] = 1
+    out[..., i, i], out[..., i, j] = c, -s
+    out[..., j, i], out[..., j, j] = s, c
+    return out
+
+
+def compose_trs(translation: np.ndarray, rotation: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """(..., 3) translation, (..., 3, 3) rotation, optional (..., 3) scale -> (..., 4, 4) T R S."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    shape = np.broadcast_shapes(np.shape(translation)[:-1], rotation.shape[:-2])
+    out = np.zeros(shape + (4, 4))
+    linear = rotation if scale is None else rotation * np.asarray(scale, dtype=np.float64)[..., None, :]
+    out[..., :3, :3] = linear
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1
+    return out
+
+
+def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply (..., 4, 4) affine transforms to (..., N, 3) points."""
+    return points @ np.swapaxes(matrix[..., :3, :3], -1, -2) + matrix[..., None, :3, 3]
+
+
+def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """Forward kinematics: (..., J, 4, 4) local transforms and (J,) parents -> world transforms.
+
+    ``parents`` must list every parent before its children (any joint order that a depth-first or
+    breadth-first walk of the tree gives).
+    """
+    world = np.empty_like(local)
+    for j, p in enumerate(np.asarray(parents)):
+        world[..., j, :, :] = local[..., j, :, :] if p < 0 else world[..., p, :, :] @ local[..., j, :, :]
+    return world

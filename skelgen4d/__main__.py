@@ -1,0 +1,3 @@
+from skelgen4d.flows.cli import main
+
+main()
