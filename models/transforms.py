@@ -114,3 +114,30 @@ def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray
     for j, p in enumerate(np.asarray(parents)):
         world[..., j, :, :] = local[..., j, :, :] if p < 0 else world[..., p, :, :] @ local[..., j, :, :]
     return world
+
+
+def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Linear blend skinning, vectorised over frames and vertices.
+
+    Parameters
+    ----------
+    positions : (T, N, 3) or (N, 3) bind-space positions
+    joint_matrices : (T, J, 4, 4) per-joint skinning matrices
+    joints : (N, K) joint indices; weights : (N, K)
+
+    Returns
+    -------
+    (T, N, 3) skinned positions
+    """
+    mats = joint_matrices[..., :3, :].astype(np.float32)  # (T, J, 3, 4)
+    if positions.ndim == 2:
+        positions = np.broadcast_to(positions, (mats.shape[0],) + positions.shape)
+    blended = np.zeros(positions.shape[:2] + (3, 4), dtype=np.float32)  # (T, N, 3, 4)
+    for k in range(joints.shape[1]):
+        w = weights[:, k].astype(np.float32)
+        used = w != 0
+        if not used.any():
+            continue
+        blended[:, used] += w[used, None, None] * mats[:, joints[used, k]]
+    p = positions.astype(np.float32)
+    return np.einsum("tnij,tnj->tni", blended[..., :3], p) + blended[..., 3]

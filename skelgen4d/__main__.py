@@ -1,3 +1,3 @@
-from skelgen4d.flows.cli import main
+from skelgen4d.flows.cli import run
 
-main()
+run()

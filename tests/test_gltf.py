@@ -12,7 +12,8 @@ import pytest
 
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.tasks.ingest.base import SampleSpec
-from skelgen4d.tasks.ingest.gltf import list_clips, load_gltf_document, read_accessor, read_gltf, skin_vertices
+from skelgen4d.models.transforms import linear_blend_skinning
+from skelgen4d.tasks.ingest.gltf import list_clips, load_gltf_document, read_accessor, read_gltf
 
 
 def rot_z(deg: float) -> np.ndarray:
@@ -46,7 +47,7 @@ def test_rigged_simple_file_rig_reproduces_sequence(shared_file):
     rig, motion = result.rig, result.motion
     mats = motion.world_transforms() @ np.linalg.inv(rig.bind_matrices)
     rest = np.broadcast_to(rig.rest_vertices, (motion.frames,) + rig.rest_vertices.shape)
-    recon = skin_vertices(rest, mats, rig.weight_indices, rig.weights)
+    recon = linear_blend_skinning(rest, mats, rig.weight_indices, rig.weights)
     diag = np.linalg.norm(np.ptp(result.sequence.vertices[0], axis=0))
     assert np.abs(recon - result.sequence.vertices).max() < 1e-5 * diag
     np.testing.assert_allclose(rig.weights.sum(axis=1), 1.0, atol=1e-5)

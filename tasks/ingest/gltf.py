@@ -25,7 +25,7 @@ from ...data_schemas.errors import InputError
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence
-from ...models.transforms import compose_trs, matrix_to_quaternion, quaternion_to_matrix
+from ...models.transforms import compose_trs, linear_blend_skinning, matrix_to_quaternion, quaternion_to_matrix
 from .base import ReadResult, SampleSpec, guard_allocation, sample_times
 
 READER_VERSION = 1
@@ -491,31 +491,6 @@ def _skin_matrices(doc: GltfDocument, skin_index: int, world: np.ndarray) -> tup
     return joint_nodes, ibm, world[:, joint_nodes] @ ibm
 
 
-def skin_vertices(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Linear blend skinning, vectorised over frames and vertices.
-
-    Parameters
-    ----------
-    positions : (T, N, 3) bind-space positions
-    joint_matrices : (T, J, 4, 4) per-joint skinning matrices
-    joints : (N, K) joint indices; weights : (N, K)
-
-    Returns
-    -------
-    (T, N, 3) skinned positions
-    """
-    mats = joint_matrices[..., :3, :].astype(np.float32)  # (T, J, 3, 4)
-    blended = np.zeros(positions.shape[:2] + (3, 4), dtype=np.float32)  # (T, N, 3, 4)
-    for k in range(joints.shape[1]):
-        w = weights[:, k].astype(np.float32)
-        used = w != 0
-        if not used.any():
-            continue
-        blended[:, used] += w[used, None, None] * mats[:, joints[used, k]]
-    p = positions.astype(np.float32)
-    return np.einsum("tnij,tnj->tni", blended[..., :3], p) + blended[..., 3]
-
-
 def read_gltf(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), require_animation: bool = True) -> ReadResult:
     """Read a glTF 2.0 file and evaluate its animation.
 
@@ -555,7 +530,7 @@ def read_gltf(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), req
             if prim.joints.size and prim.joints.max() >= len(joint_nodes):
                 raise InputError(doc.path, f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]")
             # The skinned mesh node's own transform is ignored (glTF 2.0, "Skins").
-            world_vertices.append(skin_vertices(prim.positions, joint_mats, prim.joints, prim.weights))
+            world_vertices.append(linear_blend_skinning(prim.positions, joint_mats, prim.joints, prim.weights))
         else:
             m = scene.world[:, prim.node].astype(np.float32)
             world_vertices.append(np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions.astype(np.float32)) + m[:, None, :3, 3])

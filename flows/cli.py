@@ -1,0 +1,125 @@
+"""The ``skelgen4d`` command line.
+
+Every command takes ``--json``: one JSON object on stdout, logs on stderr. A command exits 0 when it
+ran, even if some inputs failed (they are listed in the output), and non-zero when it could not run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from ..data_schemas.errors import InputError
+
+
+def _frames_option(value: str) -> int | None:
+    if value == "all":
+        return None
+    try:
+        frames = int(value)
+    except ValueError as exc:
+        raise click.BadParameter("an integer or 'all'") from exc
+    if frames <= 0:
+        raise click.BadParameter("must be positive")
+    return frames
+
+
+def _clip_option(value: str | None) -> str | int | None:
+    return int(value) if value is not None and value.isdigit() else value
+
+
+def _emit(payload: dict, as_json: bool, human: str) -> None:
+    if as_json:
+        click.echo(json.dumps(payload))
+    else:
+        click.echo(human)
+
+
+@click.group()
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging on stderr.")
+def main(verbose: bool) -> None:
+    """skelgen4d: animated meshes to skeleton motion, and text-driven skeletal animation."""
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+
+
+@main.command()
+@click.argument("sources", nargs=-1, required=True)
+@click.option("--out", "data_root", required=True, type=click.Path(file_okay=False), help="Data root to write sequences/ into.")
+@click.option("--kind", type=click.Choice(["auto", "gltf", "fbx", "bvh", "meshseq", "diffusion4d", "truebones"]), default="auto", show_default=True)
+@click.option("--clip", default=None, help="Animation clip by name or index (default: the first).")
+@click.option("--fps", type=float, default=30.0, show_default=True)
+@click.option("--frames", default="24", show_default=True, help="Frames to sample, or 'all'.")
+@click.option("--objaverse-cache", type=click.Path(file_okay=False), default=None, help="Diffusion4D: folder with glbs/<shard>/<uid>.glb.")
+@click.option("--captions", type=click.Path(dir_okay=False), default=None, help="Diffusion4D: captions by uid (CSV or JSON).")
+@click.option("--download", is_flag=True, help="Diffusion4D: fetch missing uids with the objaverse package (network).")
+@click.option("--json", "as_json", is_flag=True)
+def ingest(sources, data_root, kind, clip, fps, frames, objaverse_cache, captions, download, as_json) -> None:
+    """Read animated meshes (glTF, FBX, BVH, mesh sequences, Diffusion4D, Truebones) into canonical sequences."""
+    from ..tasks.ingest.base import SampleSpec
+    from ..tasks.ingest.pipeline import ingest_sources
+
+    try:
+        spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
+    except click.BadParameter as exc:
+        raise click.UsageError(f"--frames: {exc}") from exc
+    report = ingest_sources(list(sources), data_root, kind, spec, objaverse_cache, captions, download)
+    for failure in report.failures:
+        logging.getLogger("skelgen4d.ingest").warning("failed: %s", failure.error)
+    payload = {
+        "sequences": [s.model_dump(include={"id", "path", "frames", "vertices", "faces", "fps", "dataset", "category", "action", "prompt", "source_sha256"}) for s in report.sequences],
+        "failures": [f.model_dump() for f in report.failures],
+    }
+    _emit(payload, as_json, f"ingested {len(report.sequences)} sequences into {data_root}, {len(report.failures)} failures")
+
+
+@main.command()
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--count", type=int, default=5, show_default=True, help="Number of creatures.")
+@click.option("--vertices", type=int, default=None, help="Target vertices per creature (default: varied).")
+@click.option("--json", "as_json", is_flag=True)
+def zoo(out_dir, seed, count, vertices, as_json) -> None:
+    """Write the procedural zoo: skinned animated GLBs and a Truebones-style folder."""
+    from ..tasks.zoo import write_zoo
+
+    manifest = write_zoo(out_dir, seed=seed, count=count, vertices=vertices)
+    payload = json.loads(manifest.model_dump_json())
+    _emit(payload, as_json, f"wrote {len(manifest.creatures)} creatures to {out_dir}")
+
+
+@main.group()
+def bench() -> None:
+    """Benchmarks that print figures (never timed assertions)."""
+
+
+@bench.command("ingest")
+@click.option("--vertices", type=int, default=30000, show_default=True)
+@click.option("--joints", type=int, default=60, show_default=True)
+@click.option("--frames", type=int, default=24, show_default=True)
+@click.option("--zoo-count", type=int, default=5, show_default=True)
+@click.option("--repeat", type=int, default=3, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
+    """Ingest time of a large skinned GLB (one core) and of the whole zoo."""
+    from ..tasks.bench import bench_ingest as run
+
+    figures = run(vertices=vertices, joints=joints, frames=frames, zoo_count=zoo_count, repeat=repeat)
+    human = "\n".join(f"{k}: {v}" for k, v in figures.items())
+    _emit(figures, as_json, human)
+
+
+def run() -> None:
+    """Entry point that turns an uncaught InputError into one clear line and exit code 2."""
+    try:
+        main(standalone_mode=True)
+    except InputError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    run()

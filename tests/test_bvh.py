@@ -1,0 +1,96 @@
+"""BVH reader: hand-computed joint positions, channel orders, CMU 01_01, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelgen4d.data_schemas.errors import InputError
+from skelgen4d.tasks.ingest.bvh import read_bvh
+
+
+def two_joint_bvh(root_channels: str, values: str, child_channels: str = "3 Zrotation Xrotation Yrotation") -> str:
+    return f"""HIERARCHY
+ROOT Hips
+{{
+  OFFSET 0.0 0.0 0.0
+  CHANNELS {root_channels}
+  JOINT Spine
+  {{
+    OFFSET 0.0 1.0 0.0
+    CHANNELS {child_channels}
+    End Site
+    {{
+      OFFSET 0.0 0.5 0.0
+    }}
+  }}
+}}
+MOTION
+Frames: 2
+Frame Time: 0.0333333
+{values}
+"""
+
+
+@pytest.mark.parametrize(
+    "channels, expected_child",
+    [
+        # R = Rz(90) Rx(90): Rx takes the offset (0,1,0) to (0,0,1), Rz leaves it there.
+        ("6 Xposition Yposition Zposition Zrotation Xrotation Yrotation", [1.0, 2.0, 4.0]),
+        # R = Rx(90) Rz(90): Rz takes (0,1,0) to (-1,0,0), Rx leaves it there.
+        ("6 Xposition Yposition Zposition Xrotation Zrotation Yrotation", [0.0, 2.0, 3.0]),
+    ],
+)
+def test_channel_order_sets_rotation_order(tmp_path, channels, expected_child):
+    # Frame 1 values follow the listed channel order: positions, then the first two rotations 90.
+    path = tmp_path / "two.bvh"
+    path.write_text(two_joint_bvh(channels, "0 0 0 0 0 0 0 0 0\n1 2 3 90 90 0 0 0 0"))
+    motion = read_bvh(path)
+    assert motion.joint_names == ["Hips", "Spine"] and motion.parents.tolist() == [-1, 0]
+    assert motion.channel_orders[0] == "".join(c[0] for c in channels.split()[4:])
+    positions = motion.global_positions()
+    np.testing.assert_allclose(positions[0], [[0, 0, 0], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(positions[1, 0], [1, 2, 3], atol=1e-12)
+    np.testing.assert_allclose(positions[1, 1], expected_child, atol=1e-12)
+    assert motion.fps == pytest.approx(30.0, rel=1e-5)
+
+
+def test_six_channel_child_translation(tmp_path):
+    path = tmp_path / "t.bvh"
+    body = two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0 0 0 0\n0 0 0 5 6 7 0 0 0", child_channels="6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+    path.write_text(body)
+    positions = read_bvh(path).global_positions()
+    np.testing.assert_allclose(positions[1, 1], [5, 6, 7])  # position channels replace the OFFSET
+
+
+def test_cmu_01_01(shared_file):
+    motion = read_bvh(shared_file("bvh/cmu/01_01.bvh"))
+    assert motion.num_joints == 31 and motion.frames == 2752
+    assert motion.fps == pytest.approx(120.0, rel=1e-4)
+    assert motion.joint_names[0] == "Hips"
+    positions = motion.global_positions()
+    assert np.isfinite(positions).all()
+    # Bone lengths stay constant over the clip (rotations only below the root).
+    child = np.arange(1, 31)
+    lengths = np.linalg.norm(positions[:, child] - positions[:, motion.parents[child]], axis=-1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(lengths[0], lengths.shape), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("", "empty file"),
+        ("garbage \x00 bytes", "not a BVH"),
+        ("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n", "no MOTION"),
+        (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0"), "truncated"),
+        (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 nan 0 0 0"), "non-finite"),
+        (two_joint_bvh("3 Zrotation Xrotation Wrotation", "0 0 0 0 0 0\n0 0 0 0 0 0"), "bad CHANNELS"),
+        (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 0 0 0 0").replace("Frames: 2", "Frames: 99999999999"), "absurd"),
+    ],
+)
+def test_bad_bvh(tmp_path, text, problem):
+    path = tmp_path / "bad.bvh"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        read_bvh(path)
+    assert str(path) in str(info.value) and problem in str(info.value)

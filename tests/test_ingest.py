@@ -1,0 +1,110 @@
+"""The ingest stage end to end: many sources, failures recorded, caching, sources, CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from skelgen4d.data_schemas.motion import SkeletonMotion
+from skelgen4d.data_schemas.rig import Rig
+from skelgen4d.data_schemas.sequence import load_sequence
+from skelgen4d.flows.cli import main
+from skelgen4d.tasks.ingest.base import SampleSpec
+from skelgen4d.tasks.ingest.pipeline import ingest_sources
+from skelgen4d.tasks.ingest.sources import read_uid_list
+
+
+def _no_partial_files(root):
+    leftovers = [p.name for p in (root / "sequences").iterdir() if p.name.startswith(".")]
+    assert not leftovers, leftovers
+    for npz in (root / "sequences").glob("*.npz"):
+        if npz.name.endswith((".rig.npz", ".motion.npz")):
+            continue
+        assert npz.with_suffix(".json").exists(), f"{npz} has no sidecar"
+
+
+def test_mixed_sources_with_broken_files(shared_file, tmp_path):
+    fox = shared_file("gltf/Fox.glb")
+    bvh = shared_file("bvh/cmu/01_01.bvh")
+    broken = tmp_path / "in"
+    broken.mkdir()
+    (broken / "empty.glb").write_bytes(b"")
+    (broken / "truncated.glb").write_bytes(fox.read_bytes()[:5000])
+    (broken / "mesh.xyz").write_text("1 2 3")
+    root = tmp_path / "data"
+    report = ingest_sources([str(fox), str(bvh), str(broken / "empty.glb"), str(broken / "truncated.glb"), str(broken / "mesh.xyz"), str(tmp_path / "missing.glb")], root)
+    assert [s.id for s in report.sequences] == ["Fox", "01_01"]
+    assert len(report.failures) == 4
+    for failure in report.failures:
+        assert failure.source in failure.error and ": " in failure.error
+    messages = " | ".join(f.error for f in report.failures)
+    assert "empty file" in messages and "truncated" in messages and "unsupported format" in messages and "no such file" in messages
+    _no_partial_files(root)
+
+    fox_record, bvh_record = report.sequences
+    assert fox_record.frames == 24 and fox_record.vertices == 1728 and fox_record.fps == 30
+    sequence, meta = load_sequence(fox_record.path)
+    assert meta.source_sha256 == fox_record.source_sha256 and meta.reader == "gltf"
+    normalized = sequence.normalized_vertices()[0]
+    extent = np.ptp(normalized, axis=0)
+    assert extent.max() == pytest.approx(1.0, abs=1e-5)
+    np.testing.assert_allclose((normalized.max(0) + normalized.min(0)) / 2, 0.0, atol=1e-5)
+    rig = Rig.load(fox_record.rig_path)
+    assert rig.num_joints == 24 and rig.method == "source"
+    motion = SkeletonMotion.load(bvh_record.path)
+    assert bvh_record.vertices == 0 and motion.num_joints == 31 and motion.frames == 24
+
+
+def test_rerun_is_cached_and_changed_source_reprocessed(shared_file, tmp_path):
+    src = tmp_path / "RiggedSimple.glb"
+    shutil.copy(shared_file("gltf/RiggedSimple.glb"), src)
+    root = tmp_path / "data"
+    first = ingest_sources([str(src)], root).sequences[0]
+    side = root / "sequences" / "RiggedSimple.json"
+    stamp = side.stat().st_mtime_ns
+    again = ingest_sources([str(src)], root).sequences[0]
+    assert again == first and side.stat().st_mtime_ns == stamp  # nothing rewritten
+    # Other sampling settings re-read the file.
+    longer = ingest_sources([str(src)], root, spec=SampleSpec(frames=30)).sequences[0]
+    assert longer.frames == 30
+    # A changed source (same name) is re-processed.
+    shutil.copy(shared_file("gltf/Fox.glb"), src)
+    changed = ingest_sources([str(src)], root, spec=SampleSpec(frames=30)).sequences[0]
+    assert changed.vertices == 1728 and changed.source_sha256 != first.source_sha256
+
+
+def test_diffusion4d_uid_list_cache_and_captions(shared_file, tmp_path):
+    curated = read_uid_list(shared_file("objaverse_ids/diffusion4d/ObjV1_curated.txt"))
+    assert len(curated) == 11087 and sum(len(u) == 27 for u in curated) == 5
+    present, absent = curated[0], curated[1]
+    cache = tmp_path / "objaverse"
+    (cache / "glbs" / "000-001").mkdir(parents=True)
+    shutil.copy(shared_file("gltf/Fox.glb"), cache / "glbs" / "000-001" / f"{present}.glb")
+    uid_list = tmp_path / "uids.txt"
+    uid_list.write_text(f"{present}\n{absent}")
+    captions = tmp_path / "captions.csv"
+    captions.write_text(f"uid,caption\n{present},a fox looks around\n")
+    report = ingest_sources([str(uid_list)], tmp_path / "data", objaverse_cache=str(cache), captions=str(captions))
+    assert [s.id for s in report.sequences] == [present]
+    record = report.sequences[0]
+    assert record.dataset == "diffusion4d" and record.prompt == "a fox looks around" and record.frames == 24
+    assert len(report.failures) == 1 and absent in report.failures[0].error and "not in the Objaverse cache" in report.failures[0].error
+
+
+def test_diffusion4d_without_cache_is_a_clear_failure(shared_file, tmp_path):
+    report = ingest_sources([str(shared_file("objaverse_ids/diffusion4d/sample.txt"))], tmp_path / "data")
+    assert not report.sequences and "--objaverse-cache" in report.failures[0].error
+
+
+def test_cli_ingest_json(shared_file, tmp_path):
+    result = CliRunner().invoke(main, ["ingest", str(shared_file("gltf/Fox.glb")), str(tmp_path / "nope.glb"), "--out", str(tmp_path / "d"), "--clip", "Walk", "--frames", "all", "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    (seq,) = payload["sequences"]
+    assert set(seq) == {"id", "path", "frames", "vertices", "faces", "fps", "dataset", "category", "action", "prompt", "source_sha256"}
+    assert seq["id"] == "Fox__Walk" and seq["frames"] == 22 and seq["path"].endswith(".npz")
+    assert payload["failures"][0]["source"].endswith("nope.glb")
