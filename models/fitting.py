@@ -1,0 +1,490 @@
+"""Stage-1 fitting: per-frame skeleton poses that make LBS of the rest mesh match each frame.
+
+The unknowns per frame and joint are the paper's 6 numbers (local axis-angle rotation, local
+translation); the loss is the mean squared vertex distance in the frame-0 unit-cube frame.
+
+Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
+
+- ``adam-paper``: the paper's method. Frame by frame, warm-started from the previous frame, Adam
+  through FK and LBS for a fixed number of steps. The reference the others are measured against.
+- ``fast`` (default): weighted Procrustes (Kabsch) per bone in block-coordinate sweeps over all
+  frames at once (as Dem Bones / SSDR do), then Levenberg-Marquardt on per-bone rigid transforms
+  until a tolerance. With free local translations, per-bone world transforms and hierarchical
+  local poses describe the same set of skins, so the result converts exactly to local poses.
+- ``lstsq``: the paper's least-squares ablation: per frame, one linearised least-squares solve
+  around the rest pose.
+- ``anneal``: the paper's simulated-annealing ablation: per frame, random pose proposals with a
+  decreasing temperature, warm-started from the previous frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import torch
+
+from ..data_schemas.errors import InputError
+from ..data_schemas.pose import PoseTrack
+from ..data_schemas.rig import Rig
+from ..data_schemas.sequence import MeshSequence
+from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
+from .rotations import matrix_to_axis_angle
+from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
+from .transforms import chain_world_transforms
+
+SOLVERS = ("fast", "adam-paper", "lstsq", "anneal")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Solver settings. Budgets are per frame for the per-frame solvers."""
+
+    solver: str = "fast"
+    device: str = "cpu"  # "cpu", "cuda" or "auto" (torch solvers)
+    # fast
+    sweeps: int = 5
+    max_lm_steps: int = 20
+    tolerance: float = 1e-14  # stop when the MSE is below this or stops improving relatively by 1e-6
+    # adam-paper
+    adam_steps: int = 200
+    adam_lr: float = 1e-2
+    # anneal
+    anneal_proposals: int = 1500
+    anneal_step: float = 0.05  # proposal std (radians and unit-cube units) at full temperature
+    seed: int = 0
+
+
+@dataclass
+class FitProblem:
+    """A sequence and a rig in the frame-0 unit-cube frame.
+
+    Attributes
+    ----------
+    targets : (T, N, 3) float64 target vertices
+    rest : (N, 3) float64 rest vertices
+    parents : (J,) parent indices
+    bind : (J, 4, 4) float64 rigid bind transforms
+    weight_indices, weights : (N, K)
+    """
+
+    targets: np.ndarray
+    rest: np.ndarray
+    parents: np.ndarray
+    bind: np.ndarray
+    weight_indices: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def from_sequence(cls, sequence: MeshSequence, rig: Rig, source: str = "sequence") -> "FitProblem":
+        """Normalise both into the sequence's frame-0 unit cube; raises InputError when they disagree."""
+        if rig.rest_vertices.shape[0] != sequence.num_vertices:
+            raise InputError(source, f"rig has {rig.rest_vertices.shape[0]} vertices, sequence has {sequence.num_vertices}")
+        if rig.num_joints == 0:
+            raise InputError(source, "rig has no joints")
+        if not np.isfinite(sequence.vertices).all():
+            raise InputError(source, "sequence has non-finite vertices")
+        if not (np.isfinite(rig.bind_matrices).all() and np.isfinite(rig.rest_vertices).all() and np.isfinite(rig.weights).all()):
+            raise InputError(source, "rig has non-finite values")
+        if rig.weight_indices.min() < 0 or rig.weight_indices.max() >= rig.num_joints:
+            raise InputError(source, "rig weight indices out of range")
+        linear = rig.bind_matrices[:, :3, :3]
+        if np.any(np.abs(np.linalg.det(linear)) < 1e-12):
+            raise InputError(source, "rig has a degenerate (non-invertible) bind matrix")
+        offset, scale = sequence.normalization()
+        bind = np.zeros_like(rig.bind_matrices)
+        bind[:, :3, :3] = nearest_rotation(linear)
+        bind[:, :3, 3] = (rig.bind_matrices[:, :3, 3] + offset) * scale
+        bind[:, 3, 3] = 1
+        return cls(
+            targets=(sequence.vertices.astype(np.float64) + offset) * scale,
+            rest=(rig.rest_vertices.astype(np.float64) + offset) * scale,
+            parents=rig.parents.astype(np.int64),
+            bind=bind,
+            weight_indices=rig.weight_indices.astype(np.int64),
+            weights=rig.weights.astype(np.float64),
+        )
+
+    @property
+    def frames(self) -> int:
+        return self.targets.shape[0]
+
+    @property
+    def joints(self) -> int:
+        return len(self.parents)
+
+
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> nearest rotations (polar decomposition, det +1)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    u = u.copy()
+    u[..., :, -1] *= d[..., None]
+    return u @ vt
+
+
+def _rigid_inverse(m: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(m)
+    rt = np.swapaxes(m[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -(rt @ m[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Turning joint world transforms into the PoseTrack
+
+
+def world_to_poses(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """(T, J, 4, 4) rigid world transforms -> (T, J, 6) local (axis-angle, translation)."""
+    parent_world = np.where((parents < 0)[None, :, None, None], np.eye(4), world[:, np.maximum(parents, 0)])
+    local = _rigid_inverse(parent_world) @ world
+    rotvec = matrix_to_axis_angle(torch.from_numpy(nearest_rotation(local[..., :3, :3]))).numpy()
+    return np.concatenate([rotvec, local[..., :3, 3]], axis=-1)
+
+
+def poses_to_world(poses: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """(T, J, 6) local poses -> (T, J, 4, 4) world transforms (numpy twin of the torch FK)."""
+    local = np.zeros(poses.shape[:-1] + (4, 4))
+    local[..., :3, :3] = axis_angle_to_matrix_np(poses[..., :3])
+    local[..., :3, 3] = poses[..., 3:]
+    local[..., 3, 3] = 1
+    return chain_world_transforms(local, parents)
+
+
+def frame_errors(problem: FitProblem, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame MSE and max vertex distance of the skin that ``world`` (T, J, 4, 4) gives."""
+    pred = _skin64(problem, world @ _rigid_inverse(problem.bind))
+    dist2 = np.sum((pred - problem.targets) ** 2, axis=-1)
+    return dist2.mean(axis=1), np.sqrt(dist2.max(axis=1))
+
+
+def _skin64(problem: FitProblem, skin_mats: np.ndarray) -> np.ndarray:
+    """float64 sparse LBS: (T, J, 4, 4) skin matrices -> (T, N, 3)."""
+    out = np.zeros(problem.targets.shape)
+    for k in range(problem.weight_indices.shape[1]):
+        m = skin_mats[:, problem.weight_indices[:, k]]  # (T, N, 4, 4)
+        out += problem.weights[:, k, None] * (np.einsum("tnij,nj->tni", m[..., :3, :3], problem.rest) + m[..., :3, 3])
+    return out
+
+
+def _track(problem: FitProblem, world: np.ndarray, solver: str, iterations: int, seconds: float, **extra: float) -> PoseTrack:
+    mse, max_err = frame_errors(problem, world)
+    return PoseTrack(
+        poses=world_to_poses(world, problem.parents).astype(np.float32),
+        global_positions=world[..., :3, 3].astype(np.float32),
+        frame_mse=mse,
+        frame_max_error=max_err,
+        solver=solver,
+        iterations=iterations,
+        seconds=seconds,
+        extra=dict(extra),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# fast: Procrustes sweeps + Levenberg-Marquardt on per-bone rigid transforms, from moments
+#
+# With weights W (N x J) and bone transforms S_a = (R_a, t_a), every quantity both steps need is a
+# polynomial in (R, t) whose coefficients are weighted moments of the rest vertices, either per
+# bone pair (frame-independent: M0 = sum w_a w_b, M1 = sum w_a w_b r, M2 = sum w_a w_b r r^T) or
+# per bone and frame (C = sum w_a x r^T, c = sum w_a x with targets x). After one O(T N K) pass
+# over the data, a Kabsch sweep or an LM step costs O(T P) for P overlapping bone pairs,
+# independent of the vertex count.
+
+
+def _vee(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) antisymmetric -> (..., 3) with ``[vee(m)]x = m``."""
+    return np.stack([m[..., 2, 1], m[..., 0, 2], m[..., 1, 0]], axis=-1)
+
+
+def _skew_np(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(v.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+class BoneMoments:
+    """Weighted moments of a fitting problem (see the section comment).
+
+    Attributes
+    ----------
+    pair_a, pair_b : (P,) bone indices of every ordered pair sharing a vertex (a == b included)
+    m0 : (P,), m1 : (P, 3), m2 : (P, 3, 3)
+    c : (T, J, 3, 3) = sum_i w_ia x_i r_i^T ; c1 : (T, J, 3) = sum_i w_ia x_i
+    target_sq : (T,) = sum_i |x_i|^2
+    """
+
+    def __init__(self, problem: FitProblem):
+        n, j = problem.rest.shape[0], problem.joints
+        rows = np.repeat(np.arange(n), problem.weight_indices.shape[1])
+        w = scipy.sparse.csr_matrix((problem.weights.ravel(), (rows, problem.weight_indices.ravel())), shape=(n, j))
+        w.sum_duplicates()
+        r = problem.rest
+        m0 = (w.T @ w).tocoo()
+        self.pair_a, self.pair_b = m0.row.astype(np.int64), m0.col.astype(np.int64)
+        keyed = lambda m: np.asarray(m[self.pair_a, self.pair_b]).ravel()  # noqa: E731
+        m0 = m0.tocsr()
+        self.m0 = keyed(m0)
+        self.m1 = np.stack([keyed((w.T @ w.multiply(r[:, [x]])).tocsr()) for x in range(3)], -1)
+        self.m2 = np.stack([keyed((w.T @ w.multiply(r[:, [x]] * r[:, [y]])).tocsr()) for x in range(3) for y in range(3)], -1).reshape(-1, 3, 3)
+        x = problem.targets  # (T, N, 3)
+        t = x.shape[0]
+        wt = w.T.tocsr()
+        self.c1 = (wt @ x.transpose(1, 0, 2).reshape(n, -1)).reshape(j, t, 3).transpose(1, 0, 2)
+        outer = (x[:, :, :, None] * r[None, :, None, :]).transpose(1, 0, 2, 3).reshape(n, -1)
+        self.c = (wt @ outer).reshape(j, t, 3, 3).transpose(1, 0, 2, 3)
+        self.target_sq = np.sum(x * x, axis=(1, 2))
+        self.joints = j
+        # Sums over pairs into their first bone, as one sparse product.
+        p = len(self.pair_a)
+        self.to_first = scipy.sparse.csr_matrix((np.ones(p), (self.pair_a, np.arange(p))), shape=(j, p))
+        self.by_bone = [np.flatnonzero(self.pair_a == a) for a in range(j)]
+
+    def pair_terms(self, rot: np.ndarray, trans: np.ndarray, pairs: np.ndarray | slice = slice(None)):
+        """For pairs p = (a, b): O_p = sum w_a w_b p_b p_a^T, s_a = sum w_a w_b p_a, s_b likewise.
+
+        rot (T, J, 3, 3), trans (T, J, 3) -> O (T, P, 3, 3), s_a (T, P, 3), s_b (T, P, 3)
+        """
+        a, b = self.pair_a[pairs], self.pair_b[pairs]
+        m0, m1, m2 = self.m0[pairs], self.m1[pairs], self.m2[pairs]
+        ra, rb, ta, tb = rot[:, a], rot[:, b], trans[:, a], trans[:, b]
+        rb_m1 = np.einsum("tpij,pj->tpi", rb, m1)
+        ra_m1 = np.einsum("tpij,pj->tpi", ra, m1)
+        o = (
+            rb @ m2 @ np.swapaxes(ra, -1, -2)
+            + rb_m1[..., :, None] * ta[..., None, :]
+            + tb[..., :, None] * ra_m1[..., None, :]
+            + m0[None, :, None, None] * tb[..., :, None] * ta[..., None, :]
+        )
+        return o, ra_m1 + m0[None, :, None] * ta, rb_m1 + m0[None, :, None] * tb
+
+    def sum_by_first(self, values: np.ndarray) -> np.ndarray:
+        """(T, P, ...) -> (T, J, ...) summed over pairs sharing their first bone."""
+        t, p = values.shape[:2]
+        flat = values.transpose(1, 0, *range(2, values.ndim)).reshape(p, -1)
+        return (self.to_first @ flat).reshape((self.joints, t) + values.shape[2:]).swapaxes(0, 1)
+
+    def energy(self, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """(T,) sum_i |pred_i - x_i|^2 (cancellation-limited near 1e-16 of sum |x|^2)."""
+        o, _, _ = self.pair_terms(rot, trans)
+        pred_sq = np.trace(o, axis1=-2, axis2=-1).sum(1)
+        cross = np.einsum("tjik,tjik->t", rot, self.c) + np.einsum("tji,tji->t", trans, self.c1)
+        return self.target_sq - 2 * cross + pred_sq
+
+
+def _procrustes_sweeps(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, sweeps: int, active: np.ndarray) -> None:
+    """Block-coordinate weighted Kabsch per bone (Gauss-Seidel), all frames at once, in place."""
+    for _ in range(sweeps):
+        for a in range(moments.joints):
+            pairs = moments.by_bone[a]
+            if len(pairs) == 0:
+                continue
+            own = pairs[moments.pair_b[pairs] == a][0]
+            others = pairs[moments.pair_b[pairs] != a]
+            b = moments.pair_b[others]
+            # sum_i w_a q_i r_i^T and sum_i w_a q_i, with q_i = x_i - sum_{b != a} w_b S_b r_i
+            rb = rot[:, b]
+            qr = moments.c[:, a] - np.einsum("tpij,pjk->tik", rb, moments.m2[others]) - np.einsum("tpi,pj->tij", trans[:, b], moments.m1[others])
+            q1 = moments.c1[:, a] - np.einsum("tpij,pj->ti", rb, moments.m1[others]) - np.einsum("tpi,p->ti", trans[:, b], moments.m0[others])
+            sum_a, r_bar = moments.m0[own], moments.m1[own] / moments.m0[own]
+            cross = qr - q1[:, :, None] * r_bar[None, None, :]  # (T, 3, 3) target x source
+            # A tiny pull towards the current rotation keeps bones whose vertices are (nearly)
+            # collinear from spinning about the line, where the data does not decide.
+            cross = cross + 1e-9 * (np.abs(cross).sum(axis=(1, 2))[:, None, None] + 1e-30) * rot[:, a]
+            new_rot = nearest_rotation(cross)
+            new_trans = q1 / sum_a - np.einsum("tij,j->ti", new_rot, r_bar)
+            rot[active, a] = new_rot[active]
+            trans[active, a] = new_trans[active]
+
+
+def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton system over per-bone world twists (omega, u), ``p -> p + omega x p + u``.
+
+    Returns A (T, 6J, 6J), g (T, 6J) (gradient of half the squared error) and the energy (T,).
+    """
+    t, j = rot.shape[:2]
+    o, s_a, s_b = moments.pair_terms(rot, trans)
+    eye = np.eye(3)
+    blocks = np.zeros(o.shape[:2] + (6, 6))
+    blocks[..., :3, :3] = np.trace(o, axis1=-2, axis2=-1)[..., None, None] * eye - o
+    blocks[..., :3, 3:] = _skew_np(s_a)
+    blocks[..., 3:, :3] = -_skew_np(s_b)
+    blocks[..., 3:, 3:] = moments.m0[None, :, None, None] * eye
+    a = np.zeros((t, j, j, 6, 6))
+    a[:, moments.pair_a, moments.pair_b] = blocks
+    a = a.transpose(0, 1, 3, 2, 4).reshape(t, 6 * j, 6 * j)
+    # g_a = sum_i w_a [p_a x e_i ; e_i], e = pred - x
+    pred_cross = moments.sum_by_first(_vee(o - np.swapaxes(o, -1, -2)))
+    pred_sum = moments.sum_by_first(s_b)
+    target_cross = _vee(moments.c @ np.swapaxes(rot, -1, -2) - rot @ np.swapaxes(moments.c, -1, -2)) + np.cross(trans, moments.c1)
+    g = np.concatenate([pred_cross - target_cross, pred_sum - moments.c1], axis=-1).reshape(t, 6 * j)
+    cross = np.einsum("tjik,tjik->t", rot, moments.c) + np.einsum("tji,tji->t", trans, moments.c1)
+    energy = moments.target_sq - 2 * cross + np.trace(o, axis1=-2, axis2=-1).sum(1)
+    return a, g, energy
+
+
+def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int) -> int:
+    """LM on per-bone world twists; every frame is its own system (frames are independent)."""
+    frames = rot.shape[0]
+    lam = np.full(frames, 1e-8)
+    active = np.ones(frames, dtype=bool)
+    steps = 0
+    for steps in range(1, config.max_lm_steps + 1):
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            steps -= 1
+            break
+        a, g, energy = normal_equations(_subset(moments, idx), rot[idx], trans[idx])
+        diag = np.einsum("tii->ti", a)
+        damp = lam[idx, None] * np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True))
+        a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += damp
+        step = -np.linalg.solve(a, g[..., None])[..., 0].reshape(len(idx), -1, 6)
+        rot_step = axis_angle_to_matrix_np(step[..., :3])
+        new_rot = nearest_rotation(rot_step @ rot[idx])
+        new_trans = np.einsum("tjik,tjk->tji", rot_step, trans[idx]) + step[..., 3:]
+        new_energy = _subset(moments, idx).energy(new_rot, new_trans)
+        better = new_energy < energy
+        take = idx[better]
+        rot[take], trans[take] = new_rot[better], new_trans[better]
+        lam[take] = np.maximum(lam[take] / 10, 1e-12)
+        lam[idx[~better]] *= 10
+        gain = (energy - new_energy) / np.maximum(energy, 1e-300)
+        converged = (better & (gain < 1e-6)) | (~better & (lam[idx] > 1e4)) | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
+        active[idx[converged]] = False
+    return steps
+
+
+def _subset(moments: BoneMoments, frames: np.ndarray) -> BoneMoments:
+    """The same moments restricted to some frames (shares the pair data)."""
+    sub = object.__new__(BoneMoments)
+    sub.__dict__.update(moments.__dict__)
+    sub.c, sub.c1, sub.target_sq = moments.c[frames], moments.c1[frames], moments.target_sq[frames]
+    return sub
+
+
+def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
+    start = time.perf_counter()
+    moments = BoneMoments(problem)
+    t, j = problem.frames, problem.joints
+    rot = np.broadcast_to(np.eye(3), (t, j, 3, 3)).copy()
+    trans = np.zeros((t, j, 3))
+    _procrustes_sweeps(moments, rot, trans, config.sweeps, np.ones(t, dtype=bool))
+    lm_steps = _levenberg_marquardt(moments, rot, trans, config, problem.rest.shape[0])
+    skin_mats = np.zeros((t, j, 4, 4))
+    skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
+    # Bones that move no vertex follow their parent rigidly (their bind-relative pose is kept).
+    for bone in np.flatnonzero(np.bincount(moments.pair_a, minlength=j) == 0):
+        parent = problem.parents[bone]
+        skin_mats[:, bone] = skin_mats[:, parent] if parent >= 0 else np.eye(4)
+    world = skin_mats @ problem.bind
+    world[..., :3, :3] = nearest_rotation(world[..., :3, :3])
+    return _track(problem, world, "fast", config.sweeps + lm_steps, time.perf_counter() - start, sweeps=float(config.sweeps), lm_steps=float(lm_steps))
+
+
+# ----------------------------------------------------------------------------------------------
+# torch solvers: adam-paper, lstsq, anneal
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device", "CUDA was asked for but torch sees no GPU")
+    return torch.device(device)
+
+
+class _TorchProblem:
+    def __init__(self, problem: FitProblem, device: torch.device, dtype=torch.float32):
+        self.parents = problem.parents
+        self.levels = depth_levels(problem.parents)
+        self.rest = torch.as_tensor(problem.rest, dtype=dtype, device=device)
+        self.bind_inv = torch.as_tensor(_rigid_inverse(problem.bind), dtype=dtype, device=device)
+        self.idx = torch.as_tensor(problem.weight_indices, dtype=torch.long, device=device)
+        self.w = torch.as_tensor(problem.weights, dtype=dtype, device=device)
+        self.targets = torch.as_tensor(problem.targets, dtype=dtype, device=device)
+        parent_bind = np.where((problem.parents < 0)[:, None, None], np.eye(4), problem.bind[np.maximum(problem.parents, 0)])
+        rest_local = _rigid_inverse(parent_bind) @ problem.bind
+        rest_pose = np.concatenate([matrix_to_axis_angle(torch.from_numpy(rest_local[:, :3, :3])).numpy(), rest_local[:, :3, 3]], axis=-1)
+        self.rest_pose = torch.as_tensor(rest_pose, dtype=dtype, device=device)
+
+    def vertices(self, pose: torch.Tensor) -> torch.Tensor:
+        """(..., J, 6) -> (..., N, 3)."""
+        world = forward_kinematics(pose_to_local(pose), self.parents, self.levels)
+        return skin(self.rest, world @ self.bind_inv, self.idx, self.w)
+
+    def loss(self, pose: torch.Tensor, frame: int) -> torch.Tensor:
+        return ((self.vertices(pose) - self.targets[frame]) ** 2).sum(-1).mean(-1)
+
+
+def _poses_track(problem: FitProblem, poses: np.ndarray, solver: str, iterations: int, seconds: float) -> PoseTrack:
+    world = poses_to_world(poses.astype(np.float64), problem.parents)
+    return _track(problem, world, solver, iterations, seconds)
+
+
+def solve_adam_paper(problem: FitProblem, config: FitConfig) -> PoseTrack:
+    start = time.perf_counter()
+    tp = _TorchProblem(problem, resolve_device(config.device))
+    pose = tp.rest_pose.clone()
+    out = []
+    for t in range(problem.frames):
+        pose = pose.detach().requires_grad_(True)  # warm start from the previous frame
+        optim = torch.optim.Adam([pose], lr=config.adam_lr)
+        for _ in range(config.adam_steps):
+            optim.zero_grad(set_to_none=True)
+            loss = tp.loss(pose, t)
+            loss.backward()
+            optim.step()
+        out.append(pose.detach().cpu().numpy().copy())
+    return _poses_track(problem, np.stack(out), "adam-paper", config.adam_steps * problem.frames, time.perf_counter() - start)
+
+
+def solve_lstsq(problem: FitProblem, config: FitConfig) -> PoseTrack:
+    """One Gauss-Newton (linearised least-squares) solve per frame around the rest pose."""
+    start = time.perf_counter()
+    tp = _TorchProblem(problem, resolve_device(config.device), dtype=torch.float64)
+    x0 = tp.rest_pose
+    jac = torch.func.jacrev(lambda p: tp.vertices(p).reshape(-1))(x0).reshape(-1, x0.numel())  # (3N, 6J)
+    base = tp.vertices(x0).reshape(-1)
+    rhs = (tp.targets.reshape(problem.frames, -1) - base).T  # (3N, T)
+    delta = torch.linalg.lstsq(jac, rhs, driver="gelsd" if jac.device.type == "cpu" else None).solution.T  # (T, 6J)
+    poses = (x0.reshape(1, -1) + delta).reshape(problem.frames, problem.joints, 6)
+    return _poses_track(problem, poses.cpu().numpy(), "lstsq", problem.frames, time.perf_counter() - start)
+
+
+def solve_anneal(problem: FitProblem, config: FitConfig) -> PoseTrack:
+    """Simulated annealing per frame: one joint's 6 numbers perturbed per proposal (Metropolis)."""
+    start = time.perf_counter()
+    tp = _TorchProblem(problem, resolve_device(config.device))
+    gen = torch.Generator(device="cpu").manual_seed(config.seed)
+    pose = tp.rest_pose.clone()
+    out = []
+    with torch.no_grad():
+        for t in range(problem.frames):
+            energy = tp.loss(pose, t).item()
+            temp0 = max(energy, 1e-8)
+            for i in range(config.anneal_proposals):
+                frac = 1 - i / config.anneal_proposals
+                temperature = temp0 * frac**3 + 1e-12
+                j = int(torch.randint(problem.joints, (1,), generator=gen))
+                cand = pose.clone()
+                cand[j] += torch.randn(6, generator=gen).to(pose) * config.anneal_step * max(frac, 0.05)
+                e = tp.loss(cand, t).item()
+                if e < energy or torch.rand(1, generator=gen).item() < math.exp(-(e - energy) / temperature):
+                    pose, energy = cand, e
+            out.append(pose.cpu().numpy().copy())
+    return _poses_track(problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start)
+
+
+def fit(problem: FitProblem, config: FitConfig = FitConfig()) -> PoseTrack:
+    """Fit per-frame poses with the configured solver."""
+    solvers = {"fast": solve_fast, "adam-paper": solve_adam_paper, "lstsq": solve_lstsq, "anneal": solve_anneal}
+    if config.solver not in solvers:
+        raise ValueError(f"unknown solver {config.solver!r} (choose from {', '.join(SOLVERS)})")
+    return solvers[config.solver](problem, config)
