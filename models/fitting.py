@@ -468,17 +468,21 @@ def solve_anneal(problem: FitProblem, config: FitConfig) -> PoseTrack:
     with torch.no_grad():
         for t in range(problem.frames):
             energy = tp.loss(pose, t).item()
-            temp0 = max(energy, 1e-8)
+            best, best_energy = pose, energy
+            temp0 = 0.01 * max(energy, 1e-10)
             for i in range(config.anneal_proposals):
                 frac = 1 - i / config.anneal_proposals
-                temperature = temp0 * frac**3 + 1e-12
+                temperature = temp0 * frac**3 + 1e-15
                 j = int(torch.randint(problem.joints, (1,), generator=gen))
                 cand = pose.clone()
                 cand[j] += torch.randn(6, generator=gen).to(pose) * config.anneal_step * max(frac, 0.05)
                 e = tp.loss(cand, t).item()
                 if e < energy or torch.rand(1, generator=gen).item() < math.exp(-(e - energy) / temperature):
                     pose, energy = cand, e
-            out.append(pose.cpu().numpy().copy())
+                    if e < best_energy:
+                        best, best_energy = cand, e
+            pose = best  # the next frame starts from this frame's best pose
+            out.append(best.cpu().numpy().copy())
     return _poses_track(problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start)
 
 

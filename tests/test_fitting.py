@@ -1,0 +1,137 @@
+"""Stage-1 fitting: exact recovery on synthetic rigs, the moment algebra against a dense twin,
+gradients, and clear errors for degenerate input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from skelgen4d.data_schemas.errors import InputError
+from skelgen4d.data_schemas.rig import Rig
+from skelgen4d.data_schemas.sequence import MeshSequence
+from skelgen4d.models import fitting as F
+from skelgen4d.models.kinematics import forward_kinematics, pose_to_local, skin
+
+
+def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: float = 0.4, seed: int = 0):
+    """A branching chain with vertices scattered around each bone, smooth 2-bone weights, and
+    random local poses; returns (sequence, rig, true poses)."""
+    rng = np.random.default_rng(seed)
+    parents = np.array([-1] + [max(0, j - 1 - (j % 2)) for j in range(1, joints)])
+    offsets = np.zeros((joints, 3))
+    offsets[1:] = rng.normal(size=(joints - 1, 3)) * 0.3 + [0, 0.5, 0]
+    bind_pose = np.concatenate([np.zeros((joints, 3)), offsets], axis=1)
+    bind = F.poses_to_world(bind_pose[None], parents)[0]
+    heads = bind[:, :3, 3]
+    tails = heads + np.concatenate([offsets[1:], [[0, 0.4, 0]]])[np.arange(joints)]
+    u = rng.uniform(size=(joints, per_bone, 1))
+    rest = (heads[:, None] + u * (tails - heads)[:, None] + rng.normal(size=(joints, per_bone, 3)) * 0.05).reshape(-1, 3)
+    own = np.repeat(np.arange(joints), per_bone)
+    other = np.where(parents[own] >= 0, parents[own], own)
+    w_own = 0.5 + 0.5 * u.reshape(-1)
+    idx = np.stack([own, other], 1)
+    w = np.stack([w_own, 1 - w_own], 1)
+    w[idx[:, 0] == idx[:, 1]] = [1.0, 0.0]
+    rig = Rig([f"j{j}" for j in range(joints)], parents, bind, rest, idx, w)
+    poses = np.repeat(bind_pose[None], frames, axis=0)
+    poses[..., :3] += rng.normal(size=(frames, joints, 3)) * amplitude
+    poses[..., 3:] += rng.normal(size=(frames, joints, 3)) * 0.05
+    world = F.poses_to_world(poses, parents)
+    problem_like = F.FitProblem(np.zeros((frames, len(rest), 3)), rest, parents, bind, idx, w)
+    targets = F._skin64(problem_like, world @ np.linalg.inv(bind))
+    return MeshSequence(targets, np.zeros((0, 3)), np.arange(frames) / 30), rig, poses
+
+
+def test_fast_recovers_exact_lbs():
+    sequence, rig, _ = synthetic()
+    track = F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="fast"))
+    # The moment energy cancels near 1e-16 of sum |x|^2, which bounds how far LM can see.
+    assert track.mse < 1e-14 and track.max_vertex_error < 1e-6
+    assert track.poses.shape == (6, 5, 6) and track.global_positions.shape == (6, 5, 3)
+
+
+def test_fast_poses_reproduce_the_skin_through_torch_fk():
+    """The returned local poses, pushed through the torch FK + LBS, give back the targets."""
+    sequence, rig, _ = synthetic(amplitude=1.0)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    track = F.fit(problem, F.FitConfig(solver="fast"))
+    world = forward_kinematics(pose_to_local(torch.tensor(track.poses, dtype=torch.float64)), problem.parents)
+    verts = skin(torch.tensor(problem.rest), world @ torch.tensor(np.linalg.inv(problem.bind)), torch.tensor(problem.weight_indices), torch.tensor(problem.weights))
+    assert np.abs(verts.numpy() - problem.targets).max() < 1e-5  # poses are stored as float32
+
+
+@pytest.mark.parametrize("solver, bound", [("adam-paper", 1e-4), ("lstsq", 1e-2), ("anneal", 1e-2)])
+def test_other_solvers_reach_their_expected_error(solver, bound):
+    sequence, rig, _ = synthetic(frames=3, amplitude=0.15)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    start = F.frame_errors(problem, F.poses_to_world(np.repeat(F._TorchProblem(problem, torch.device("cpu")).rest_pose.numpy()[None], 3, 0).astype(np.float64), problem.parents))[0].mean()
+    config = F.FitConfig(solver=solver, adam_steps=150, anneal_proposals=600)
+    track = F.fit(problem, config)
+    assert track.mse < bound and track.mse < start / 5, (track.mse, start)
+
+
+def test_moment_normal_equations_match_a_dense_jacobian():
+    """The moment-based A and g equal J^T J and J^T e from an explicit per-vertex Jacobian."""
+    sequence, rig, _ = synthetic(frames=2, joints=4, per_bone=10)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    rng = np.random.default_rng(3)
+    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(2, 4, 3, 3)))
+    trans = rng.normal(size=(2, 4, 3)) * 0.1
+    moments = F.BoneMoments(problem)
+    a, g, energy = F.normal_equations(moments, rot, trans)
+    n = problem.rest.shape[0]
+    for t in range(2):
+        jac = np.zeros((n, 3, 4, 6))
+        pred = np.zeros((n, 3))
+        for k in range(2):
+            bone = problem.weight_indices[:, k]
+            wk = problem.weights[:, k]
+            p = np.einsum("nij,nj->ni", rot[t, bone], problem.rest) + trans[t, bone]
+            pred += wk[:, None] * p
+            skew = F._skew_np(p)
+            np.add.at(jac, (np.arange(n), slice(None), bone), np.concatenate([-skew, np.broadcast_to(np.eye(3), (n, 3, 3))], -1) * wk[:, None, None])
+        jac = jac.reshape(3 * n, 24)
+        e = (pred - problem.targets[t]).reshape(-1)
+        np.testing.assert_allclose(a[t], jac.T @ jac, atol=1e-10)
+        np.testing.assert_allclose(g[t], jac.T @ e, atol=1e-10)
+        assert energy[t] == pytest.approx(e @ e, rel=1e-9, abs=1e-12)
+
+
+def test_fk_and_skinning_gradcheck():
+    sequence, rig, poses = synthetic(frames=1, joints=3, per_bone=4)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    rest = torch.tensor(problem.rest)
+    bind_inv = torch.tensor(np.linalg.inv(problem.bind))
+    idx, w = torch.tensor(problem.weight_indices), torch.tensor(problem.weights)
+
+    def vertices(pose):
+        return skin(rest, forward_kinematics(pose_to_local(pose), problem.parents) @ bind_inv, idx, w)
+
+    assert torch.autograd.gradcheck(vertices, (torch.tensor(poses[0]).requires_grad_(),))
+
+
+def test_bad_inputs_give_clear_errors():
+    sequence, rig, _ = synthetic(frames=2)
+    bad = MeshSequence(sequence.vertices.copy(), sequence.faces, sequence.times)
+    bad.vertices[1, 3, 0] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        F.FitProblem.from_sequence(bad, rig, "seq.npz")
+    degenerate = Rig(rig.joint_names, rig.parents, np.zeros_like(rig.bind_matrices), rig.rest_vertices, rig.weight_indices, rig.weights)
+    with pytest.raises(InputError, match="degenerate"):
+        F.FitProblem.from_sequence(sequence, degenerate, "seq.npz")
+    short = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices[:5], rig.weight_indices[:5], rig.weights[:5])
+    with pytest.raises(InputError, match="rig has 5 vertices"):
+        F.FitProblem.from_sequence(sequence, short, "seq.npz")
+    with pytest.raises(ValueError, match="unknown solver"):
+        F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="magic"))
+
+
+def test_fox_source_rig_reaches_1e_10(shared_file):
+    from skelgen4d.tasks.ingest.base import SampleSpec
+    from skelgen4d.tasks.ingest.gltf import read_gltf
+
+    for clip in ("Survey", "Walk", "Run"):
+        result = read_gltf(shared_file("gltf/Fox.glb"), SampleSpec(clip=clip, frames=None))
+        track = F.fit(F.FitProblem.from_sequence(result.sequence, result.rig))
+        assert track.mse <= 1e-10, (clip, track.mse)
