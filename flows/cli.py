@@ -112,6 +112,44 @@ def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
     _emit(figures, as_json, human)
 
 
+@bench.command("fit")
+@click.argument("sources", nargs=-1)
+@click.option("--solvers", default="fast,adam-paper", show_default=True, help="Comma-separated: fast, adam-paper, lstsq, anneal.")
+@click.option("--large", is_flag=True, help="Add a 20k-vertex, 64-joint, 100-frame zoo sequence (fast solver only).")
+@click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def bench_fit(sources, solvers, large, device, as_json) -> None:
+    """Fitting solvers side by side: seconds, frames/s, MSE and speed-up against adam-paper."""
+    from ..tasks.bench import bench_fit as run_bench
+
+    figures = run_bench(list(sources), [s.strip() for s in solvers.split(",") if s.strip()], large=large, device=device)
+    lines = [f"{'input':<36} {'solver':<11} {'frames':>6} {'seconds':>9} {'frames/s':>9} {'mse':>10} {'x adam':>7}"]
+    for r in figures["results"]:
+        lines.append(f"{r['input']:<36} {r['solver']:<11} {r['frames']:>6} {r['seconds']:>9.3f} {r['frames_per_second']:>9.1f} {r['mse']:>10.2e} {r['speedup_vs_adam_paper'] or '':>7}")
+    _emit(figures, as_json, "\n".join(lines))
+
+
+@main.command("fit")
+@click.argument("source")
+@click.option("--rig", "rig_method", type=click.Choice(["source"]), default="source", show_default=True, help="Rig to fit with (the file's own skin).")
+@click.option("--solver", type=click.Choice(["fast", "adam-paper", "lstsq", "anneal"]), default="fast", show_default=True)
+@click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
+@click.option("--clip", default=None)
+@click.option("--fps", type=float, default=30.0, show_default=True)
+@click.option("--frames", default="24", show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the PoseTrack (.npz).")
+@click.option("--json", "as_json", is_flag=True)
+def fit_command(source, rig_method, solver, device, clip, fps, frames, out, as_json) -> None:
+    """Fit per-frame skeleton poses to one sequence (errors in the frame-0 unit-cube frame)."""
+    from ..models.fitting import FitConfig
+    from ..tasks.fit import fit_source
+    from ..tasks.ingest.base import SampleSpec
+
+    spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
+    _, summary = fit_source(source, rig_method, FitConfig(solver=solver, device=device), spec, out)
+    _emit(summary, as_json, " ".join(f"{k}={v}" for k, v in summary.items()))
+
+
 def run() -> None:
     """Entry point that turns an uncaught InputError into one clear line and exit code 2."""
     try:

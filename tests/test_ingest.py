@@ -108,3 +108,65 @@ def test_cli_ingest_json(shared_file, tmp_path):
     assert set(seq) == {"id", "path", "frames", "vertices", "faces", "fps", "dataset", "category", "action", "prompt", "source_sha256"}
     assert seq["id"] == "Fox__Walk" and seq["frames"] == 22 and seq["path"].endswith(".npz")
     assert payload["failures"][0]["source"].endswith("nope.glb")
+
+
+@pytest.fixture(scope="module")
+def small_zoo(tmp_path_factory):
+    from skelgen4d.tasks.zoo import write_zoo
+
+    root = tmp_path_factory.mktemp("zoo")
+    manifest = write_zoo(root, seed=0, count=5, vertices=600)
+    return root, manifest
+
+
+def test_truebones_folder_matches_the_glb_animation(small_zoo, tmp_path):
+    """Skinning a creature's rest mesh with its BVH gives the same mesh as the GLB clip."""
+    root, manifest = small_zoo
+    creature = manifest.creatures[0]
+    action = creature.actions[0]
+    report = ingest_sources([str(root / "truebones"), str(root / action.gltf)], tmp_path / "data", spec=SampleSpec(frames=None))
+    assert not report.failures, report.failures
+    by_id = {s.id: s for s in report.sequences}
+    tb = by_id[f"{creature.name}__{action.name}"]
+    assert tb.dataset == "truebones" and tb.category == creature.name
+    assert tb.prompt == f"This model represents a {creature.name} creature or object. This animation shows the {creature.name} performing the action {action.name.replace('_', ' ')}."
+    glb = by_id[f"{creature.name}_{action.name}"]
+    seq_tb, _ = load_sequence(tb.path)
+    seq_glb, _ = load_sequence(glb.path)
+    diag = np.linalg.norm(np.ptp(seq_glb.vertices[0], axis=0))
+    assert np.abs(seq_tb.vertices - seq_glb.vertices).max() < 1e-4 * diag
+    gt = SkeletonMotion.load(tb.motion_path)
+    assert gt.num_joints == creature.joints and gt.frames == action.frames
+    expected_sequences = sum(len(c.actions) for c in manifest.creatures)
+    assert sum(s.dataset == "truebones" for s in report.sequences) == expected_sequences
+
+
+def test_truebones_joint_mismatch_and_bvh_only(small_zoo, tmp_path):
+    root, manifest = small_zoo
+    creature = manifest.creatures[1]
+    folder = tmp_path / "tb" / creature.name
+    folder.mkdir(parents=True)
+    shutil.copy(root / creature.rest_glb, folder / f"{creature.name}.glb")
+    bvh = (root / creature.actions[0].bvh).read_text()
+    renamed = bvh.replace(creature.joint_names[1], "NotAJoint")
+    (folder / "good.bvh").write_text(bvh)
+    (folder / "renamed.bvh").write_text(renamed)
+    only = tmp_path / "tb" / "Lonely"
+    only.mkdir()
+    (only / "hop.bvh").write_text(bvh)
+    report = ingest_sources([str(tmp_path / "tb")], tmp_path / "data")
+    ids = sorted(s.id for s in report.sequences)
+    assert ids == sorted(["Lonely__hop", f"{creature.name}__good"])
+    lonely = next(s for s in report.sequences if s.id == "Lonely__hop")
+    assert lonely.kind == "skeleton" and lonely.vertices == 0
+    (failure,) = report.failures
+    assert "renamed.bvh" in failure.error and "not in the BVH" in failure.error and creature.joint_names[1] in failure.error
+    _no_partial_files(tmp_path / "data")
+
+
+def test_zoo_gltf_folder_ingests(small_zoo, tmp_path):
+    root, manifest = small_zoo
+    result = CliRunner().invoke(main, ["ingest", str(root / "gltf"), "--out", str(tmp_path / "d"), "--json"])
+    assert result.exit_code == 0
+    payload = json.loads(result.stdout)
+    assert len(payload["sequences"]) == sum(len(c.actions) for c in manifest.creatures) and not payload["failures"]

@@ -52,7 +52,7 @@ def sample_times(start: float, end: float, spec: SampleSpec) -> np.ndarray:
     if spec.fps <= 0:
         raise ValueError(f"fps must be positive, got {spec.fps}")
     if spec.frames is None:
-        count = int(math.floor((end - start) * spec.fps + 1e-6)) + 1
+        count = int(math.floor((end - start) * spec.fps + 1e-3)) + 1  # file times carry rounding
     else:
         count = int(spec.frames)
     if count <= 0:

@@ -1,0 +1,144 @@
+"""Benchmarks that print figures (speed and memory targets live here, never in tests)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from .export.gltf_writer import write_skinned_glb
+from .ingest.base import SampleSpec
+from .ingest.gltf import read_gltf
+from .ingest.pipeline import ingest_sources
+from .zoo import make_creature, write_zoo
+
+
+@contextlib.contextmanager
+def one_core() -> Iterator[None]:
+    """Pin this process to one CPU (Linux), so figures read 'on one core'."""
+    if not hasattr(os, "sched_getaffinity"):
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(before)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def _best_of(repeat: int, fn) -> tuple[float, float]:
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times), statistics.median(times)
+
+
+def bench_ingest(vertices: int = 30000, joints: int = 60, frames: int = 24, zoo_count: int = 5, repeat: int = 3) -> dict:
+    """Ingest time of a large skinned GLB on one core, and of the whole zoo (files + ingest)."""
+    with tempfile.TemporaryDirectory(prefix="skelgen4d-bench-") as tmp:
+        tmp_path = Path(tmp)
+        creature = make_creature("quadruped", seed=0, vertices=vertices, joints=joints)
+        motion = next(iter(creature.motions.values()))
+        glb = tmp_path / "large.glb"
+        write_skinned_glb(glb, creature.rig, creature.faces, motion)
+        file_mb = round(glb.stat().st_size / 2**20, 2)
+        spec = SampleSpec(frames=frames)
+        with one_core():
+            best, median = _best_of(repeat, lambda: read_gltf(glb, spec))
+        start = time.perf_counter()
+        manifest = write_zoo(tmp_path / "zoo", count=zoo_count)
+        zoo_write = time.perf_counter() - start
+        start = time.perf_counter()
+        report = ingest_sources([str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")], tmp_path / "data", spec=SampleSpec(frames=None))
+        zoo_ingest = time.perf_counter() - start
+        start = time.perf_counter()
+        ingest_sources([str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")], tmp_path / "data", spec=SampleSpec(frames=None))
+        zoo_rerun = time.perf_counter() - start
+    return {
+        "large_glb": {"vertices": creature.num_vertices, "joints": creature.num_joints, "frames": frames, "file_mb": file_mb, "seconds_best": round(best, 4), "seconds_median": round(median, 4), "cores": 1},
+        "zoo": {
+            "creatures": len(manifest.creatures),
+            "sequences": len(report.sequences),
+            "failures": len(report.failures),
+            "write_seconds": round(zoo_write, 3),
+            "ingest_seconds": round(zoo_ingest, 3),
+            "rerun_seconds": round(zoo_rerun, 3),
+        },
+    }
+
+
+def _shared_fox() -> Path | None:
+    root = Path(os.environ.get("SKELGEN4D_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    fox = root / "gltf" / "Fox.glb"
+    return fox if fox.exists() else None
+
+
+def default_fit_inputs(tmp: Path) -> list[tuple[str, object]]:
+    """(label, FitProblem) pairs: Fox's three clips (when ../shared is there) and one zoo creature."""
+    from ..models.fitting import FitProblem
+
+    inputs = []
+    fox = _shared_fox()
+    if fox is not None:
+        for clip in ("Survey", "Walk", "Run"):
+            result = read_gltf(fox, SampleSpec(clip=clip, frames=None))
+            inputs.append((f"Fox:{clip}", FitProblem.from_sequence(result.sequence, result.rig)))
+    creature = make_creature("quadruped", seed=1, vertices=3000, joints=30)
+    glb = tmp / "zoo_dog.glb"
+    write_skinned_glb(glb, creature.rig, creature.faces, creature.motions["walk"])
+    result = read_gltf(glb, SampleSpec(frames=None))
+    inputs.append(("zoo:Dog_walk", FitProblem.from_sequence(result.sequence, result.rig)))
+    return inputs
+
+
+def large_fit_input(vertices: int = 20000, joints: int = 64, frames: int = 100):
+    """A zoo creature of ``vertices`` and ``joints`` with a looping motion tiled to ``frames``."""
+    import numpy as np
+
+    from ..data_schemas.sequence import MeshSequence
+    from ..models.fitting import FitProblem
+    from .zoo import lbs
+
+    creature = make_creature("biped", seed=2, vertices=vertices, joints=joints)
+    motion = creature.motions[sorted(creature.motions)[0]]
+    index = np.arange(frames) % motion.frames
+    world = motion.world_transforms()[index]
+    sequence = MeshSequence(lbs(creature.rig, world), creature.faces, np.arange(frames) / motion.fps)
+    return f"zoo:{creature.name} {creature.num_vertices}v {creature.num_joints}j {frames}f", FitProblem.from_sequence(sequence, creature.rig)
+
+
+def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu") -> dict:
+    """Solvers side by side on the same inputs in one process; speed-ups against adam-paper."""
+    from ..models.fitting import FitConfig, FitProblem, fit
+    from .fit import load_sequence_and_rig
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="skelgen4d-bench-") as tmp:
+        if sources:
+            inputs = []
+            for source in sources:
+                sequence, rig = load_sequence_and_rig(source, "source", SampleSpec(frames=None))
+                inputs.append((source, FitProblem.from_sequence(sequence, rig, source)))
+        else:
+            inputs = default_fit_inputs(Path(tmp))
+        if large:
+            inputs.append(large_fit_input())
+        for label, problem in inputs:
+            per_input = []
+            for solver in solvers:
+                if large and label == inputs[-1][0] and solver != "fast":
+                    continue  # the per-frame solvers would take hours at this size
+                track = fit(problem, FitConfig(solver=solver, device=device))
+                per_input.append({"input": label, "solver": solver, "frames": track.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(track.seconds, 4), "frames_per_second": round(track.frames / track.seconds, 2), "mse": track.mse, "max_vertex_error": track.max_vertex_error})
+            reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
+            for row in per_input:
+                row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None
+            rows.extend(per_input)
+    return {"results": rows, "torch_threads": __import__("torch").get_num_threads(), "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}

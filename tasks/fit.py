@@ -1,0 +1,61 @@
+"""The fitting stage: a source and a rig in, a :class:`PoseTrack` out."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..data_schemas.errors import InputError
+from ..data_schemas.pose import PoseTrack
+from ..data_schemas.rig import Rig
+from ..data_schemas.sequence import MeshSequence, load_sequence, sidecar_path
+from ..models.fitting import FitConfig, FitProblem, fit
+from .ingest.base import SampleSpec
+from .ingest.pipeline import read_item
+from .ingest.sources import discover
+
+RIG_METHODS = ("source",)
+
+
+def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "source", spec: SampleSpec = SampleSpec()) -> tuple[MeshSequence, Rig]:
+    """A mesh sequence and the rig to fit it with, from a canonical ``.npz`` or anything ingest reads."""
+    path = Path(source)
+    if rig_method not in RIG_METHODS:
+        raise InputError(path, f"unknown rig method {rig_method!r} (available: {', '.join(RIG_METHODS)})")
+    if path.suffix == ".npz" and sidecar_path(path).exists():
+        sequence, _ = load_sequence(path)
+        rig_file = path.with_suffix(".rig.npz")
+        if not rig_file.exists():
+            raise InputError(path, "this sequence has no rig of its own (no .rig.npz next to it)")
+        return sequence, Rig.load(rig_file)
+    items = discover(path)
+    if len(items) != 1:
+        raise InputError(path, f"fit takes one sequence; this source holds {len(items)}")
+    result, _, _, _ = read_item(items[0], spec)
+    if result is None:
+        raise InputError(path, "a skeleton-only source has no mesh to fit")
+    if result.rig is None:
+        raise InputError(path, "the file has no skin of its own to use as the source rig")
+    return result.sequence, result.rig
+
+
+def fit_source(source: str | os.PathLike[str], rig_method: str = "source", config: FitConfig = FitConfig(), spec: SampleSpec = SampleSpec(), out: str | os.PathLike[str] | None = None) -> tuple[PoseTrack, dict]:
+    """Fit one source; returns the track and the summary the CLI prints."""
+    sequence, rig = load_sequence_and_rig(source, rig_method, spec)
+    problem = FitProblem.from_sequence(sequence, rig, str(source))
+    track = fit(problem, config)
+    if out is not None:
+        track.save(out)
+    summary = {
+        "solver": config.solver,
+        "rig": rig_method,
+        "frames": track.frames,
+        "joints": rig.num_joints,
+        "vertices": sequence.num_vertices,
+        "mse": track.mse,
+        "max_vertex_error": track.max_vertex_error,
+        "seconds": track.seconds,
+        "frames_per_second": track.frames / track.seconds if track.seconds > 0 else float("inf"),
+    }
+    return track, summary
+
