@@ -34,7 +34,7 @@ from ..data_schemas.sequence import MeshSequence
 from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
 from .rotations import matrix_to_axis_angle
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
-from .transforms import chain_world_transforms
+from .transforms import chain_world_transforms, linear_blend_skinning
 
 SOLVERS = ("fast", "adam-paper", "lstsq", "anneal")
 
@@ -158,18 +158,14 @@ def poses_to_world(poses: np.ndarray, parents: np.ndarray) -> np.ndarray:
 
 def frame_errors(problem: FitProblem, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame MSE and max vertex distance of the skin that ``world`` (T, J, 4, 4) gives."""
-    pred = _skin64(problem, world @ _rigid_inverse(problem.bind))
+    pred = skin_problem(problem, world @ _rigid_inverse(problem.bind))
     dist2 = np.sum((pred - problem.targets) ** 2, axis=-1)
     return dist2.mean(axis=1), np.sqrt(dist2.max(axis=1))
 
 
-def _skin64(problem: FitProblem, skin_mats: np.ndarray) -> np.ndarray:
-    """float64 sparse LBS: (T, J, 4, 4) skin matrices -> (T, N, 3)."""
-    out = np.zeros(problem.targets.shape)
-    for k in range(problem.weight_indices.shape[1]):
-        m = skin_mats[:, problem.weight_indices[:, k]]  # (T, N, 4, 4)
-        out += problem.weights[:, k, None] * (np.einsum("tnij,nj->tni", m[..., :3, :3], problem.rest) + m[..., :3, 3])
-    return out
+def skin_problem(problem: FitProblem, skin_mats: np.ndarray) -> np.ndarray:
+    """float64 sparse LBS of the problem's rest mesh: (T, J, 4, 4) skin matrices -> (T, N, 3)."""
+    return linear_blend_skinning(problem.rest, skin_mats, problem.weight_indices, problem.weights, dtype=np.float64)
 
 
 def _track(problem: FitProblem, world: np.ndarray, solver: str, iterations: int, seconds: float, **extra: float) -> PoseTrack:

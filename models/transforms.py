@@ -116,7 +116,7 @@ def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray
     return world
 
 
-def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray, dtype: type = np.float32) -> np.ndarray:
     """Linear blend skinning, vectorised over frames and vertices.
 
     Parameters
@@ -124,20 +124,37 @@ def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joi
     positions : (T, N, 3) or (N, 3) bind-space positions
     joint_matrices : (T, J, 4, 4) per-joint skinning matrices
     joints : (N, K) joint indices; weights : (N, K)
+    dtype : float32 for speed (readers), float64 where errors are measured
 
     Returns
     -------
     (T, N, 3) skinned positions
     """
-    mats = joint_matrices[..., :3, :].astype(np.float32)  # (T, J, 3, 4)
+    mats = joint_matrices[..., :3, :].astype(dtype)  # (T, J, 3, 4)
     if positions.ndim == 2:
         positions = np.broadcast_to(positions, (mats.shape[0],) + positions.shape)
-    blended = np.zeros(positions.shape[:2] + (3, 4), dtype=np.float32)  # (T, N, 3, 4)
+    blended = np.zeros(positions.shape[:2] + (3, 4), dtype=dtype)  # (T, N, 3, 4)
     for k in range(joints.shape[1]):
-        w = weights[:, k].astype(np.float32)
+        w = weights[:, k].astype(dtype)
         used = w != 0
         if not used.any():
             continue
         blended[:, used] += w[used, None, None] * mats[:, joints[used, k]]
-    p = positions.astype(np.float32)
+    p = positions.astype(dtype)
     return np.einsum("tnij,tnj->tni", blended[..., :3], p) + blended[..., 3]
+
+
+def skin_rig(rig, world: np.ndarray) -> np.ndarray:
+    """The Rig convention ``v = sum_k w_k G_k B_k^-1 r`` in float64.
+
+    Parameters
+    ----------
+    rig : a :class:`~skelgen4d.data_schemas.rig.Rig`
+    world : (T, J, 4, 4) joint world transforms (e.g. ``SkeletonMotion.world_transforms()``)
+
+    Returns
+    -------
+    (T, N, 3) float64 skinned vertices
+    """
+    skin = world @ np.linalg.inv(rig.bind_matrices)
+    return linear_blend_skinning(rig.rest_vertices, skin, rig.weight_indices, rig.weights, dtype=np.float64)

@@ -104,14 +104,50 @@ def large_fit_input(vertices: int = 20000, joints: int = 64, frames: int = 100):
 
     from ..data_schemas.sequence import MeshSequence
     from ..models.fitting import FitProblem
-    from .zoo import lbs
+    from ..models.transforms import skin_rig
 
     creature = make_creature("biped", seed=2, vertices=vertices, joints=joints)
     motion = creature.motions[sorted(creature.motions)[0]]
     index = np.arange(frames) % motion.frames
     world = motion.world_transforms()[index]
-    sequence = MeshSequence(lbs(creature.rig, world), creature.faces, np.arange(frames) / motion.fps)
+    sequence = MeshSequence(skin_rig(creature.rig, world), creature.faces, np.arange(frames) / motion.fps)
     return f"zoo:{creature.name} {creature.num_vertices}v {creature.num_joints}j {frames}f", FitProblem.from_sequence(sequence, creature.rig)
+
+
+def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 200, max_seconds: float = 60.0) -> dict | None:
+    """Dem Bones' transforms-only solve (weights fixed, bones free of the hierarchy) on the same
+    problem, sweeping until it reaches ``target_mse``; None when ``py-dem-bones`` is not installed."""
+    try:
+        from py_dem_bones import _py_dem_bones
+    except ImportError:
+        return None
+    import numpy as np
+
+    from ..models.fitting import skin_problem
+
+    t, n, j = problem.frames, problem.rest.shape[0], problem.joints
+    solver = _py_dem_bones.DemBones()
+    solver.nV, solver.nB, solver.nF, solver.nS = n, j, t, 1
+    solver.fStart, solver.subjectID = np.array([0, t]), np.zeros(t, dtype=int)
+    solver.transAffine = 0.0  # its default (10) regularises towards affine-free bones and stalls near 1e-7
+    solver.nTransIters = 1
+    solver.set_rest_pose(np.ascontiguousarray(problem.rest.T))
+    solver.set_animated_poses(np.ascontiguousarray(problem.targets.transpose(0, 2, 1).reshape(3 * t, n)))
+    dense = np.zeros((j, n))
+    np.add.at(dense, (problem.weight_indices.T, np.broadcast_to(np.arange(n), problem.weight_indices.T.shape)), problem.weights.T)
+    solver.set_weights(dense)
+    solver.set_transformations(np.tile(np.eye(4), (t, j)))
+    solve_seconds, sweeps, mse = 0.0, 0, float("inf")
+    while sweeps < max_sweeps and solve_seconds < max_seconds:
+        start = time.perf_counter()
+        solver.computeTranformations()
+        solve_seconds += time.perf_counter() - start
+        sweeps += 1
+        pred = skin_problem(problem, np.asarray(solver.m).reshape(t, 4, j, 4).transpose(0, 2, 1, 3))  # not timed
+        mse = float(np.mean(np.sum((pred - problem.targets) ** 2, axis=-1)))
+        if mse <= target_mse:
+            break
+    return {"seconds": solve_seconds, "mse": mse, "sweeps": sweeps}
 
 
 def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu") -> dict:
@@ -137,6 +173,10 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                     continue  # the per-frame solvers would take hours at this size
                 track = fit(problem, FitConfig(solver=solver, device=device))
                 per_input.append({"input": label, "solver": solver, "frames": track.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(track.seconds, 4), "frames_per_second": round(track.frames / track.seconds, 2), "mse": track.mse, "max_vertex_error": track.max_vertex_error})
+            fast = next((r for r in per_input if r["solver"] == "fast"), None)
+            dem = dem_bones_transforms(problem, target_mse=max(fast["mse"], 1e-10) if fast else 1e-10) if not (large and label == inputs[-1][0]) else None
+            if dem is not None:
+                per_input.append({"input": label, "solver": f"dem-bones({dem['sweeps']} sweeps)", "frames": problem.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(dem["seconds"], 4), "frames_per_second": round(problem.frames / dem["seconds"], 2), "mse": dem["mse"], "max_vertex_error": None})
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:
                 row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None

@@ -39,7 +39,7 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     poses[..., 3:] += rng.normal(size=(frames, joints, 3)) * 0.05
     world = F.poses_to_world(poses, parents)
     problem_like = F.FitProblem(np.zeros((frames, len(rest), 3)), rest, parents, bind, idx, w)
-    targets = F._skin64(problem_like, world @ np.linalg.inv(bind))
+    targets = F.skin_problem(problem_like, world @ np.linalg.inv(bind))
     return MeshSequence(targets, np.zeros((0, 3)), np.arange(frames) / 30), rig, poses
 
 

@@ -888,7 +888,6 @@ def read_skin(scene: FbxScene, skin: FbxObject, n_points: int, geometry_matrix: 
         rows.append(idx[keep])
         cols.append(np.full(int(keep.sum()), c))
         vals.append(w[keep])
-    n_c = len(bones)
     row = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     col = np.concatenate(cols) if cols else np.zeros(0, np.int64)
     val = np.concatenate(vals) if vals else np.zeros(0)

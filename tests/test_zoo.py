@@ -1,0 +1,167 @@
+"""The procedural zoo: creatures, skins, motions, and the files write_zoo lays out."""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skelgen4d.tasks.export.bvh_writer import depth_first_order
+from skelgen4d.tasks.export.gltf_writer import build_skinned_glb
+from skelgen4d.models.transforms import skin_rig
+from skelgen4d.tasks.zoo import JOINT_RANGE, KINDS, MANIFEST_NAME, PRESETS, ZooManifest, make_creature, make_zoo, write_zoo
+
+
+def glb_json(path: Path) -> dict:
+    data = path.read_bytes()
+    (json_len,) = struct.unpack_from("<I", data, 12)
+    return json.loads(data[20 : 20 + json_len])
+
+
+@pytest.fixture(scope="module")
+def creatures() -> dict[str, object]:
+    return {kind: make_creature(kind, seed=0, vertices=1500) for kind in KINDS}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_each_kind_builds(creatures, kind: str) -> None:
+    c = creatures[kind]
+    rig = c.rig
+    assert c.kind == kind and rig.method == "zoo"
+    assert 10 <= rig.num_joints <= 96
+    assert len(set(rig.joint_names)) == rig.num_joints and {"root", "hips", "head"} <= set(rig.joint_names)
+    assert np.all(rig.parents < np.arange(rig.num_joints)) and (rig.parents < 0).sum() == 1
+    assert depth_first_order(rig.parents) == list(range(rig.num_joints))  # same order as the BVH
+    # Bind frames are world-aligned; rest local transforms are pure offsets.
+    np.testing.assert_allclose(rig.bind_matrices[:, :3, :3], np.broadcast_to(np.eye(3), (rig.num_joints, 3, 3)))
+    # One mesh with valid faces, vertex count near the budget.
+    assert c.faces.dtype == np.int32 and c.faces.min() >= 0 and c.faces.max() < c.num_vertices
+    assert abs(c.num_vertices - 1500) < 0.05 * 1500
+    # Smooth skin: rows sum to 1, 4 influences, valid joints, and joints blend neighbouring bones.
+    assert rig.weights.shape == (c.num_vertices, 4)
+    np.testing.assert_allclose(rig.weights.sum(axis=1), 1.0, atol=1e-6)
+    assert rig.weights.min() >= 0 and rig.weight_indices.max() < rig.num_joints
+    assert np.all(rig.weights[:, 0] >= rig.weights[:, 1])
+    assert (rig.weights[:, 1] > 0.2).mean() > 0.1
+    assert 0 not in rig.weight_indices[rig.weights > 0]  # the ground-level root moves no skin
+    # Several looping 30 fps motions on the rig's joints.
+    assert len(c.motions) >= 3
+    for action, m in c.motions.items():
+        assert m.joint_names == rig.joint_names and m.fps == 30.0 and 24 <= m.frames <= 60, action
+        np.testing.assert_allclose(m.offsets, rig.rest_joint_positions - np.where(rig.parents[:, None] >= 0, rig.rest_joint_positions[np.maximum(rig.parents, 0)], 0))
+        assert np.isfinite(m.local_rotations).all() and np.isfinite(m.local_translations).all()
+        steps = np.abs(np.diff(m.local_rotations, axis=0)).max()
+        wrap = np.abs(m.local_rotations[0] - m.local_rotations[-1]).max()
+        assert wrap <= 2.0 * steps + 1e-9, f"{action} does not loop"
+        assert np.abs(np.diff(m.local_rotations, axis=0)).max() > 1e-3, f"{action} does not move"
+
+
+def test_locomotion_is_natural(creatures) -> None:
+    dog = creatures["quadruped"]
+    walk = dog.motions["walk"]
+    root = walk.local_translations[:, 0]
+    assert np.all(np.diff(root[:, 2]) > 0)  # walks forward (+Z)
+    names = walk.joint_names
+
+    def hip_pitch(chain: str) -> np.ndarray:
+        r = walk.local_rotations[:, names.index(f"{chain}_1")]
+        return np.arctan2(-r[:, 1, 2], r[:, 2, 2])  # rotation about X of R_y R_x R_z with yaw 0
+
+    # Lateral-sequence walk: left and right legs of a pair move half a cycle apart.
+    for end in ("front", "back"):
+        corr = np.corrcoef(hip_pitch(f"leg_{end}_left"), hip_pitch(f"leg_{end}_right"))[0, 1]
+        assert corr < -0.9
+    # The skinned feet stay near the ground and the body does not sink through it.
+    verts = skin_rig(dog.rig, walk.world_transforms())
+    assert verts[..., 1].min() > -0.05 * np.ptp(dog.rig.rest_vertices[:, 1])
+    snake = creatures["snake"]
+    slither = snake.motions["slither"]
+    pos = slither.global_positions()
+    assert np.ptp(pos[:, :, 0], axis=1).max() > 0.05 * np.ptp(pos[0, :, 2])  # the body undulates
+
+
+def test_joint_counts_follow_the_size_parameter() -> None:
+    for kind in KINDS:
+        lo, hi = JOINT_RANGE[kind]
+        assert 10 <= lo and hi <= 96
+        counts = [make_creature(kind, joints=n, vertices=300).num_joints for n in (5, lo, 40, 96, 500)]
+        assert counts == [lo, lo, max(lo, 40), 96, 96]
+    assert make_creature("snake", joints=10, vertices=300).num_joints == 10
+
+
+def test_deterministic_bytes() -> None:
+    a = make_creature("bird", seed=7, vertices=800)
+    b = make_creature("bird", seed=7, vertices=800)
+    c = make_creature("bird", seed=8, vertices=800)
+    glb = lambda x: build_skinned_glb(x.rig, x.faces, x.motions["fly"], name=x.name)  # noqa: E731
+    assert glb(a) == glb(b)
+    assert glb(a) != glb(c)
+
+
+def test_fifty_thousand_vertices_fast() -> None:
+    start = time.perf_counter()
+    c = make_creature("quadruped", vertices=50_000, joints=96)
+    elapsed = time.perf_counter() - start
+    assert abs(c.num_vertices - 50_000) < 0.02 * 50_000
+    assert elapsed < 5.0
+    np.testing.assert_allclose(c.rig.weights.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_make_zoo_cycles_kinds() -> None:
+    zoo = make_zoo(seed=0, count=7, vertices=300)
+    assert [c.kind for c in zoo] == [*KINDS, KINDS[0], KINDS[1]]
+    assert len({c.name for c in zoo}) == 7
+    assert zoo[5].name == PRESETS["quadruped"][1].name
+
+
+def test_write_zoo_layout_and_idempotence(tmp_path: Path) -> None:
+    bvh = pytest.importorskip("skelgen4d.tasks.ingest.bvh")
+    out = tmp_path / "zoo"
+    manifest = write_zoo(out, seed=0, count=5, vertices=600)
+    assert isinstance(manifest, ZooManifest) and len(manifest.creatures) == 5
+    assert {c.kind for c in manifest.creatures} == set(KINDS)
+    on_disk = ZooManifest.model_validate_json((out / MANIFEST_NAME).read_text())
+    assert on_disk.creatures == manifest.creatures and on_disk.files == manifest.files
+    files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert files == sorted([*manifest.files, MANIFEST_NAME])
+    assert not [f for f in files if Path(f).name.startswith(".")]  # no temp files left
+
+    for entry in manifest.creatures:
+        rest = out / "truebones" / entry.name / f"{entry.name}.glb"
+        assert entry.rest_glb == str(rest.relative_to(out))
+        doc = glb_json(rest)
+        skin_names = [doc["nodes"][n]["name"] for n in doc["skins"][0]["joints"]]
+        assert skin_names == entry.joint_names and len(skin_names) == entry.joints
+        assert "animations" not in doc
+        for action in entry.actions:
+            assert action.gltf == f"gltf/{entry.name}_{action.name}.glb"
+            assert action.bvh == f"truebones/{entry.name}/{action.name}.bvh"
+            assert entry.category in action.prompt and action.name in action.prompt
+            anim_doc = glb_json(out / action.gltf)
+            assert [a["name"] for a in anim_doc["animations"]] == [action.name]
+        # The true joint positions come back from the BVH alone.
+        first = entry.actions[0]
+        motion = bvh.read_bvh(out / first.bvh)
+        assert motion.joint_names == entry.joint_names and motion.frames == first.frames
+        truth = make_zoo(seed=0, count=5, vertices=600)[[c.name for c in manifest.creatures].index(entry.name)]
+        expected = truth.motions[first.name].global_positions()
+        np.testing.assert_allclose(motion.global_positions(), expected, atol=1e-6 * np.abs(expected).max())
+
+    # Re-running writes nothing and leaves the files untouched.
+    stamps = {f: (out / f).stat().st_mtime_ns for f in files}
+    again = write_zoo(out, seed=0, count=5, vertices=600)
+    assert again.written == [] and sorted(again.skipped) == files
+    assert stamps == {f: (out / f).stat().st_mtime_ns for f in files}
+    # Same seed elsewhere: identical bytes.
+    other = write_zoo(tmp_path / "zoo2", seed=0, count=5, vertices=600)
+    assert other.files == manifest.files
+    assert (tmp_path / "zoo2" / MANIFEST_NAME).read_bytes() == (out / MANIFEST_NAME).read_bytes()
+    # A changed file is rewritten.
+    victim = out / manifest.creatures[0].actions[0].bvh
+    victim.write_text("garbage")
+    fixed = write_zoo(out, seed=0, count=5, vertices=600)
+    assert fixed.written == [manifest.creatures[0].actions[0].bvh]
