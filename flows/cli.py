@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from pathlib import Path
 
 import click
 
@@ -128,6 +129,20 @@ def bench_fit(sources, solvers, large, device, as_json) -> None:
     _emit(figures, as_json, "\n".join(lines))
 
 
+@bench.command("dataset")
+@click.option("--sequences", type=int, default=1000, show_default=True)
+@click.option("--workers", type=int, default=2, show_default=True)
+@click.option("--frames", type=int, default=24, show_default=True)
+@click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the bench folder here.")
+@click.option("--json", "as_json", is_flag=True)
+def bench_dataset(sequences, workers, frames, keep, as_json) -> None:
+    """The dataset flow on a zoo of N sequences: plain loop vs flow, cached re-run, memory."""
+    from .benchmarks import bench_dataset as run_bench
+
+    figures = run_bench(sequences=sequences, workers=workers, frames=frames, keep=keep)
+    _emit(figures, as_json, json.dumps(figures, indent=1))
+
+
 @main.command("fit")
 @click.argument("source")
 @click.option("--rig", "rig_method", type=click.Choice(["source"]), default="source", show_default=True, help="Rig to fit with (the file's own skin).")
@@ -147,6 +162,49 @@ def fit_command(source, rig_method, solver, device, clip, fps, frames, out, as_j
     spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
     _, summary = fit_source(source, rig_method, FitConfig(solver=solver, device=device), spec, out)
     _emit(summary, as_json, " ".join(f"{k}={v}" for k, v in summary.items()))
+
+
+@main.group()
+def dataset() -> None:
+    """Dataset processing: sources -> Parquet pseudo-skeleton shards (a Prefect flow)."""
+
+
+@dataset.command("run")
+@click.option("--source", required=True, type=click.Path(exists=True))
+@click.option("--kind", type=click.Choice(["auto", "zoo", "generic", "truebones", "diffusion4d"]), default="auto", show_default=True)
+@click.option("--data-root", required=True, type=click.Path(file_okay=False))
+@click.option("--rig", default="source", show_default=True)
+@click.option("--solver", type=click.Choice(["fast", "adam-paper", "lstsq", "anneal"]), default="fast", show_default=True)
+@click.option("--runner", type=click.Choice(["threads", "processes", "dask"]), default="threads", show_default=True)
+@click.option("--dask-address", default=None, help="Address of a running Dask scheduler (default: a LocalCluster).")
+@click.option("--workers", type=int, default=2, show_default=True)
+@click.option("--fps", type=float, default=30.0, show_default=True)
+@click.option("--frames", default="24", show_default=True)
+@click.option("--success-mse", type=float, default=1e-3, show_default=True, help="Criterion ii threshold (frame-0 unit cube).")
+@click.option("--only-failed", is_flag=True, help="Re-process exactly the sequences the manifest marks failed.")
+@click.option("--objaverse-cache", default=None)
+@click.option("--captions", default=None)
+@click.option("--json", "as_json", is_flag=True)
+def dataset_run(source, kind, data_root, rig, solver, runner, dask_address, workers, fps, frames, success_mse, only_failed, objaverse_cache, captions, as_json) -> None:
+    """Run the dataset flow (ephemeral Prefect unless PREFECT_API_URL points at a server)."""
+    from .dataset import DatasetRunParams, run_dataset
+
+    params = DatasetRunParams(source=source, data_root=data_root, kind=kind, rig=rig, solver=solver, runner=runner, workers=workers, dask_address=dask_address, fps=fps, frames=_frames_option(frames), success_mse=success_mse, only_failed=only_failed, objaverse_cache=objaverse_cache, captions=captions)
+    summary = run_dataset(params)
+    payload = summary.model_dump(include={"run_id", "total", "succeeded", "failed", "success_rate", "shards", "manifest", "report"})
+    _emit(payload, as_json, f"run {summary.run_id}: {summary.succeeded}/{summary.total} succeeded; report {summary.report}")
+
+
+@dataset.command("report")
+@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--json", "as_json", is_flag=True)
+def dataset_report(data_root, as_json) -> None:
+    """Print the last run's success-rate report."""
+    report = Path(data_root) / "reports" / "report.json"
+    if not report.exists():
+        raise InputError(data_root, "no report yet: run 'skelgen4d dataset run' first")
+    payload = json.loads(report.read_text())
+    _emit(payload, as_json, (report.with_suffix(".md")).read_text())
 
 
 def run() -> None:

@@ -242,6 +242,10 @@ class BoneMoments:
         p = len(self.pair_a)
         self.to_first = scipy.sparse.csr_matrix((np.ones(p), (self.pair_a, np.arange(p))), shape=(j, p))
         self.by_bone = [np.flatnonzero(self.pair_a == a) for a in range(j)]
+        # Index of each bone's (a, a) pair; bones without vertices point at pair 0 with m0 = 0 guarded.
+        self.self_pair = np.zeros(j, dtype=np.int64)
+        diagonal = np.flatnonzero(self.pair_a == self.pair_b)
+        self.self_pair[self.pair_a[diagonal]] = diagonal
 
     def pair_terms(self, rot: np.ndarray, trans: np.ndarray, pairs: np.ndarray | slice = slice(None)):
         """For pairs p = (a, b): O_p = sum w_a w_b p_b p_a^T, s_a = sum w_a w_b p_a, s_b likewise.
@@ -326,6 +330,22 @@ def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -
     return a, g, energy
 
 
+def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply world twists (T, J, 6) = (omega, u) to the bones, rotating about each bone's centroid.
+
+    To first order ``p -> p + omega x p + u`` whatever the pivot; rotating about the bone's own
+    (moved) vertex centroid ``c`` rather than the world origin keeps the second-order drift of a
+    far-away bone small, which is what makes large Gauss-Newton steps land.
+    """
+    own = moments.self_pair
+    centroid = np.einsum("tjik,jk->tji", rot, moments.m1[own] / np.maximum(moments.m0[own], 1e-300)[:, None]) + trans  # (T, J, 3)
+    rot_step = axis_angle_to_matrix_np(step[..., :3])
+    omega, u = step[..., :3], step[..., 3:]
+    new_rot = nearest_rotation(rot_step @ rot)
+    new_trans = np.einsum("tjik,tjk->tji", rot_step, trans - centroid) + centroid + u + np.cross(omega, centroid)
+    return new_rot, new_trans
+
+
 def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int) -> int:
     """LM on per-bone world twists; every frame is its own system (frames are independent)."""
     frames = rot.shape[0]
@@ -342,9 +362,7 @@ def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarra
         damp = lam[idx, None] * np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True))
         a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += damp
         step = -np.linalg.solve(a, g[..., None])[..., 0].reshape(len(idx), -1, 6)
-        rot_step = axis_angle_to_matrix_np(step[..., :3])
-        new_rot = nearest_rotation(rot_step @ rot[idx])
-        new_trans = np.einsum("tjik,tjk->tji", rot_step, trans[idx]) + step[..., 3:]
+        new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)
         new_energy = _subset(moments, idx).energy(new_rot, new_trans)
         better = new_energy < energy
         take = idx[better]

@@ -1,0 +1,194 @@
+"""``process_dataset``: the Prefect flow from sources to Parquet pseudo-skeleton shards.
+
+The flow only composes tasks; the tasks are thin wrappers around ``tasks/dataset.py``. One task run
+per sequence (ingest -> rig -> fit), in parallel on the chosen task runner, cached on the source's
+content hash + stage config + code version; shards, manifest and report follow.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Literal
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.cache_policies import NO_CACHE
+from prefect.context import TaskRunContext
+from pydantic import BaseModel, Field
+
+from ..data_schemas.errors import InputError
+from ..tasks import dataset as stage
+from ..tasks.ingest.pipeline import file_sha256, sequence_id
+from ..tasks.ingest.sources import SourceItem, discover
+
+SourceKind = Literal["auto", "zoo", "generic", "truebones", "diffusion4d"]
+
+
+class DatasetRunParams(BaseModel):
+    """Parameters of a dataset run (the form the Prefect UI shows)."""
+
+    source: str = Field(description="Truebones folder, Diffusion4D uid list, a folder of files, or a zoo output folder")
+    data_root: str = Field("skelgen4d-data", description="Where sequences, shards, manifest and reports go")
+    kind: SourceKind = "auto"
+    rig: str = "source"
+    solver: str = "fast"
+    fps: float = 30.0
+    frames: int | None = 24
+    success_mse: float = 1e-3
+    runner: Literal["threads", "processes", "dask"] = "threads"
+    workers: int = 2
+    dask_address: str | None = None
+    only_failed: bool = False
+    objaverse_cache: str | None = None
+    captions: str | None = None
+    shard_target_mb: float = 64.0
+
+    def stage_config(self) -> stage.StageConfig:
+        return stage.StageConfig(fps=self.fps, frames=self.frames, rig=self.rig, solver=self.solver, success_mse=self.success_mse)
+
+
+class RunSummary(BaseModel):
+    run_id: str
+    total: int
+    succeeded: int
+    failed: int
+    success_rate: float
+    shards: list[str]
+    manifest: str
+    report: str
+    seconds: float
+
+
+def _discover_items(params: DatasetRunParams) -> tuple[list[SourceItem], list[str]]:
+    """Work items of the run (a zoo output folder means its gltf/ and truebones/ parts)."""
+    source = Path(params.source)
+    kinds = {"zoo": "auto", "generic": "auto"}
+    if params.kind == "zoo" or (params.kind == "auto" and (source / "zoo_manifest.json").exists()):
+        roots = [(source / "gltf", "auto"), (source / "truebones", "truebones")]
+    else:
+        roots = [(source, kinds.get(params.kind, params.kind))]
+    items: list[SourceItem] = []
+    problems: list[str] = []
+    for root, kind in roots:
+        try:
+            items.extend(discover(root, kind, None, params.objaverse_cache, params.captions))
+        except InputError as exc:
+            problems.append(str(exc))
+    return items, problems
+
+
+@task(name="discover", cache_policy=NO_CACHE)
+def discover_task(params: DatasetRunParams) -> list[SourceItem]:
+    items, problems = _discover_items(params)
+    logger = get_run_logger()
+    for problem in problems:
+        logger.warning("source problem: %s", problem)
+    if not items and problems:
+        raise InputError(params.source, "; ".join(problems))
+    if params.only_failed:
+        failed = stage.failed_ids(params.data_root)
+        items = [i for i in items if sequence_id(i) in failed]
+        logger.info("--only-failed: %d sequences marked failed in the manifest", len(items))
+    return items
+
+
+def _sequence_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
+    """Source bytes + stage config + code version; None (no caching) for missing sources."""
+    item: SourceItem = arguments["item"]
+    record = Path(arguments["data_root"]) / "records" / f"{sequence_id(item)}.json"
+    if item.missing_reason or not Path(item.source).exists() or not record.exists():
+        return None  # nothing to serve: a deleted data root must not be "cached"
+    sha = file_sha256(item.source) + (file_sha256(item.mesh) if item.mesh else "")
+    return f"{Path(arguments['data_root']).resolve()}:{stage.outcome_cache_key(item, sha, arguments['config'])}"
+
+
+@task(name="process-sequence", cache_key_fn=_sequence_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True)
+def process_sequence_task(item: SourceItem, data_root: str, config: stage.StageConfig, run_id: str) -> stage.SequenceOutcome:
+    context = TaskRunContext.get()
+    attempt = context.task_run.run_count if context and context.task_run else 1
+    return stage.process_item(item, data_root, config, run_id=run_id, attempt=attempt)
+
+
+@task(name="write-shards", cache_policy=NO_CACHE)
+def write_shards_task(data_root: str, outcomes: list[stage.SequenceOutcome], run_id: str, target_mb: float) -> list[str]:
+    return stage.write_shards(data_root, outcomes, run_id, int(target_mb * 2**20))
+
+
+@task(name="manifest-and-report", cache_policy=NO_CACHE)
+def report_task(data_root: str, outcomes: list[stage.SequenceOutcome], shards: list[str], config: stage.StageConfig, seconds: float, run_id: str) -> tuple[str, str, dict]:
+    manifest = stage.write_manifest(data_root, shards)
+    report = stage.build_report(outcomes, config, seconds, run_id)
+    json_path, md_path = stage.write_report(data_root, report)
+    create_markdown_artifact(key="success-rate-report", markdown=stage.report_markdown(report), description="Success-rate report")
+    table = [{"scope": name, **{k: round(v, 4) if isinstance(v, float) else v for k, v in rate.items()}} for name, rate in [("overall", report["overall"])] + list(report["per_category"].items())]
+    create_table_artifact(key="success-rate", table=table, description="Success rate overall and per category")
+    return str(manifest), str(json_path), report
+
+
+def task_runner_for(params: DatasetRunParams):
+    """threads (default), processes, or Dask (an existing cluster's address or a LocalCluster)."""
+    from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
+
+    if params.runner == "threads":
+        return ThreadPoolTaskRunner(max_workers=params.workers)
+    if params.runner == "processes":
+        return ProcessPoolTaskRunner(max_workers=params.workers)
+    try:
+        from prefect_dask import DaskTaskRunner
+    except ImportError as exc:
+        raise InputError("--runner dask", "needs the 'prefect-dask' package: pip install -e '.[dask]'") from exc
+    if params.dask_address:
+        return DaskTaskRunner(address=params.dask_address)
+    return DaskTaskRunner(cluster_kwargs={"n_workers": params.workers, "threads_per_worker": 1, "processes": True})
+
+
+@flow(name="process-dataset", log_prints=True, validate_parameters=True)
+def process_dataset(params: DatasetRunParams) -> RunSummary:
+    """Discover -> (ingest -> rig -> fit per sequence, in parallel) -> shards -> manifest -> report."""
+    logger = get_run_logger()
+    run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
+    start = time.perf_counter()
+    root = Path(params.data_root)
+    with stage.data_root_lock(root):
+        if removed := stage.remove_stale_temporaries(root):
+            logger.info("removed %d temporary files left by an interrupted run", removed)
+        items = discover_task(params)
+        config = params.stage_config()
+        progress = create_progress_artifact(progress=0.0, key="dataset-progress", description="Sequences processed")
+        futures = [process_sequence_task.submit(item, str(root), config, run_id) for item in items]
+        outcomes: list[stage.SequenceOutcome] = []
+        for done, (item, future) in enumerate(zip(items, futures), start=1):
+            future.wait()
+            if future.state.is_completed():
+                outcomes.append(future.result())
+            else:
+                # Prefect does not fail a flow for unreturned failed futures: record it ourselves.
+                message = future.state.message or "task failed"
+                logger.error("sequence %s failed after retries: %s", item.source, message)
+                outcomes.append(stage.crashed_outcome(item, root, f"{item.source}: task failed after retries ({message})", attempts=3, run_id=run_id))
+            if done % max(1, len(items) // 20) == 0 or done == len(items):
+                update_progress_artifact(progress, progress=100.0 * done / len(items))
+        if params.only_failed:  # shards hold every sequence of the data root, not only this run's
+            known = stage.load_outcomes(root)
+            known.update({o.id: o for o in outcomes})
+            shard_outcomes = list(known.values())
+        else:
+            shard_outcomes = outcomes
+        shards = write_shards_task(str(root), shard_outcomes, run_id, params.shard_target_mb)
+        seconds = time.perf_counter() - start
+        manifest, report_path, report = report_task(str(root), outcomes, shards, config, seconds, run_id)
+    overall = report["overall"]
+    logger.info("run %s: %d/%d succeeded (%.1f%%) in %.1fs", run_id, overall["succeeded"], overall["total"], 100 * overall["success_rate"], seconds)
+    return RunSummary(run_id=run_id, total=overall["total"], succeeded=overall["succeeded"], failed=overall["total"] - overall["succeeded"], success_rate=overall["success_rate"], shards=shards, manifest=manifest, report=report_path, seconds=seconds)
+
+
+def run_dataset(params: DatasetRunParams) -> RunSummary:
+    """Run the flow with the task runner the parameters ask for."""
+    if params.runner != "threads" and params.workers > 1:
+        # Workers share the cores: keep each one's BLAS/torch to one thread (no oversubscription).
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+    return process_dataset.with_options(task_runner=task_runner_for(params))(params)

@@ -1,0 +1,168 @@
+"""The dataset flow on a real (ephemeral) Prefect: shards, caching, failures, re-runs, locking, kills."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from skelgen4d.data_schemas.errors import InputError
+from skelgen4d.data_schemas.shards import SHARD_SCHEMA, row_arrays
+from skelgen4d.tasks import dataset as stage
+from skelgen4d.tasks.zoo import write_zoo
+
+
+@pytest.fixture(scope="module")
+def prefect_server():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+@pytest.fixture(scope="module")
+def zoo_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("zoo")
+    write_zoo(root, seed=0, count=2, vertices=400)
+    return root
+
+
+def _run(**kwargs):
+    from skelgen4d.flows.dataset import DatasetRunParams, run_dataset
+
+    return run_dataset(DatasetRunParams(**{"frames": 12, "workers": 2} | kwargs))
+
+
+def _shard_ids(data_root: Path) -> list[str]:
+    ids = []
+    for shard in stage.current_shards(data_root):
+        ids += pq.read_table(shard, columns=["id"]).column("id").to_pylist()
+    return ids
+
+
+def _no_partial_files(root: Path) -> None:
+    leftovers = [p for p in root.rglob(".*") if p.is_file() and p.name != ".lock"]
+    assert not leftovers, leftovers
+
+
+def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
+    data = tmp_path / "data"
+    first = _run(source=str(zoo_dir), data_root=str(data))
+    n_gltf = len(list((zoo_dir / "gltf").glob("*.glb")))
+    n_tb = len(list((zoo_dir / "truebones").glob("*/*.bvh")))
+    assert first.total == n_gltf + n_tb and first.succeeded == first.total, json.loads(Path(first.report).read_text())["failure_reasons"]
+    ids = _shard_ids(data)
+    assert len(ids) == len(set(ids)) == first.total
+    table = pq.read_table(first.shards[0])
+    assert table.schema.equals(SHARD_SCHEMA, check_metadata=False)
+    row = table.slice(0, 1).to_pylist()[0]
+    arrays = row_arrays(row)
+    assert arrays["poses"].shape == (12, row["joints"], 6) and row["success"] and row["mse"] < 1e-10
+    # Readable without our code: DuckDB over the shard files.
+    con = duckdb.connect()
+    count, max_mse = con.execute(f"select count(*), max(mse) from read_parquet('{data / 'shards'}/*.parquet')").fetchone()
+    assert count == first.total and max_mse < 1e-10
+    manifest = pq.read_table(first.manifest).to_pylist()
+    assert len(manifest) == 3 * first.total and {r["stage"] for r in manifest} == {"ingest", "rig", "fit"}
+    report = json.loads(Path(first.report).read_text())
+    assert report["overall"]["success_rate"] == 1.0 and set(report["per_dataset"]) == {"generic", "truebones"}
+    assert (data / "reports" / "report.md").read_text().startswith("# Dataset run")
+
+    # Unchanged data: every stage served from earlier work, same shard content.
+    second = _run(source=str(zoo_dir), data_root=str(data))
+    assert second.succeeded == first.total and sorted(_shard_ids(data)) == sorted(ids)
+    records = stage.load_outcomes(data)
+    assert all(all(s.cached for s in r.stages.values()) for r in records.values())
+
+    # Only the fit config changed: re-fit without re-ingesting or re-rigging.
+    third = _run(source=str(zoo_dir), data_root=str(data), solver="lstsq")
+    assert third.total == first.total
+    records = stage.load_outcomes(data)
+    assert all(r.stages["ingest"].cached and r.stages["rig"].cached and not r.stages["fit"].cached for r in records.values())
+    assert {pq.read_table(s, columns=["solver"]).column("solver").to_pylist()[0] for s in stage.current_shards(data)} == {"lstsq"}
+    _no_partial_files(data)
+
+
+def _broken_folder(zoo_dir: Path, tmp_path: Path) -> Path:
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    good = sorted((zoo_dir / "gltf").glob("*.glb"))[:3]
+    for g in good:
+        shutil.copy(g, folder / g.name)
+    data = good[0].read_bytes()
+    (folder / "truncated.glb").write_bytes(data[: len(data) // 3])
+    (folder / "garbage.glb").write_bytes(os.urandom(2000))
+    (folder / "empty.gltf").write_bytes(b"")
+    nan = folder / "nan.npy"
+    arr = np.random.default_rng(0).normal(size=(4, 10, 3))
+    arr[2, 3, 1] = np.nan
+    np.save(nan, arr)
+    return folder
+
+
+def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path):
+    folder = _broken_folder(zoo_dir, tmp_path)
+    data = tmp_path / "data"
+    summary = _run(source=str(folder), data_root=str(data))
+    assert summary.total == 7 and summary.succeeded == 3 and summary.failed == 4
+    assert sorted(_shard_ids(data)) == sorted(p.stem for p in sorted((zoo_dir / "gltf").glob("*.glb"))[:3])
+    report = json.loads(Path(summary.report).read_text())
+    reasons = " ".join(report["failure_reasons"])
+    assert "truncated" in reasons and "non-finite" in reasons and "empty file" in reasons
+    records = stage.load_outcomes(data)
+    assert records["truncated"].failed_stage == "ingest" and "truncated.glb" in records["truncated"].reason
+
+    # Repair one file; --only-failed re-processes exactly the four failed sequences.
+    shutil.copy(sorted((zoo_dir / "gltf").glob("*.glb"))[3], folder / "truncated.glb")
+    again = _run(source=str(folder), data_root=str(data), only_failed=True)
+    assert again.total == 4 and again.succeeded == 1
+    ids = _shard_ids(data)
+    assert len(ids) == len(set(ids)) == 4 and "truncated" in ids
+    _no_partial_files(data)
+
+
+def test_second_run_on_a_locked_root_refuses(tmp_path):
+    with stage.data_root_lock(tmp_path):
+        with pytest.raises(InputError, match="another dataset run holds the lock"):
+            with stage.data_root_lock(tmp_path):
+                pass
+
+
+def _cli_env(tmp_path: Path) -> dict:
+    env = dict(os.environ)
+    env.pop("PREFECT_API_URL", None)
+    env.update({"PREFECT_HOME": str(tmp_path / "prefect-home"), "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1", "PYTHONUNBUFFERED": "1"})
+    return env
+
+
+@pytest.mark.parametrize("kill_after", [6.0, 12.0])
+def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_after):
+    data = tmp_path / "data"
+    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data), "--frames", "12", "--json"]
+    proc = subprocess.Popen(cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
+    time.sleep(kill_after)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    # Whatever was on disk at the kill: listed shards are complete, and nothing partial is visible.
+    for shard in stage.current_shards(data):
+        pq.read_table(shard)
+    rerun = subprocess.run(cmd, env=_cli_env(tmp_path), capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    summary = json.loads(rerun.stdout)
+    ids = _shard_ids(data)
+    assert summary["succeeded"] == summary["total"] and len(ids) == len(set(ids)) == summary["total"]
+    assert {p.name for p in (data / "shards").glob("*.parquet")} == {Path(s).name for s in summary["shards"]}
+    manifest = pq.read_table(data / "manifest.parquet").to_pylist()
+    assert len(manifest) == 3 * summary["total"] and all(r["status"] == "succeeded" for r in manifest)
+    _no_partial_files(data)
