@@ -102,7 +102,8 @@ def _sequence_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
     if item.missing_reason or not Path(item.source).exists() or not record.exists():
         return None  # nothing to serve: a deleted data root must not be "cached"
     sha = file_sha256(item.source) + (file_sha256(item.mesh) if item.mesh else "")
-    return f"{Path(arguments['data_root']).resolve()}:{stage.outcome_cache_key(item, sha, arguments['config'])}"
+    # The data root is part of the key: another root has its own records and shards.
+    return stage.outcome_cache_key(item, sha, arguments["config"], str(Path(arguments["data_root"]).resolve()))
 
 
 @task(name="process-sequence", cache_key_fn=_sequence_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True)

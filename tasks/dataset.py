@@ -96,9 +96,9 @@ def _digest(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def outcome_cache_key(item: SourceItem, source_sha256: str, config: StageConfig) -> str:
-    """Source content + stage config + code version: what the flow's task cache is keyed on."""
-    return _digest({"item": item.model_dump(exclude={"missing_reason"}), "sha": source_sha256, "config": config.model_dump(), "code": CODE_VERSION})
+def outcome_cache_key(item: SourceItem, source_sha256: str, config: StageConfig, data_root: str) -> str:
+    """Source content + stage config + code version (+ data root): the flow's task cache key."""
+    return _digest({"item": item.model_dump(exclude={"missing_reason"}), "sha": source_sha256, "config": config.model_dump(), "code": CODE_VERSION, "root": data_root})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -393,7 +393,7 @@ def build_report(outcomes: list[SequenceOutcome], config: StageConfig, seconds: 
         groups["category"][f"{o.dataset}/{o.category}" if o.category else o.dataset or "-"].append(o)
     mses = np.array([o.mse for o in outcomes if o.mse is not None], dtype=np.float64)
     quantiles = {f"p{q}": float(np.quantile(mses, q / 100)) for q in (50, 90, 99)} | {"max": float(mses.max())} if len(mses) else {}
-    cached = sum(all(s.cached for s in o.stages.values()) and o.stages for o in outcomes)
+    cached = sum(bool(o.stages) and all(s.cached for s in o.stages.values()) for o in outcomes)
     return {
         "run_id": run_id,
         "config": config.model_dump(),

@@ -145,15 +145,24 @@ def _cli_env(tmp_path: Path) -> dict:
     return env
 
 
-@pytest.mark.parametrize("kill_after", [6.0, 12.0])
-def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_after):
+@pytest.mark.parametrize("kill_at", ["mid-sequences", "shards"])
+def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     data = tmp_path / "data"
     cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data), "--frames", "12", "--json"]
     proc = subprocess.Popen(cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
-    time.sleep(kill_after)
-    if proc.poll() is None:
+    # Kill while sequences are being written, or once shard files start to appear.
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if kill_at == "mid-sequences" and len(list((data / "records").glob("*.json"))) >= 3:
+            break
+        if kill_at == "shards" and any((data / "shards").glob("*")):
+            break
+        time.sleep(0.02)
+    killed = proc.poll() is None
+    if killed:
         os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    assert killed, "the run finished before the kill point"
     # Whatever was on disk at the kill: listed shards are complete, and nothing partial is visible.
     for shard in stage.current_shards(data):
         pq.read_table(shard)
