@@ -145,7 +145,7 @@ def bench_dataset(sequences, workers, frames, keep, as_json) -> None:
 
 @main.command("fit")
 @click.argument("source")
-@click.option("--rig", "rig_method", type=click.Choice(["source"]), default="source", show_default=True, help="Rig to fit with (the file's own skin).")
+@click.option("--rig", "rig_method", type=click.Choice(["source", "geometric", "motion", "unirig"]), default="source", show_default=True, help="The file's own skin, or a rigger.")
 @click.option("--solver", type=click.Choice(["fast", "adam-paper", "lstsq", "anneal"]), default="fast", show_default=True)
 @click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
 @click.option("--clip", default=None)
@@ -173,7 +173,7 @@ def dataset() -> None:
 @click.option("--source", required=True, type=click.Path(exists=True))
 @click.option("--kind", type=click.Choice(["auto", "zoo", "generic", "truebones", "diffusion4d"]), default="auto", show_default=True)
 @click.option("--data-root", required=True, type=click.Path(file_okay=False))
-@click.option("--rig", default="source", show_default=True)
+@click.option("--rig", type=click.Choice(["geometric", "motion", "unirig", "source"]), default="geometric", show_default=True)
 @click.option("--solver", type=click.Choice(["fast", "adam-paper", "lstsq", "anneal"]), default="fast", show_default=True)
 @click.option("--runner", type=click.Choice(["threads", "processes", "dask"]), default="threads", show_default=True)
 @click.option("--dask-address", default=None, help="Address of a running Dask scheduler (default: a LocalCluster).")

@@ -33,7 +33,7 @@ class DatasetRunParams(BaseModel):
     source: str = Field(description="Truebones folder, Diffusion4D uid list, a folder of files, or a zoo output folder")
     data_root: str = Field("skelgen4d-data", description="Where sequences, shards, manifest and reports go")
     kind: SourceKind = "auto"
-    rig: str = "source"
+    rig: str = Field("geometric", description="geometric (default), motion, unirig, or source (the file's own skin)")
     solver: str = "fast"
     fps: float = 30.0
     frames: int | None = 24

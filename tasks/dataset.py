@@ -163,15 +163,14 @@ def _rig_for(record_npz: Path, config: StageConfig, rigs_dir: Path, seq_id: str)
     return rig, False
 
 
-def _fit_row(seq_id: str, record_npz: Path, rig: Rig, problems: list[str], config: StageConfig) -> dict:
+def _fit_row(seq_id: str, record_npz: Path, rig: Rig, config: StageConfig) -> dict:
     sequence, meta = load_sequence(record_npz)
     problem = FitProblem.from_sequence(sequence, rig, str(record_npz))
     track = fit(problem, FitConfig(solver=config.solver, device=config.device))
     if not np.isfinite(track.frame_mse).all():
         raise InputError(record_npz, f"fit diverged (non-finite error) with solver {config.solver}")
-    rig_valid = not problems
     below = track.mse < config.success_mse
-    reason = "" if (rig_valid and below) else ("invalid rig: " + ", ".join(problems) if not rig_valid else f"reconstruction MSE {track.mse:.3g} >= {config.success_mse:g}")
+    reason = "" if below else f"reconstruction MSE {track.mse:.3g} >= {config.success_mse:g}"
     offset, scale = sequence.normalization()
     return {
         "id": seq_id,
@@ -191,9 +190,9 @@ def _fit_row(seq_id: str, record_npz: Path, rig: Rig, problems: list[str], confi
         "frame_max_error": track.frame_max_error,
         "mse": track.mse,
         "max_error": track.max_vertex_error,
-        "success": bool(rig_valid and below),
+        "success": bool(below),
         "failure_reason": reason,
-        "rig_problems": problems,
+        "rig_problems": [],
         "rig_method": config.rig,
         "solver": config.solver,
         "source_sha256": meta.source_sha256,
@@ -229,6 +228,8 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
         problems = validate_rig(rig)
         outcome.rig_valid, outcome.rig_problems = not problems, problems
         outcome.stages["rig"] = StageRecord(status="succeeded" if not problems else "failed", reason=", ".join(problems), seconds=time.perf_counter() - start, cached=rig_cached)
+        if problems:  # criterion i fails: fitting cannot make it a success, so spend nothing on it
+            raise InputError(record.path, "invalid rig: " + ", ".join(problems))
         stage = "fit"
         start = time.perf_counter()
         fit_path = root / "fits" / f"{seq_id}.{record.source_sha256[:16]}.{config.rig_key()}.{config.fit_key()}.parquet"
@@ -236,21 +237,19 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
         if cached:
             row = pq.read_table(fit_path).to_pylist()[0]
         else:
-            row = _fit_row(seq_id, Path(record.path), rig, problems, config)
+            row = _fit_row(seq_id, Path(record.path), rig, config)
             with atomic_path(fit_path) as tmp:
                 pq.write_table(rows_to_table([row]), tmp, compression="zstd")
         # The success criterion is cheap: recompute it so a changed threshold needs no re-fit.
-        below = row["mse"] < config.success_mse
-        success = bool(not problems and below)
-        reason = "" if success else ("invalid rig: " + ", ".join(problems) if problems else f"reconstruction MSE {row['mse']:.3g} >= {config.success_mse:g}")
-        outcome.stages["fit"] = StageRecord(status="succeeded" if below else "failed", reason="" if below else reason, seconds=time.perf_counter() - start, cached=cached)
+        success = bool(row["mse"] < config.success_mse)
+        reason = "" if success else f"reconstruction MSE {row['mse']:.3g} >= {config.success_mse:g}"
+        outcome.stages["fit"] = StageRecord(status="succeeded" if success else "failed", reason=reason, seconds=time.perf_counter() - start, cached=cached)
         outcome.mse, outcome.max_error, outcome.frames, outcome.fit_row = row["mse"], row["max_error"], row["frames"], str(fit_path)
-        outcome.status = "succeeded" if success else "failed"
-        outcome.failed_stage = None if success else ("rig" if problems else "fit")
-        outcome.reason = reason
+        outcome.status, outcome.failed_stage, outcome.reason = ("succeeded", None, "") if success else ("failed", "fit", reason)
     except InputError as exc:
-        outcome.stages[stage] = StageRecord(status="failed", reason=exc.problem)
-        outcome.failed_stage, outcome.reason = stage, str(exc)
+        if stage not in outcome.stages:
+            outcome.stages[stage] = StageRecord(status="failed", reason=exc.problem)
+        outcome.failed_stage, outcome.reason = stage, exc.problem if exc.problem.startswith("invalid rig") else str(exc)
     write_text_atomic(root / "records" / f"{seq_id}.json", outcome.model_dump_json(indent=1))
     return outcome
 

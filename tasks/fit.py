@@ -13,30 +13,32 @@ from ..models.fitting import FitConfig, FitProblem, fit
 from .ingest.base import SampleSpec
 from .ingest.pipeline import read_item
 from .ingest.sources import discover
-
-RIG_METHODS = ("source",)
-
+from .rigging import METHODS, rig_mesh
 
 def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "source", spec: SampleSpec = SampleSpec()) -> tuple[MeshSequence, Rig]:
-    """A mesh sequence and the rig to fit it with, from a canonical ``.npz`` or anything ingest reads."""
+    """A mesh sequence and the rig to fit it with, from a canonical ``.npz`` or anything ingest reads.
+
+    ``rig_method``: ``source`` (the file's own skin) or a rigger (``geometric``, ``motion``,
+    ``unirig``) run on the first frame (``motion`` on the whole sequence).
+    """
     path = Path(source)
-    if rig_method not in RIG_METHODS:
-        raise InputError(path, f"unknown rig method {rig_method!r} (available: {', '.join(RIG_METHODS)})")
+    if rig_method not in METHODS:
+        raise InputError(path, f"unknown rig method {rig_method!r} (available: {', '.join(METHODS)})")
     if path.suffix == ".npz" and sidecar_path(path).exists():
         sequence, _ = load_sequence(path)
         rig_file = path.with_suffix(".rig.npz")
-        if not rig_file.exists():
-            raise InputError(path, "this sequence has no rig of its own (no .rig.npz next to it)")
-        return sequence, Rig.load(rig_file)
-    items = discover(path)
-    if len(items) != 1:
-        raise InputError(path, f"fit takes one sequence; this source holds {len(items)}")
-    result, _, _, _ = read_item(items[0], spec)
-    if result is None:
-        raise InputError(path, "a skeleton-only source has no mesh to fit")
-    if result.rig is None:
-        raise InputError(path, "the file has no skin of its own to use as the source rig")
-    return result.sequence, result.rig
+        file_rig = Rig.load(rig_file) if rig_file.exists() else None
+    else:
+        items = discover(path)
+        if len(items) != 1:
+            raise InputError(path, f"fit takes one sequence; this source holds {len(items)}")
+        result, _, _, _ = read_item(items[0], spec)
+        if result is None:
+            raise InputError(path, "a skeleton-only source has no mesh to fit")
+        sequence, file_rig = result.sequence, result.rig
+    if rig_method == "source" and file_rig is None:
+        raise InputError(path, "the source has no skin of its own (choose a rigger: --rig geometric)")
+    return sequence, rig_mesh(sequence.vertices[0], sequence.faces, rig_method, sequence=sequence, file_rig=file_rig)
 
 
 def fit_source(source: str | os.PathLike[str], rig_method: str = "source", config: FitConfig = FitConfig(), spec: SampleSpec = SampleSpec(), out: str | os.PathLike[str] | None = None) -> tuple[PoseTrack, dict]:

@@ -40,7 +40,7 @@ def zoo_dir(tmp_path_factory):
 def _run(**kwargs):
     from skelgen4d.flows.dataset import DatasetRunParams, run_dataset
 
-    return run_dataset(DatasetRunParams(**{"frames": 12, "workers": 2} | kwargs))
+    return run_dataset(DatasetRunParams(**{"frames": 12, "workers": 2, "rig": "source"} | kwargs))
 
 
 def _shard_ids(data_root: Path) -> list[str]:
@@ -110,22 +110,28 @@ def _broken_folder(zoo_dir: Path, tmp_path: Path) -> Path:
     return folder
 
 
-def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path):
+def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path, shared_file):
     folder = _broken_folder(zoo_dir, tmp_path)
+    # A real file whose own rig fails validity (840 joints under 88 roots).
+    shutil.copy(shared_file("gltf/RecursiveSkeletons.glb"), folder / "RecursiveSkeletons.glb")
     data = tmp_path / "data"
     summary = _run(source=str(folder), data_root=str(data))
-    assert summary.total == 7 and summary.succeeded == 3 and summary.failed == 4
+    assert summary.total == 8 and summary.succeeded == 3 and summary.failed == 5
     assert sorted(_shard_ids(data)) == sorted(p.stem for p in sorted((zoo_dir / "gltf").glob("*.glb"))[:3])
     report = json.loads(Path(summary.report).read_text())
     reasons = " ".join(report["failure_reasons"])
     assert "truncated" in reasons and "non-finite" in reasons and "empty file" in reasons
     records = stage.load_outcomes(data)
     assert records["truncated"].failed_stage == "ingest" and "truncated.glb" in records["truncated"].reason
+    bad_rig = records["RecursiveSkeletons"]
+    assert bad_rig.failed_stage == "rig" and not bad_rig.rig_valid and "too_many_joints" in bad_rig.rig_problems
+    assert any(r.startswith("rig: invalid rig") for r in report["failure_reasons"])
+    assert bad_rig.fit_row is None  # criterion i failed: no fit was spent on it
 
     # Repair one file; --only-failed re-processes exactly the four failed sequences.
     shutil.copy(sorted((zoo_dir / "gltf").glob("*.glb"))[3], folder / "truncated.glb")
     again = _run(source=str(folder), data_root=str(data), only_failed=True)
-    assert again.total == 4 and again.succeeded == 1
+    assert again.total == 5 and again.succeeded == 1
     ids = _shard_ids(data)
     assert len(ids) == len(set(ids)) == 4 and "truncated" in ids
     _no_partial_files(data)
@@ -148,7 +154,7 @@ def _cli_env(tmp_path: Path) -> dict:
 @pytest.mark.parametrize("kill_at", ["mid-sequences", "shards"])
 def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     data = tmp_path / "data"
-    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data), "--frames", "12", "--json"]
+    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data), "--frames", "12", "--rig", "source", "--json"]
     proc = subprocess.Popen(cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
     # Kill while sequences are being written, or once shard files start to appear.
     deadline = time.time() + 300
