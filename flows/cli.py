@@ -207,6 +207,63 @@ def dataset_report(data_root, as_json) -> None:
     _emit(payload, as_json, (report.with_suffix(".md")).read_text())
 
 
+@main.group("edit")
+def edit_group() -> None:
+    """Edit motions in skeleton space (BVH or motion .npz in, BVH or .npz out; bone lengths kept)."""
+
+
+def _save_motion(motion, out: str, as_json: bool, what: str) -> None:
+    from ..tasks.export.bvh_writer import write_bvh
+
+    path = Path(out)
+    if path.suffix.lower() == ".bvh":
+        write_bvh(path, motion)
+    else:
+        motion.save(path)
+    _emit({"out": str(path), "frames": motion.frames, "joints": motion.num_joints, "edit": what}, as_json, f"wrote {path}")
+
+
+@edit_group.command("compose")
+@click.argument("base")
+@click.argument("other")
+@click.option("--joints", required=True, help="Comma-separated subtree roots that move as in OTHER.")
+@click.option("--out", required=True)
+@click.option("--json", "as_json", is_flag=True)
+def edit_compose(base, other, joints, out, as_json) -> None:
+    """Subtrees under --joints from OTHER, everything else from BASE."""
+    from ..tasks import edit
+
+    _save_motion(edit.compose(edit.load_motion(base), edit.load_motion(other), joints.split(",")), out, as_json, "compose")
+
+
+@edit_group.command("rescale")
+@click.argument("motion")
+@click.option("--factor", type=float, required=True)
+@click.option("--around", type=click.Choice(["rest", "mean"]), default="rest", show_default=True)
+@click.option("--out", required=True)
+@click.option("--json", "as_json", is_flag=True)
+def edit_rescale(motion, factor, around, out, as_json) -> None:
+    """Scale the motion's amplitude around the rest or mean pose."""
+    from ..tasks import edit
+
+    _save_motion(edit.rescale(edit.load_motion(motion), factor, around), out, as_json, "rescale")
+
+
+@edit_group.command("freeze")
+@click.argument("motion")
+@click.option("--joints", required=True, help="Comma-separated subtree roots to hold or replace.")
+@click.option("--frame", type=int, default=None, help="Hold this frame's pose (default: the rest pose).")
+@click.option("--source", default=None, help="Replace the subtrees' rotations from this motion instead.")
+@click.option("--out", required=True)
+@click.option("--json", "as_json", is_flag=True)
+def edit_freeze(motion, joints, frame, source, out, as_json) -> None:
+    """Hold a body part still, or drive it from another motion."""
+    from ..tasks import edit
+
+    other = edit.load_motion(source) if source else None
+    _save_motion(edit.freeze(edit.load_motion(motion), joints.split(","), frame=frame, source=other), out, as_json, "freeze")
+
+
 def run() -> None:
     """Entry point that turns an uncaught InputError into one clear line and exit code 2."""
     try:
