@@ -207,6 +207,22 @@ def dataset_report(data_root, as_json) -> None:
     _emit(payload, as_json, (report.with_suffix(".md")).read_text())
 
 
+@main.command("export")
+@click.argument("sequence_id")
+@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--glb", default=None, help="Write a skinned, animated GLB here.")
+@click.option("--bvh", default=None, help="Write the skeleton motion as BVH here.")
+@click.option("--json", "as_json", is_flag=True)
+def export_command(sequence_id, data_root, glb, bvh, as_json) -> None:
+    """Export a dataset sequence's fitted pseudo-skeleton as GLB and/or BVH."""
+    from ..tasks.export.sequence_export import export_sequence
+
+    if not glb and not bvh:
+        raise click.UsageError("give --glb and/or --bvh")
+    result = export_sequence(sequence_id, data_root, glb, bvh)
+    _emit(result, as_json, " ".join(f"{k}={v}" for k, v in result.items()))
+
+
 @main.group("edit")
 def edit_group() -> None:
     """Edit motions in skeleton space (BVH or motion .npz in, BVH or .npz out; bone lengths kept)."""

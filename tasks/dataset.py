@@ -88,6 +88,8 @@ class SequenceOutcome(BaseModel):
     max_error: float | None = None
     frames: int = 0
     fit_row: str | None = None
+    rig_path: str | None = None
+    sequence_path: str | None = None
     run_id: str = ""
     config_key: str = ""
 
@@ -144,12 +146,12 @@ def remove_stale_temporaries(data_root: Path) -> int:
 # One sequence
 
 
-def _rig_for(record_npz: Path, config: StageConfig, rigs_dir: Path, seq_id: str) -> tuple[Rig, bool]:
+def _rig_for(record_npz: Path, config: StageConfig, rigs_dir: Path, seq_id: str) -> tuple[Rig, Path, bool]:
     """The sequence's rig for ``config.rig``; cached under rigs/ by source hash and rig config."""
     sequence, meta = load_sequence(record_npz)
     path = rigs_dir / f"{seq_id}.{meta.source_sha256[:16]}.{config.rig_key()}.npz"
     if path.exists():
-        return Rig.load(path), True
+        return Rig.load(path), path, True
     if config.rig == "source":
         own = record_npz.with_suffix(".rig.npz")
         if not own.exists():
@@ -160,7 +162,7 @@ def _rig_for(record_npz: Path, config: StageConfig, rigs_dir: Path, seq_id: str)
 
         rig = rig_mesh(sequence.vertices[0], sequence.faces, config.rig, sequence=sequence)
     rig.save(path)
-    return rig, False
+    return rig, path, False
 
 
 def _fit_row(seq_id: str, record_npz: Path, rig: Rig, config: StageConfig) -> dict:
@@ -224,7 +226,9 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
             raise InputError(item.source, "skeleton-only sequence (no mesh to fit); kept as ground-truth motion")
         stage = "rig"
         start = time.perf_counter()
-        rig, rig_cached = _rig_for(Path(record.path), config, root / "rigs", seq_id)
+        outcome.sequence_path = record.path
+        rig, rig_path, rig_cached = _rig_for(Path(record.path), config, root / "rigs", seq_id)
+        outcome.rig_path = str(rig_path)
         problems = validate_rig(rig)
         outcome.rig_valid, outcome.rig_problems = not problems, problems
         outcome.stages["rig"] = StageRecord(status="succeeded" if not problems else "failed", reason=", ".join(problems), seconds=time.perf_counter() - start, cached=rig_cached)

@@ -1,0 +1,52 @@
+"""Export a dataset sequence's fitted pseudo-skeleton as skeletal animation (GLB, BVH)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from ...data_schemas.errors import InputError
+from ...data_schemas.motion import SkeletonMotion
+from ...data_schemas.rig import Rig
+from ...data_schemas.sequence import load_sequence
+from ...models.fitting import poses_to_world
+from ..ingest.gltf import motion_from_world
+from .bvh_writer import write_bvh
+from .gltf_writer import write_skinned_glb
+
+
+def track_to_motion(poses: np.ndarray, parents: np.ndarray, names: list[str], offset: np.ndarray, scale: float, fps: float) -> SkeletonMotion:
+    """Fitted local poses (T, J, 6) in the frame-0 unit cube -> a motion in the source's units.
+
+    World translations are mapped back with ``x / scale - offset``; rotations are unchanged.
+    """
+    world = poses_to_world(poses.astype(np.float64), parents)
+    world[..., :3, 3] = world[..., :3, 3] / scale - offset
+    return motion_from_world(names, parents, world, fps)
+
+
+def export_sequence(seq_id: str, data_root: str | os.PathLike[str], glb: str | None = None, bvh: str | None = None) -> dict:
+    """Write the fitted skeleton of ``seq_id`` (from the last dataset run) as GLB and/or BVH."""
+    from ..dataset import load_outcomes
+
+    root = Path(data_root)
+    outcome = load_outcomes(root).get(seq_id)
+    if outcome is None:
+        raise InputError(root, f"no sequence {seq_id!r} in this data root (see manifest.parquet)")
+    if not outcome.fit_row or not Path(outcome.fit_row).exists():
+        raise InputError(root, f"sequence {seq_id!r} has no fitted skeleton ({outcome.reason or 'not fitted'})")
+    row = pq.read_table(outcome.fit_row).to_pylist()[0]
+    sequence, meta = load_sequence(outcome.sequence_path)
+    rig = Rig.load(outcome.rig_path)
+    offset, scale = sequence.normalization()
+    poses = np.asarray(row["poses"], dtype=np.float64).reshape(row["frames"], row["joints"], 6)
+    motion = track_to_motion(poses, rig.parents, rig.joint_names, offset, scale, row["fps"])
+    written = {}
+    if glb:
+        written["glb"] = str(write_skinned_glb(glb, rig, sequence.faces, motion, name=seq_id, clip_name=meta.action or seq_id))
+    if bvh:
+        written["bvh"] = str(write_bvh(bvh, motion))
+    return {"id": seq_id, "frames": motion.frames, "joints": motion.num_joints, "mse": row["mse"], **written}
