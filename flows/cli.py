@@ -143,6 +143,46 @@ def bench_dataset(sequences, workers, frames, keep, as_json) -> None:
     _emit(figures, as_json, json.dumps(figures, indent=1))
 
 
+@bench.command("rig")
+@click.option("--methods", default="geometric,motion,source", show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def bench_rig(methods, as_json) -> None:
+    """Rig quality: the stage-1 MSE each method's rig allows, per asset; and rigging a 50k mesh."""
+    from ..tasks.bench import bench_rig as run_bench
+
+    figures = run_bench([m.strip() for m in methods.split(",")])
+    lines = [f"{'input':<22} {'method':<10} {'joints':>6} {'valid':>6} {'rig s':>7} {'fit s':>7} {'mse':>10}"]
+    lines += [f"{r['input']:<22} {r['method']:<10} {r['joints']:>6} {str(r['valid']):>6} {r['rig_seconds']:>7.2f} {r['fit_seconds']:>7.2f} {r['mse']:>10.2e}" for r in figures["results"]]
+    lines.append(f"geometric rig of a {figures['geometric_large']['vertices']}-vertex mesh: {figures['geometric_large']['seconds']} s")
+    _emit(figures, as_json, "\n".join(lines))
+
+
+@main.command("rig")
+@click.argument("source")
+@click.option("--method", type=click.Choice(["geometric", "source", "unirig", "motion"]), default="geometric", show_default=True)
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Rig file (.npz).")
+@click.option("--export-glb", default=None, type=click.Path(dir_okay=False), help="Also write the rigged rest mesh as a skinned GLB.")
+@click.option("--frames", default="all", show_default=True, help="Frames the motion rigger may use.")
+@click.option("--json", "as_json", is_flag=True)
+def rig_command(source, method, out, export_glb, frames, as_json) -> None:
+    """Rig the first frame of a sequence or mesh (the motion rigger uses the whole sequence)."""
+    import time as _time
+
+    from ..tasks.export.gltf_writer import write_skinned_glb
+    from ..tasks.fit import load_sequence_and_rig
+    from ..tasks.ingest.base import SampleSpec
+    from ..tasks.rigging import validate_rig
+
+    start = _time.perf_counter()
+    sequence, rig = load_sequence_and_rig(source, method, SampleSpec(frames=_frames_option(frames)), require_animation=False)
+    seconds = _time.perf_counter() - start
+    rig.save(out)
+    if export_glb:
+        write_skinned_glb(export_glb, rig, sequence.faces, None, name=Path(source).stem)
+    problems = validate_rig(rig)
+    _emit({"method": method, "joints": rig.num_joints, "valid": not problems, "problems": problems, "seconds": seconds}, as_json, f"{method} rig: {rig.num_joints} joints, {'valid' if not problems else 'problems: ' + ', '.join(problems)} -> {out}")
+
+
 @main.command("fit")
 @click.argument("source")
 @click.option("--rig", "rig_method", type=click.Choice(["source", "geometric", "motion", "unirig"]), default="source", show_default=True, help="The file's own skin, or a rigger.")

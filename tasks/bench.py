@@ -10,6 +10,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from .export.gltf_writer import write_skinned_glb
 from .ingest.base import SampleSpec
 from .ingest.gltf import read_gltf
@@ -182,3 +184,34 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                 row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None
             rows.extend(per_input)
     return {"results": rows, "torch_threads": __import__("torch").get_num_threads(), "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
+
+
+def bench_rig(methods: list[str] = ["geometric", "motion", "source"], frames: int | None = None, large_vertices: int = 50000) -> dict:  # noqa: B006
+    """Rig quality (the stage-1 MSE each rig allows) per method and asset, and rigging time."""
+    from ..data_schemas.sequence import MeshSequence
+    from ..models.fitting import FitConfig, FitProblem, fit
+    from ..models.transforms import skin_rig
+    from .rigging import rig_mesh, validate_rig
+
+    assets = []
+    for kind, action in (("quadruped", "walk"), ("biped", "wave"), ("fish", "swim")):
+        creature = make_creature(kind, seed=0, vertices=3000)
+        motion = creature.motions[action]
+        sequence = MeshSequence(skin_rig(creature.rig, motion.world_transforms()), creature.faces, np.arange(motion.frames) / motion.fps)
+        assets.append((f"zoo:{creature.name}_{action}", sequence, creature.rig))
+    fox = _shared_fox()
+    if fox is not None:
+        result = read_gltf(fox, SampleSpec(clip="Survey", frames=frames))
+        assets.append(("Fox:Survey", result.sequence, result.rig))
+    rows = []
+    for label, sequence, file_rig in assets:
+        for method in methods:
+            start = time.perf_counter()
+            rig = rig_mesh(sequence.vertices[0], sequence.faces, method, sequence=sequence, file_rig=file_rig)
+            rig_seconds = time.perf_counter() - start
+            track = fit(FitProblem.from_sequence(sequence, rig), FitConfig())
+            rows.append({"input": label, "method": method, "joints": rig.num_joints, "valid": not validate_rig(rig), "rig_seconds": round(rig_seconds, 3), "fit_seconds": round(track.seconds, 3), "mse": track.mse})
+    big = make_creature("biped", seed=3, vertices=large_vertices)
+    start = time.perf_counter()
+    rig_mesh(big.rig.rest_vertices, big.faces, "geometric")
+    return {"results": rows, "geometric_large": {"vertices": big.num_vertices, "seconds": round(time.perf_counter() - start, 2)}}

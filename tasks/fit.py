@@ -15,7 +15,7 @@ from .ingest.pipeline import read_item
 from .ingest.sources import discover
 from .rigging import METHODS, rig_mesh
 
-def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "source", spec: SampleSpec = SampleSpec()) -> tuple[MeshSequence, Rig]:
+def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "source", spec: SampleSpec = SampleSpec(), require_animation: bool = True) -> tuple[MeshSequence, Rig]:
     """A mesh sequence and the rig to fit it with, from a canonical ``.npz`` or anything ingest reads.
 
     ``rig_method``: ``source`` (the file's own skin) or a rigger (``geometric``, ``motion``,
@@ -32,7 +32,7 @@ def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "sou
         items = discover(path)
         if len(items) != 1:
             raise InputError(path, f"fit takes one sequence; this source holds {len(items)}")
-        result, _, _, _ = read_item(items[0], spec)
+        result, _, _, _ = read_item(items[0], spec, require_animation)
         if result is None:
             raise InputError(path, "a skeleton-only source has no mesh to fit")
         sequence, file_rig = result.sequence, result.rig

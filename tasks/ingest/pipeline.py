@@ -104,8 +104,12 @@ def skin_with_motion(mesh_path: Path, bvh_path: Path, motion: SkeletonMotion) ->
     return sequence, bound
 
 
-def read_item(item: SourceItem, spec: SampleSpec) -> tuple[ReadResult | None, SkeletonMotion | None, str, int]:
-    """Read one work item: (mesh result or None for skeleton-only, ground-truth motion, reader, version)."""
+def read_item(item: SourceItem, spec: SampleSpec, require_animation: bool = True) -> tuple[ReadResult | None, SkeletonMotion | None, str, int]:
+    """Read one work item: (mesh result or None for skeleton-only, ground-truth motion, reader, version).
+
+    ``require_animation=False`` accepts static meshes (a lone OBJ/PLY, a glTF without clips) as one
+    frame: what rigging and animating a new mesh start from.
+    """
     source = Path(item.source)
     if item.missing_reason:
         raise InputError(source, item.missing_reason)
@@ -113,13 +117,22 @@ def read_item(item: SourceItem, spec: SampleSpec) -> tuple[ReadResult | None, Sk
     if item.kind in ("gltf", "diffusion4d"):
         from .gltf import read_gltf
 
-        result = read_gltf(source, spec)
+        result = read_gltf(source, spec, require_animation=require_animation)
         return result, result.motion, result.reader, result.reader_version
     if item.kind == "fbx":
         from .fbx import read_fbx
 
         result = read_fbx(source, spec)
         return result, result.motion, result.reader, result.reader_version
+    if item.kind == "mesh":
+        if require_animation:
+            raise InputError(source, "a single OBJ/PLY is a static mesh: give a folder of frames for a sequence")
+        from .meshseq import read_mesh_frame
+
+        vertices, faces = read_mesh_frame(source)
+        sequence = MeshSequence(vertices[None], faces, np.zeros(1))
+        sequence.check(source)
+        return ReadResult(sequence=sequence, reader="mesh", reader_version=1, fps=spec.fps), None, "mesh", 1
     if item.kind == "meshseq":
         from .meshseq import read_mesh_sequence
 

@@ -18,6 +18,8 @@ from pydantic import BaseModel
 from ...data_schemas.errors import InputError
 
 MESH_EXTENSIONS = {".glb": "gltf", ".gltf": "gltf", ".fbx": "fbx", ".bvh": "bvh", ".pc2": "meshseq", ".npz": "meshseq", ".npy": "meshseq"}
+# A lone OBJ/PLY is a static mesh (one frame): something to rig or animate, not a dataset sequence.
+STATIC_EXTENSIONS = {".obj": "mesh", ".ply": "mesh"}
 FRAME_EXTENSIONS = {".obj", ".ply"}
 TRUEBONES_MESH_EXTENSIONS = (".glb", ".gltf", ".fbx")
 
@@ -31,7 +33,7 @@ class SourceItem(BaseModel):
     """One sequence to ingest."""
 
     source: str  # the file (or frame folder) to read
-    kind: Literal["gltf", "fbx", "bvh", "meshseq", "truebones", "diffusion4d"]
+    kind: Literal["gltf", "fbx", "bvh", "meshseq", "mesh", "truebones", "diffusion4d"]
     dataset: str = "generic"
     category: str = ""
     action: str = ""
@@ -62,6 +64,8 @@ def detect_kind(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix in MESH_EXTENSIONS:
         return MESH_EXTENSIONS[suffix]
+    if suffix in STATIC_EXTENSIONS:
+        return STATIC_EXTENSIONS[suffix]
     if suffix == ".txt":
         return "diffusion4d"
     raise InputError(path, f"unsupported format {suffix or '(no extension)'!r}")
@@ -80,7 +84,7 @@ def discover(path: str | os.PathLike[str], kind: str = "auto", clip: str | None 
         return discover_truebones(path)
     if kind == "diffusion4d":
         return discover_diffusion4d(path, objaverse_cache, captions, download)
-    if kind in ("gltf", "fbx", "bvh", "meshseq"):
+    if kind in ("gltf", "fbx", "bvh", "meshseq", "mesh"):
         return [SourceItem(source=str(path), kind=kind, category=path.parent.name, action=path.stem, clip=clip)]
     raise InputError(path, f"unknown source kind {kind!r}")
 
