@@ -204,6 +204,38 @@ def fit_command(source, rig_method, solver, device, clip, fps, frames, out, as_j
     _emit(summary, as_json, " ".join(f"{k}={v}" for k, v in summary.items()))
 
 
+@main.command("server")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", type=int, default=4200, show_default=True, help="Sets PREFECT_SERVER_API_PORT, so the UI calls the right port.")
+@click.option("--database-url", default=None, help="postgresql+asyncpg://USER:PASSWORD@HOST:5432/DB (default $PREFECT_API_DATABASE_CONNECTION_URL, else SQLite).")
+@click.option("--home", type=click.Path(file_okay=False), default=None, help="PREFECT_HOME of the server.")
+@click.option("--ui-api-url", default=None, help="API URL as the browser reaches it (for a non-loopback --host).")
+def server(host, port, database_url, home, ui_api_url) -> None:
+    """Start a Prefect server (the dashboard) on 127.0.0.1 by default."""
+    from .server import start_server
+
+    sys.exit(start_server(host=host, port=port, database_url=database_url, foreground=True, home=home, ui_api_url=ui_api_url))
+
+
+@main.command("serve")
+@click.option("--source", required=True, type=click.Path(exists=True))
+@click.option("--data-root", required=True, type=click.Path(file_okay=False))
+@click.option("--cron", default="0 2 * * *", show_default=True)
+@click.option("--no-schedule", is_flag=True)
+@click.option("--timezone", default="UTC", show_default=True)
+@click.option("--runner", type=click.Choice(["threads", "processes", "dask"]), default=None)
+@click.option("--workers", type=int, default=None)
+@click.option("--dask-address", default=None)
+@click.option("--frames", type=int, default=None)
+@click.option("--limit", type=int, default=None, help="At most N runs at once.")
+@click.option("--no-training", is_flag=True)
+def serve(source, data_root, cron, no_schedule, timezone, runner, workers, dask_address, frames, limit, no_training) -> None:
+    """Serve the deployments (nightly dataset processing; training) against PREFECT_API_URL."""
+    from .deployments import serve_deployments
+
+    serve_deployments(str(Path(source).resolve()), str(Path(data_root).resolve()), None if no_schedule else cron, timezone, limit=limit, runner=runner, workers=workers, dask_address=dask_address, frames=frames, include_training=False if no_training else None)
+
+
 @main.group()
 def dataset() -> None:
     """Dataset processing: sources -> Parquet pseudo-skeleton shards (a Prefect flow)."""

@@ -140,7 +140,7 @@ def task_runner_for(params: DatasetRunParams):
     try:
         from prefect_dask import DaskTaskRunner
     except ImportError as exc:
-        raise InputError("--runner dask", "needs the 'prefect-dask' package: pip install -e '.[dask]'") from exc
+        raise InputError("--runner dask", "needs the 'prefect-dask' package (a dependency of skelgen4d: reinstall it)") from exc
     if params.dask_address:
         return DaskTaskRunner(address=params.dask_address)
     return DaskTaskRunner(cluster_kwargs={"n_workers": params.workers, "threads_per_worker": 1, "processes": True})

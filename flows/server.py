@@ -222,6 +222,30 @@ def running_server(port: int | None = None, database_url: str | None = None, hom
             owned_home.cleanup()
 
 
+def _drain_api_workers() -> None:
+    """Send the queued logs and events to the current server and stop their background workers.
+
+    They keep the client of the server they started with: left running, they would post to a
+    server that has gone (and retry at exit) or to the wrong one after a switch.
+    """
+    import inspect
+
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+    from prefect.utilities.asyncutils import run_coro_as_sync
+
+    async def drain() -> None:
+        for drain_all in (APILogWorker.drain_all, EventsWorker.drain_all):
+            result = drain_all(timeout=30, at_exit=False)
+            if inspect.isawaitable(result):
+                await result
+
+    try:
+        run_coro_as_sync(drain())
+    except Exception as exc:  # best effort: never hide the block's own outcome
+        print(f"warning: could not flush Prefect logs/events: {exc}", file=sys.stderr)
+
+
 @contextlib.contextmanager
 def use_server(url: str) -> Iterator[str]:
     """Send this process's flow runs (and its child processes', e.g. Dask workers) to ``url``."""
@@ -231,7 +255,10 @@ def use_server(url: str) -> Iterator[str]:
     os.environ["PREFECT_API_URL"] = url
     try:
         with temporary_settings({PREFECT_API_URL: url}):
-            yield url
+            try:
+                yield url
+            finally:
+                _drain_api_workers()
     finally:
         if previous is None:
             os.environ.pop("PREFECT_API_URL", None)
