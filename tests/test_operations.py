@@ -20,6 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -320,6 +321,33 @@ def test_dask_runner_reports_to_the_server(server, one_file, tmp_path):
     assert run.state_type.value == "COMPLETED"
     assert {t.name.rsplit("-", 1)[0] for t in tasks} >= {"discover", "process-sequence", "write-shards", "manifest-and-report"}
     assert all(t.state_type.value == "COMPLETED" for t in tasks)
+
+
+def test_dask_runner_gives_the_same_shards_as_threads(server, tiny_zoo, tmp_path):
+    """The same run on a local Dask cluster (2 worker processes) writes the same shard rows."""
+    pytest.importorskip("prefect_dask")
+    import pyarrow.parquet as pq
+
+    from skelgen4d.tasks.dataset import current_shards
+
+    source = tmp_path / "src"
+    source.mkdir()
+    for glb in sorted((tiny_zoo / "gltf").glob("*.glb"))[:3]:
+        shutil.copy(glb, source)
+    tables = {}
+    for runner in ("threads", "dask"):
+        summary = _run_flow(server, source=str(source), data_root=str(tmp_path / runner), runner=runner, rig="source")
+        assert summary.succeeded == 3
+        rows = [r for shard in current_shards(tmp_path / runner) for r in pq.read_table(shard).to_pylist()]
+        tables[runner] = {r["id"]: r for r in rows}
+    assert tables["threads"].keys() == tables["dask"].keys()
+    # Same rows; numbers equal up to BLAS summation order (Dask workers run one BLAS thread each).
+    for seq_id, row in tables["threads"].items():
+        other = tables["dask"][seq_id]
+        assert {k: v for k, v in row.items() if k not in ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")} == {k: v for k, v in other.items() if k not in ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")}
+        np.testing.assert_allclose(np.array(row["global_positions"]), np.array(other["global_positions"]), atol=1e-6)
+        np.testing.assert_allclose(np.array(row["poses"]), np.array(other["poses"]), atol=1e-4)
+        assert row["mse"] < 1e-12 and other["mse"] < 1e-12
 
 
 # --- PostgreSQL ---------------------------------------------------------------------------------
