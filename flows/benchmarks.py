@@ -43,13 +43,13 @@ class _MemorySampler:
         return {"start_mb": round(mb[0], 1), "peak_mb": round(max(mb), 1), "first_quarter_mean_mb": round(sum(mb[:quarter]) / quarter, 1), "last_quarter_mean_mb": round(sum(mb[-quarter:]) / quarter, 1)}
 
 
-def bench_dataset(sequences: int = 1000, workers: int = 2, frames: int = 24, vertices: int = 300, keep: str | None = None) -> dict:
+def bench_dataset(sequences: int = 1000, workers: int = 2, frames: int = 24, vertices: int = 300, keep: str | None = None, rig: str = "source") -> dict:
     """A zoo of about ``sequences`` sequences: a plain loop, the flow, and the flow again (cached)."""
     tmp = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="skelgen4d-bench-"))
     try:
         per_creature = 7  # about 3.6 actions, each as a GLB and as a Truebones BVH
         manifest = write_zoo(tmp / "zoo", seed=0, count=max(1, round(sequences / per_creature)), vertices=vertices)
-        params = DatasetRunParams(source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers)
+        params = DatasetRunParams(source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers, rig=rig)
         items, _ = _discover_items(params)
         config = params.stage_config()
         start = time.perf_counter()

@@ -295,6 +295,39 @@ def export_command(sequence_id, data_root, glb, bvh, as_json) -> None:
     _emit(result, as_json, " ".join(f"{k}={v}" for k, v in result.items()))
 
 
+@main.group("eval")
+def eval_group() -> None:
+    """Evaluation of generated motions."""
+
+
+@eval_group.command("anytop")
+@click.option("--gt", required=True, type=click.Path(exists=True), help="Folder of .npy (F, J, 3) motions, or a shards folder / data root.")
+@click.option("--gen", required=True, type=click.Path(exists=True, file_okay=False), help="Folder of generated .npy (F, J, 3) motions.")
+@click.option("--parents", "parents_file", type=click.Path(exists=True, dir_okay=False), default=None, help="(J,) parents .npy for every character (needed unless --raw or --gt is shards).")
+@click.option("--raw", is_flag=True, help="Skip AnyTop's skeleton normalisation.")
+@click.option("--repetitions", type=int, default=10, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def eval_anytop(gt, gen, parents_file, raw, repetitions, seed, as_json) -> None:
+    """AnyTop's Coverage, Local/Global/Inter Diversity and Intra Diversity Difference."""
+    import numpy as np
+
+    from ..tasks.evaluation import anytop_metrics, load_motion_dir, motions_from_shards
+
+    gt_path = Path(gt)
+    if gt_path.is_dir() and (any(gt_path.glob("*.parquet")) or (gt_path / "shards").is_dir()):
+        gt_motions, parents = motions_from_shards(gt_path / "shards" if (gt_path / "shards").is_dir() else gt_path)
+    else:
+        gt_motions, parents = load_motion_dir(gt_path), {}
+    gen_motions = load_motion_dir(gen)
+    if parents_file:
+        shared = np.load(parents_file)
+        parents = {name: shared for name in set(gt_motions) | set(gen_motions)}
+    metrics = anytop_metrics(gt_motions, gen_motions, parents or None, raw=raw, repetitions=repetitions, seed=seed)
+    keys = ("coverage", "local_diversity", "global_diversity", "inter_diversity", "intra_diversity_diff")
+    _emit(metrics, as_json, "  ".join(f"{k}={metrics[k]:.4g}" for k in keys))
+
+
 @main.group("edit")
 def edit_group() -> None:
     """Edit motions in skeleton space (BVH or motion .npz in, BVH or .npz out; bone lengths kept)."""
