@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 import torch
 
@@ -330,6 +331,20 @@ def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -
     return a, g, energy
 
 
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve the damped (symmetric positive definite) systems a (T, n, n) x = b (T, n).
+
+    A Cholesky per frame: numpy's batched ``solve`` was 25x slower on these sizes here.
+    """
+    out = np.empty_like(b)
+    for t in range(a.shape[0]):
+        try:
+            out[t] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(a[t], check_finite=False), b[t], check_finite=False)
+        except np.linalg.LinAlgError:  # not positive definite (a bone with no support): least squares
+            out[t] = np.linalg.lstsq(a[t], b[t], rcond=None)[0]
+    return out
+
+
 def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Apply world twists (T, J, 6) = (omega, u) to the bones, rotating about each bone's centroid.
 
@@ -361,7 +376,7 @@ def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarra
         diag = np.einsum("tii->ti", a)
         damp = lam[idx, None] * np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True))
         a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += damp
-        step = -np.linalg.solve(a, g[..., None])[..., 0].reshape(len(idx), -1, 6)
+        step = -_solve_spd(a, g).reshape(len(idx), -1, 6)
         new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)
         new_energy = _subset(moments, idx).energy(new_rot, new_trans)
         better = new_energy < energy
