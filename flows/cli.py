@@ -117,12 +117,13 @@ def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
 @click.option("--solvers", default="fast,adam-paper", show_default=True, help="Comma-separated: fast, adam-paper, lstsq, anneal.")
 @click.option("--large", is_flag=True, help="Add a 20k-vertex, 64-joint, 100-frame zoo sequence (fast solver only).")
 @click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
+@click.option("--rig", type=click.Choice(["source", "geometric", "motion"]), default="source", show_default=True)
 @click.option("--json", "as_json", is_flag=True)
-def bench_fit(sources, solvers, large, device, as_json) -> None:
+def bench_fit(sources, solvers, large, device, rig, as_json) -> None:
     """Fitting solvers side by side: seconds, frames/s, MSE and speed-up against adam-paper."""
     from ..tasks.bench import bench_fit as run_bench
 
-    figures = run_bench(list(sources), [s.strip() for s in solvers.split(",") if s.strip()], large=large, device=device)
+    figures = run_bench(list(sources), [s.strip() for s in solvers.split(",") if s.strip()], large=large, device=device, rig=rig)
     lines = [f"{'input':<36} {'solver':<11} {'frames':>6} {'seconds':>9} {'frames/s':>9} {'mse':>10} {'x adam':>7}"]
     for r in figures["results"]:
         lines.append(f"{r['input']:<36} {r['solver']:<11} {r['frames']:>6} {r['seconds']:>9.3f} {r['frames_per_second']:>9.1f} {r['mse']:>10.2e} {r['speedup_vs_adam_paper'] or '':>7}")

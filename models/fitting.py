@@ -374,7 +374,10 @@ def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarra
             break
         a, g, energy = normal_equations(_subset(moments, idx), rot[idx], trans[idx])
         diag = np.einsum("tii->ti", a)
-        damp = lam[idx, None] * np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True))
+        # Bones that move no vertex have all-zero rows: pin them (unit diagonal, zero gradient) so
+        # the system stays positive definite and their step is zero.
+        unsupported = diag <= 1e-12 * diag.max(axis=1, keepdims=True)
+        damp = lam[idx, None] * diag + unsupported
         a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += damp
         step = -_solve_spd(a, g).reshape(len(idx), -1, 6)
         new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)

@@ -82,21 +82,25 @@ def _shared_fox() -> Path | None:
     return fox if fox.exists() else None
 
 
-def default_fit_inputs(tmp: Path) -> list[tuple[str, object]]:
-    """(label, FitProblem) pairs: Fox's three clips (when ../shared is there) and one zoo creature."""
+def default_fit_inputs(tmp: Path, rig: str = "source") -> list[tuple[str, object]]:
+    """(label, FitProblem) pairs: Fox's three clips (when ../shared is there) and one zoo creature,
+    fitted with the file's own rig or with a rigger's rig of the first frame."""
     from ..models.fitting import FitProblem
+    from .rigging import rig_mesh
+
+    def problem(result):
+        chosen = rig_mesh(result.sequence.vertices[0], result.sequence.faces, rig, sequence=result.sequence, file_rig=result.rig)
+        return FitProblem.from_sequence(result.sequence, chosen)
 
     inputs = []
     fox = _shared_fox()
     if fox is not None:
         for clip in ("Survey", "Walk", "Run"):
-            result = read_gltf(fox, SampleSpec(clip=clip, frames=None))
-            inputs.append((f"Fox:{clip}", FitProblem.from_sequence(result.sequence, result.rig)))
+            inputs.append((f"Fox:{clip}", problem(read_gltf(fox, SampleSpec(clip=clip, frames=None)))))
     creature = make_creature("quadruped", seed=1, vertices=3000, joints=30)
     glb = tmp / "zoo_dog.glb"
     write_skinned_glb(glb, creature.rig, creature.faces, creature.motions["walk"])
-    result = read_gltf(glb, SampleSpec(frames=None))
-    inputs.append(("zoo:Dog_walk", FitProblem.from_sequence(result.sequence, result.rig)))
+    inputs.append(("zoo:Dog_walk", problem(read_gltf(glb, SampleSpec(frames=None)))))
     return inputs
 
 
@@ -152,7 +156,7 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 200, max_
     return {"seconds": solve_seconds, "mse": mse, "sweeps": sweeps}
 
 
-def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu") -> dict:
+def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu", rig: str = "source") -> dict:
     """Solvers side by side on the same inputs in one process; speed-ups against adam-paper."""
     from ..models.fitting import FitConfig, FitProblem, fit
     from .fit import load_sequence_and_rig
@@ -162,10 +166,10 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
         if sources:
             inputs = []
             for source in sources:
-                sequence, rig = load_sequence_and_rig(source, "source", SampleSpec(frames=None))
-                inputs.append((source, FitProblem.from_sequence(sequence, rig, source)))
+                sequence, chosen = load_sequence_and_rig(source, rig, SampleSpec(frames=None))
+                inputs.append((source, FitProblem.from_sequence(sequence, chosen, source)))
         else:
-            inputs = default_fit_inputs(Path(tmp))
+            inputs = default_fit_inputs(Path(tmp), rig)
         if large:
             inputs.append(large_fit_input())
         for label, problem in inputs:
@@ -176,14 +180,14 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                 track = fit(problem, FitConfig(solver=solver, device=device))
                 per_input.append({"input": label, "solver": solver, "frames": track.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(track.seconds, 4), "frames_per_second": round(track.frames / track.seconds, 2), "mse": track.mse, "max_vertex_error": track.max_vertex_error})
             fast = next((r for r in per_input if r["solver"] == "fast"), None)
-            dem = dem_bones_transforms(problem, target_mse=max(fast["mse"], 1e-10) if fast else 1e-10) if not (large and label == inputs[-1][0]) else None
+            dem = None if rig != "source" else dem_bones_transforms(problem, target_mse=max(fast["mse"], 1e-10) if fast else 1e-10) if not (large and label == inputs[-1][0]) else None
             if dem is not None:
                 per_input.append({"input": label, "solver": f"dem-bones({dem['sweeps']} sweeps)", "frames": problem.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(dem["seconds"], 4), "frames_per_second": round(problem.frames / dem["seconds"], 2), "mse": dem["mse"], "max_vertex_error": None})
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:
                 row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None
             rows.extend(per_input)
-    return {"results": rows, "torch_threads": __import__("torch").get_num_threads(), "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
+    return {"rig": rig, "results": rows, "torch_threads": __import__("torch").get_num_threads(), "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
 
 
 def bench_rig(methods: list[str] = ["geometric", "motion", "source"], frames: int | None = None, large_vertices: int = 50000) -> dict:  # noqa: B006
