@@ -1,0 +1,200 @@
+"""Autoregressive latent motion transformer (SkelGen4D stage 2, DESIGN.md section 1).
+
+Tokens ``[c_text, z_1, ..., z_{T-1}]`` (``c_text = psi(text embedding)``) pass through pre-LN blocks
+with a causal mask,
+
+    f  = SelfAttn(LN(z)) + z
+    z' = FFN(LN(f)) + f
+
+and the output at position ``t`` predicts ``z_{t+1}`` (position 0, the text token, predicts
+``z_1``). The head predicts a change: ``z^_{t+1} = z_t + head(h_t)`` (``residual=True``), the
+same function class, but the untrained model already starts at "repeat the last frame".
+
+Latents are the frozen AE's ``z_t`` standardised with the training set's mean/std (stored with
+the checkpoint), so one shared ``sigma`` is meaningful across dimensions: the Gaussian policy of
+Motion-GRPO and the sampling temperature both act in this space.
+
+Positions are learned and relative to the window's first frame; training uses random windows, so
+generation beyond ``block_size`` simply slides the window (text token + the last frames).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class MotionTransformerConfig:
+    latent_dim: int = 128  # D, the AE's latent size
+    text_dim: int = 384  # C, the text encoder's embedding size
+    block_size: int = 64  # tokens: text + up to block_size - 1 latents
+    n_layer: int = 3
+    n_head: int = 4
+    n_embd: int = 128
+    dropout: float = 0.0
+    residual: bool = True
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, c: MotionTransformerConfig):
+        super().__init__()
+        assert c.n_embd % c.n_head == 0
+        self.qkv = nn.Linear(c.n_embd, 3 * c.n_embd)
+        self.proj = nn.Linear(c.n_embd, c.n_embd)
+        self.n_head, self.dropout = c.n_head, c.dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(y.transpose(1, 2).contiguous().view(B, T, C))
+
+
+class Block(nn.Module):
+    def __init__(self, c: MotionTransformerConfig):
+        super().__init__()
+        self.ln_1, self.attn = nn.LayerNorm(c.n_embd), CausalSelfAttention(c)
+        self.ln_2 = nn.LayerNorm(c.n_embd)
+        self.ffn = nn.Sequential(nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(), nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        f = self.attn(self.ln_1(z)) + z
+        return self.ffn(self.ln_2(f)) + f
+
+
+class MotionTransformer(nn.Module):
+    def __init__(self, config: MotionTransformerConfig):
+        super().__init__()
+        self.config = c = config
+        self.psi = nn.Linear(c.text_dim, c.n_embd)  # c_text = psi(CLIP(c))
+        self.z_in = nn.Linear(c.latent_dim, c.n_embd)
+        self.wpe = nn.Embedding(c.block_size, c.n_embd)
+        self.blocks = nn.ModuleList([Block(c) for _ in range(c.n_layer)])
+        self.ln_f = nn.LayerNorm(c.n_embd)
+        self.head = nn.Linear(c.n_embd, c.latent_dim)
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
+            if name.endswith("attn.proj.weight") or name.endswith("ffn.2.weight"):
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
+        nn.init.zeros_(self.head.weight)  # start exactly at "repeat the last latent"
+        nn.init.zeros_(self.head.bias)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+
+    def forward(self, text: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced predictions.
+
+        text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T
+        returns z_hat : (B, T, D), z_hat[:, t] predicts z[:, t] from text and z[:, :t]
+        """
+        B, T, D = z.shape
+        if T > self.config.block_size:
+            raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
+        tokens = torch.cat([self.psi(text).unsqueeze(1), self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
+        x = tokens + self.wpe(torch.arange(T, device=z.device))
+        for block in self.blocks:
+            x = block(x)
+        delta = self.head(self.ln_f(x))  # (B, T, D)
+        if not self.config.residual:
+            return delta
+        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
+        return prev + delta
+
+    def next_mean(self, text: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+        """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D)."""
+        window = history[:, -(self.config.block_size - 1) :]
+        # Append a dummy slot: forward() predicts frame k from frames < k, so the last output is the next frame.
+        padded = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)
+        return self.forward(text, padded)[:, -1]
+
+    @torch.no_grad()
+    def rollout(
+        self,
+        text: torch.Tensor,
+        context: torch.Tensor,
+        steps: int,
+        sigma: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample ``steps`` latents after ``context`` (B, t0, D): z ~ N(mu, sigma^2 I), sigma 0 = greedy.
+
+        returns (latents (B, t0 + steps, D), means (B, steps, D)); the window slides past block_size.
+        """
+        z, means = context, []
+        for _ in range(steps):
+            mu = self.next_mean(text, z)
+            noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
+            z = torch.cat([z, (mu + sigma * noise).unsqueeze(1)], dim=1)
+            means.append(mu)
+        return z, torch.stack(means, dim=1) if means else context[:, :0]
+
+
+def latent_losses(model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, time_mask: torch.Tensor, z_in: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (z_hat (B, T, D), L_feat): MSE to the frozen encoder's latents over valid frames (mean over D).
+
+    ``z_in`` (default ``z``) is what the model reads as history, e.g. a noised copy: predicting the
+    clean next latent from a perturbed past teaches the rollout to pull back instead of drifting.
+    """
+    z_hat = model(text, z if z_in is None else z_in)
+    w = time_mask.float().unsqueeze(-1)  # (B, T, 1)
+    feat = ((z_hat.float() - z.float()).pow(2) * w).sum() / (w.sum().clamp(min=1) * z.shape[-1])
+    return z_hat, feat
+
+
+@torch.no_grad()
+def generate_motion(
+    model: MotionTransformer,
+    ae,
+    text: torch.Tensor,
+    first_pose: torch.Tensor,
+    parents: torch.Tensor,
+    depth: torch.Tensor,
+    frames: int,
+    pose_mean: torch.Tensor,
+    pose_std: torch.Tensor,
+    latent_mean: torch.Tensor,
+    latent_std: torch.Tensor,
+    temperature: float = 0.0,
+    sigma: float = 1.0,
+    seed: int = 0,
+    samples: int = 1,
+    keep_first: bool = True,
+) -> torch.Tensor:
+    """Roll out ``P_2..P_T`` from ``P_1`` and a prompt embedding.
+
+    text (C,); first_pose (J, 6) raw (un-normalised); parents, depth (J,) long; pose_mean/std (6,);
+    latent_mean/std (D,). Sampling: ``z_t ~ N(mu_theta, (temperature * sigma)^2)`` in the
+    standardised latent space (``sigma``: the policy's shared std), seeded; temperature 0 = greedy.
+    Any ``frames``: the context window slides beyond ``block_size``.
+
+    returns (samples, frames, J, 6) raw poses; frame 1 is ``first_pose`` itself when ``keep_first``
+    (else its auto-encoded reconstruction).
+    """
+    device = next(model.parameters()).device
+    mask = torch.ones(first_pose.shape[0], dtype=torch.bool, device=device)
+    code = ae.code(parents.to(device), depth.to(device), mask)  # (J, E)
+    p1 = (first_pose.to(device) - pose_mean) / pose_std
+    z1 = (ae.encode(p1, code, mask) - latent_mean) / latent_std  # (D,)
+    gen = torch.Generator(device=device).manual_seed(int(seed))
+    ctx = z1.expand(samples, 1, -1)
+    z, _ = model.rollout(text.to(device).expand(samples, -1), ctx, frames - 1, sigma=temperature * sigma, generator=gen)
+    poses = ae.decode(z * latent_std + latent_mean, code, mask) * pose_std + pose_mean  # (S, T, J, 6)
+    if keep_first:
+        poses[:, 0] = first_pose.to(device)
+    return poses

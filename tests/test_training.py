@@ -1,0 +1,369 @@
+"""Stage-2 training: loader, masks, rewards, trainers (overfit, resume), generation, the Prefect flow.
+
+Everything runs on zoo shards built here from the procedural zoo's true motions, with tiny
+models; the figures the method is judged by come from ``run_training`` with its defaults.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from skelgen4d.models.grpo import GRPOConfig, RewardConfig, gaussian_kl, gaussian_log_prob, group_advantages, grpo_loss, motion_rewards
+from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
+from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
+from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
+from skelgen4d.models.text_encoders import CachedTextEncoder, ClipTextEncoder, HashingTextEncoder, make_text_encoder
+from skelgen4d.tasks import training as T
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+
+TINY_AE = SkeletonAEConfig(latent_dim=16, hidden=32, enc_layers=2, dec_layers=2, pos_freqs=4)
+TINY_TF = MotionTransformerConfig(block_size=32, n_layer=1, n_head=2, n_embd=32)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One intra-op thread: small models gain nothing from more, and a busy machine loses a lot."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def small_shards(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("small_shards")
+    T.write_zoo_shards(folder, seed=1, count=5, vertices=300, rows_per_file=8)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("shards")
+    T.write_zoo_shards(folder, seed=0, count=10, vertices=300, rows_per_file=8, failed=2)
+    return folder
+
+
+def tiny_ae_config(steps: int = 8, **kw) -> T.AETrainConfig:
+    return T.AETrainConfig(model=TINY_AE, steps=steps, batch_size=4, frames_per_step=32, warmup=2, eval_every=10**9, ckpt_every=3, log_every=1, **kw)
+
+
+def tiny_tf_config(steps: int = 6, **kw) -> T.TransformerTrainConfig:
+    return T.TransformerTrainConfig(model=TINY_TF, text_encoder="hash", steps=steps, batch_size=4, crop=16, recon_frames=32, warmup=2, eval_every=10**9, ckpt_every=3, log_every=1, **kw)
+
+
+def tiny_grpo_config(steps: int = 4, **kw) -> T.GRPOTrainConfig:
+    return T.GRPOTrainConfig(grpo=GRPOConfig(group_size=4), steps=steps, conditions=2, horizon=8, eval_samples=2, warmup=1, ckpt_every=2, log_every=1, **kw)
+
+
+quiet = lambda _msg: None  # noqa: E731
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def test_loader_filters_splits_and_pads(shards: Path) -> None:
+    files = T.shard_files(shards)
+    assert len(files) >= 4  # several fragments: streaming crosses files
+    train, val, every = (T.ShardStream(files, s) for s in ("train", "val", "all"))
+    train_ids, val_ids, all_ids = set(train.ids()), set(val.ids()), set(every.ids())
+    assert train_ids and val_ids and not train_ids & val_ids and train_ids | val_ids == all_ids
+    assert not any("failed" in i for i in all_ids)  # success == False rows never appear
+    assert all(T.split_of(i, 0.2) == "val" for i in val_ids)
+    # The same rows, whatever the order: shuffled epochs are permutations, and a function of (seed, epoch).
+    order = [r.id for r in train.sequences(seed=3, epoch=1)]
+    assert sorted(order) == sorted(train_ids) and order == [r.id for r in train.sequences(seed=3, epoch=1)]
+    assert order != [r.id for r in train.sequences(seed=3, epoch=2)]
+
+    recs = list(every.sequences())[:3]
+    batch = T.collate(recs)
+    B, Tmax = 3, max(r.frames for r in recs)
+    assert batch.poses.shape == (B, Tmax, 96, 6) and batch.positions.shape == (B, Tmax, 96, 3)
+    for b, r in enumerate(recs):
+        assert batch.joint_mask[b].sum() == r.joints and batch.time_mask[b].sum() == r.frames
+        assert torch.all(batch.poses[b, r.frames :] == 0) and torch.all(batch.poses[b, :, r.joints :] == 0)
+        assert torch.all(batch.parents[b, r.joints :] == -1)
+    assert batch.trimmed().poses.shape[2] == max(r.joints for r in recs)
+
+    stats = T.compute_pose_stats(train)
+    assert stats.mean.shape == (6,) and np.all(stats.std > 0) and stats.slot_mean.shape == (96, 6)
+
+    fingerprint = T.shards_fingerprint(files)
+    assert fingerprint == T.shards_fingerprint(list(reversed(files)))
+    os.utime(files[0], ns=(time.time_ns(), time.time_ns() + 10**9))
+    assert T.shards_fingerprint(files) != fingerprint
+
+
+def test_batch_stream_resume_replays_the_same_batches(shards: Path) -> None:
+    stream = T.ShardStream(T.shard_files(shards), "train")
+    full = [(s, b.ids, b.poses) for _, (s, b) in zip(range(9), T.batch_stream(stream, 5, seed=1, crop=12))]
+    resumed = [(s, b.ids, b.poses) for _, (s, b) in zip(range(5), T.batch_stream(stream, 5, seed=1, start_step=4, crop=12))]
+    assert [s for s, _, _ in full] == list(range(1, 10)) and [s for s, _, _ in resumed] == list(range(5, 10))
+    for (s, ids, poses), (s2, ids2, poses2) in zip(full[4:], resumed):
+        assert ids == ids2 and torch.equal(poses, poses2)  # same rows, same random crops
+    assert len({tuple(ids) for _, ids, _ in full}) > 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Masks
+
+
+def test_padded_joints_and_frames_never_change_outputs(shards: Path) -> None:
+    torch.manual_seed(0)
+    recs = list(T.ShardStream(T.shard_files(shards), "all").sequences())[:3]
+    batch = T.collate(recs)
+    ae = SkeletonAE(replace(TINY_AE, latent_dim=24)).eval()
+    mask = batch.joint_mask[:, None] & batch.time_mask[:, :, None]  # (B, T, J)
+
+    def run(poses, parents, depth):
+        code = ae.code(parents, depth, batch.joint_mask)[:, None]
+        z = ae.encode(poses, code, mask)
+        return z, ae.decode(z, code, mask)
+
+    z0, rec0 = run(batch.poses, batch.parents, batch.depth)
+    pad = ~batch.joint_mask  # (B, J)
+    noisy = torch.where(pad[:, None, :, None], torch.randn_like(batch.poses) * 100, batch.poses)
+    noisy = torch.where(pad[:, None, :, None] & (torch.rand_like(batch.poses) < 0.01), torch.full_like(batch.poses, float("nan")), noisy)
+    parents = torch.where(pad, torch.randint(0, 5, batch.parents.shape), batch.parents)
+    depth = torch.where(pad, torch.randint(0, 9, batch.depth.shape), batch.depth)
+    z1, rec1 = run(noisy, parents, depth)
+    valid = batch.time_mask
+    assert torch.equal(z0[valid], z1[valid])
+    assert torch.equal(rec0, rec1) and torch.all(rec1[~mask] == 0)
+    loss0 = masked_pose_mse(rec0, batch.poses, mask)
+    assert torch.equal(loss0, masked_pose_mse(rec1, noisy, mask))
+
+    # Trimming the padding to the batch's joint count is exact up to summation order.
+    trimmed = batch.trimmed()
+    J = trimmed.poses.shape[2]
+    code_t = ae.code(trimmed.parents, trimmed.depth, trimmed.joint_mask)[:, None]
+    torch.testing.assert_close(ae.encode(trimmed.poses, code_t, mask[..., :J]), z0, rtol=1e-5, atol=1e-6)
+
+    # Time padding: causal attention keeps frames after a sequence's end out of its predictions.
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=24, text_dim=8, block_size=64)).eval()
+    text = torch.randn(3, 8)
+    out0 = tf(text, z0)
+    z_pad = torch.where(valid[..., None], z0, torch.randn_like(z0) * 50)
+    out1 = tf(text, z_pad)
+    for b, r in enumerate(recs):
+        assert torch.equal(out0[b, : r.frames], out1[b, : r.frames])
+
+
+# ---------------------------------------------------------------------------------------------
+# Rewards and the GRPO loss
+
+
+def _chain_motion(frames: int = 30, joints: int = 5, amplitude: float = 0.4) -> tuple[torch.Tensor, np.ndarray]:
+    """A planar chain swinging sinusoidally: rigid by construction (FK of local rotations)."""
+    parents = np.arange(joints) - 1
+    t = torch.arange(frames, dtype=torch.float64)
+    pose = torch.zeros(frames, joints, 6, dtype=torch.float64)
+    pose[:, :, 0] = amplitude * torch.sin(2 * torch.pi * t / 30)[:, None]
+    pose[:, 1:, 4] = 0.2  # bone offsets along +y
+    pose[:, 0, 5] = 0.01 * t  # root walks forward
+    x = forward_kinematics(pose_to_local(pose), parents)[..., :3, 3]
+    return x, parents
+
+
+def test_rewards_rank_hand_made_motions() -> None:
+    config = RewardConfig(delta=0.05, gamma=0.5, tau=0.05, eps=1e-6, r_min=-1.0, l_smooth=1.0, l_dyn=1.0, l_bone=1.0)
+    smooth, parents = _chain_motion()
+    static = smooth[:1].expand_as(smooth).clone()
+    jitter = smooth + 0.03 * torch.randn(smooth.shape, generator=torch.Generator().manual_seed(0), dtype=smooth.dtype)
+    stretched = smooth.clone()
+    grow = 1 + 0.5 * torch.linspace(0, 1, smooth.shape[0], dtype=smooth.dtype)[:, None, None]
+    stretched[:, 1:] = smooth[:, :1] + (smooth[:, 1:] - smooth[:, :1]) * grow  # bones lengthen up to 1.5x
+    r = {name: motion_rewards(x[None], parents, config) for name, x in [("smooth", smooth), ("static", static), ("jitter", jitter), ("stretched", stretched)]}
+
+    # Static: no acceleration, no bone change, but below delta so the dynamics penalty applies.
+    assert float(r["static"]["smooth"]) == 0.0 and float(r["static"]["bone"]) == 0.0
+    assert float(r["static"]["dyn_raw"]) == 0.0 and float(r["static"]["dyn"]) == pytest.approx(-config.gamma)
+    # Smooth rigid motion: above delta (no penalty), exact bone consistency.
+    assert float(r["smooth"]["dyn"]) == float(r["smooth"]["dyn_raw"]) > config.delta
+    assert float(r["smooth"]["bone"]) == 0.0
+    # Jitter: far worse smoothness; stretched bones: a bone penalty, clipped at r_min at most.
+    assert float(r["jitter"]["smooth"]) < 5 * float(r["smooth"]["smooth"]) < 0
+    assert config.r_min <= float(r["stretched"]["bone"]) < -1e-3
+    assert float(r["static"]["total"]) == pytest.approx(-config.gamma)
+    assert float(r["static"]["total"]) < float(r["smooth"]["total"])
+
+    # The formulas by hand on a 2-joint, 4-frame case.
+    x = torch.tensor([[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1.2, 0]], [[3, 0, 0], [3, 1, 0]], [[3, 0, 0], [3, 1, 0]]], dtype=torch.float64)[None]
+    c = RewardConfig(delta=10.0, gamma=0.25, tau=0.1, eps=0.0, r_min=-0.5, l_smooth=2.0, l_dyn=3.0, l_bone=5.0)
+    got = motion_rewards(x, np.array([-1, 0]), c)
+    v = x[0, 1:] - x[0, :-1]
+    a = v[1:] - v[:-1]
+    smooth_ref = -a.norm(dim=-1).mean()
+    dyn_raw = v.reshape(3, -1).norm(dim=-1).mean()
+    e = ((x[0, :, 1] - x[0, :, 0]).norm(dim=-1) - 1.0).abs() / 1.0
+    bone_raw = -((e - 0.1).clamp(min=0) ** 2).mean()
+    assert float(got["smooth"]) == pytest.approx(float(smooth_ref))
+    assert float(got["dyn"]) == pytest.approx(float(dyn_raw) - 0.25)  # below delta = 10
+    assert float(got["bone_raw"]) == pytest.approx(float(bone_raw)) and float(got["bone"]) == pytest.approx(max(float(bone_raw), -0.5))
+    assert float(got["total"]) == pytest.approx(2 * float(smooth_ref) + 3 * (float(dyn_raw) - 0.25) + 5 * float(got["bone"]))
+
+
+def test_grpo_advantages_kl_and_loss_direction() -> None:
+    r = torch.tensor([[1.0, 2.0, 3.0, 6.0]])
+    a = group_advantages(r, eps=1e-4)
+    assert float(a.mean()) == pytest.approx(0.0, abs=1e-6) and float(a.std(unbiased=False)) == pytest.approx(1.0, abs=1e-3)
+    mu, mu_ref = torch.zeros(1, 3, 4), torch.ones(1, 3, 4)
+    assert float(gaussian_kl(mu, mu_ref, 0.5)) == pytest.approx(3 * 4 / (2 * 0.25))
+    # Log-probs sum over steps; the best sample's likelihood rises under gradient descent on the loss.
+    z = torch.randn(1, 4, 3, 2)
+    mean = torch.zeros(1, 4, 3, 2, requires_grad=True)
+    logp = gaussian_log_prob(z.view(4, 3, 2), mean.view(4, 3, 2), 0.3).view(1, 4, 3)
+    loss = grpo_loss(logp, a, torch.zeros(1, 4), beta=0.1)
+    loss.backward()
+    with torch.no_grad():
+        stepped = mean - 0.01 * mean.grad
+    before = gaussian_log_prob(z[0, 3], mean[0, 3].detach(), 0.3).sum()
+    after = gaussian_log_prob(z[0, 3], stepped[0, 3], 0.3).sum()
+    assert after > before
+    # The clipped form has the same gradient at ratio 1.
+    mean.grad = None
+    logp = gaussian_log_prob(z.view(4, 3, 2), mean.view(4, 3, 2), 0.3).view(1, 4, 3)
+    grpo_loss(logp, a, torch.zeros(1, 4), 0.1, logp.detach(), clip_eps=0.2).backward()
+    torch.testing.assert_close(mean.grad, (stepped - mean).detach() / -0.01)
+
+
+# ---------------------------------------------------------------------------------------------
+# Trainers
+
+
+def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from skelgen4d.data_schemas.shards import rows_to_table
+
+    rows = [r for r in T.zoo_rows(seed=0, count=1, vertices=300) if r["action"] in ("walk", "wag")]  # 2 dog sequences
+    pq.write_table(rows_to_table(rows), tmp_path / "part-00000.parquet", compression="zstd")
+    files = T.shard_files(tmp_path)
+    model = replace(TINY_AE, hidden=64, latent_dim=32)
+    ae = T.train_ae(files, tmp_path / "out", replace(tiny_ae_config(150), model=model, batch_size=2, frames_per_step=64, lr=5e-3, root_shift=0.0, val_fraction=0.0), device="cpu", log=quiet)
+    losses = [r["loss"] for r in json.loads(Path(ae["files"]["json"]).read_text())["history"] if "loss" in r]
+    assert np.mean(losses[-5:]) < 0.3 * np.mean(losses[:5])
+    tf = T.train_transformer(files, ae["checkpoint"], tmp_path / "out", replace(tiny_tf_config(40), batch_size=2, lr=3e-3, val_fraction=0.0), device="cpu", log=quiet)
+    history = json.loads(Path(tf["files"]["json"]).read_text())["history"]
+    for key, factor in (("feat", 0.5), ("loss", 0.8)):  # the total includes L_recon, floored by the AE's own error
+        values = [r[key] for r in history if key in r]
+        assert np.mean(values[-5:]) < factor * np.mean(values[:5]), key
+    assert Path(tf["files"]["png"]).stat().st_size > 1000 and Path(tf["files"]["csv"]).read_text().startswith("step")
+
+
+def _same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def _history(state: dict) -> list[dict]:
+    return [{k: v for k, v in row.items()} for row in state["history"]]
+
+
+def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path: Path) -> None:
+    files = T.shard_files(shards)
+    whole, crashed = tmp_path / "whole", tmp_path / "crashed"
+    a = T.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
+    stopped = T.train_ae(files, crashed, tiny_ae_config(8), device="cpu", stop_after=5, log=quiet)  # last checkpoint: step 3
+    assert stopped["stopped_at"] == 5 and T.load_checkpoint(crashed / "ae" / "ae.pt")["step"] == 3
+    b = T.train_ae(files, crashed, tiny_ae_config(8), device="cpu", log=quiet)
+    sa, sb = T.load_checkpoint(a["checkpoint"]), T.load_checkpoint(b["checkpoint"])
+    _same_state(sa["model"], sb["model"])
+    assert _history(sa) == _history(sb) and a["metrics"]["val_loss"] == b["metrics"]["val_loss"]
+    assert sa["optimizer"]["opt"]["state"][0]["step"] == sb["optimizer"]["opt"]["state"][0]["step"]
+
+    # The same for the transformer and GRPO (whose sampling noise must replay too), on the same AE.
+    tf_a = T.train_transformer(files, a["checkpoint"], whole, tiny_tf_config(6), device="cpu", log=quiet)
+    T.train_transformer(files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", stop_after=4, log=quiet)
+    tf_b = T.train_transformer(files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", log=quiet)
+    _same_state(T.load_checkpoint(tf_a["checkpoint"])["model"], T.load_checkpoint(tf_b["checkpoint"])["model"])
+    g_a = T.train_grpo(files, tf_a["checkpoint"], whole, tiny_grpo_config(4), device="cpu", log=quiet)
+    T.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", stop_after=3, log=quiet)
+    g_b = T.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", log=quiet)
+    ga, gb = T.load_checkpoint(g_a["checkpoint"]), T.load_checkpoint(g_b["checkpoint"])
+    _same_state(ga["model"], gb["model"])
+    assert _history(ga) == _history(gb)
+    assert g_a["metrics"]["reward_after"] == g_b["metrics"]["reward_after"]
+
+    # A finished stage with the same key is returned without training; the checkpoint loads weights-only.
+    again = T.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
+    assert again["trained"] is False and again["metrics"] == a["metrics"]
+
+    # Generation: any length (sliding window past block_size), seeded sampling, greedy determinism.
+    gen = T.MotionGenerator(g_a["checkpoint"], device="cpu")
+    rec = next(T.ShardStream(files, "val").sequences())
+    out = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2)
+    assert out.shape == (2, TINY_TF.block_size + 20, rec.joints, 6) and np.isfinite(out).all()
+    assert np.array_equal(out[:, 0], np.broadcast_to(rec.poses[0], out[:, 0].shape))
+    assert np.array_equal(out, gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2))
+    assert not np.array_equal(out, gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=8, samples=2))
+    greedy = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=10, samples=2)
+    assert np.array_equal(greedy[0], greedy[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# Text encoders
+
+
+def test_text_encoders(tmp_path: Path) -> None:
+    enc = HashingTextEncoder(dim=32, seed=1)
+    a = enc.encode(["a dog walks", "a dog walks", "a snake slithers"])
+    assert a.shape == (3, 32) and torch.equal(a[0], a[1]) and not torch.equal(a[0], a[2])
+    torch.testing.assert_close(a.norm(dim=-1), torch.ones(3))
+    assert torch.equal(HashingTextEncoder(dim=32, seed=1).encode(["a dog walks"])[0], a[0])
+
+    cache = tmp_path / "emb.npz"
+    cached = CachedTextEncoder(enc, cache)
+    first = cached.encode(["x y", "z"])
+    assert cache.exists()
+    reloaded = CachedTextEncoder(HashingTextEncoder(dim=32, seed=1), cache)
+    assert set(reloaded._cache) == {"x y", "z"} and torch.equal(reloaded.encode(["z", "x y"]), first.flip(0))
+
+    with pytest.raises(RuntimeError, match="SKELGEN4D_CLIP_WEIGHTS"):
+        ClipTextEncoder(weights=tmp_path / "missing.bin")
+    with pytest.raises(ValueError):
+        make_text_encoder("bert")
+
+
+# ---------------------------------------------------------------------------------------------
+# The Prefect flow
+
+
+def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path: Path) -> None:
+    from prefect.testing.utilities import prefect_test_harness
+
+    from skelgen4d.flows.train import run_training
+
+    steps = {"ae": 6, "transformer": 4, "grpo": 2}
+    with prefect_test_harness(server_startup_timeout=120):
+        first = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
+        assert set(first) == {"checkpoints", "ae", "transformer", "grpo"}
+        assert {"val_loss", "mean_pose_val_loss"} <= set(first["ae"])
+        assert {"val_pose_error", "repeat_last_val_pose_error", "const_velocity_val_pose_error"} <= set(first["transformer"])
+        assert {"reward_before", "reward_after", "kl", "smooth_before", "smooth_after", "dyn_before", "dyn_after", "bone_before", "bone_after"} <= set(first["grpo"])
+        assert not any(first[s]["cached"] for s in ("ae", "transformer", "grpo"))
+        assert all(Path(p).exists() for p in first["checkpoints"].values())
+        json.dumps(first)
+
+        mtimes = {s: Path(p).stat().st_mtime_ns for s, p in first["checkpoints"].items()}
+        second = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
+        assert all(second[s]["cached"] for s in ("ae", "transformer", "grpo"))
+        for s in ("ae", "transformer", "grpo"):
+            assert {k: v for k, v in second[s].items() if k != "cached"} == {k: v for k, v in first[s].items() if k != "cached"}
+        assert mtimes == {s: Path(p).stat().st_mtime_ns for s, p in second["checkpoints"].items()}
+
+        # A deleted checkpoint is recomputed, not served from a stale record; upstream stays cached.
+        Path(first["checkpoints"]["grpo"]).unlink()
+        third = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
+        assert third["ae"]["cached"] and third["transformer"]["cached"] and not third["grpo"]["cached"]
+        assert Path(third["checkpoints"]["grpo"]).exists()
