@@ -257,12 +257,13 @@ def dataset() -> None:
 @click.option("--only-failed", is_flag=True, help="Re-process exactly the sequences the manifest marks failed.")
 @click.option("--objaverse-cache", default=None)
 @click.option("--captions", default=None)
+@click.option("--wait", is_flag=True, help="Wait for another run on the same data root instead of refusing.")
 @click.option("--json", "as_json", is_flag=True)
-def dataset_run(source, kind, data_root, rig, solver, runner, dask_address, workers, fps, frames, success_mse, only_failed, objaverse_cache, captions, as_json) -> None:
+def dataset_run(source, kind, data_root, rig, solver, runner, dask_address, workers, fps, frames, success_mse, only_failed, objaverse_cache, captions, wait, as_json) -> None:
     """Run the dataset flow (ephemeral Prefect unless PREFECT_API_URL points at a server)."""
     from .dataset import DatasetRunParams, run_dataset
 
-    params = DatasetRunParams(source=source, data_root=data_root, kind=kind, rig=rig, solver=solver, runner=runner, workers=workers, dask_address=dask_address, fps=fps, frames=_frames_option(frames), success_mse=success_mse, only_failed=only_failed, objaverse_cache=objaverse_cache, captions=captions)
+    params = DatasetRunParams(source=source, data_root=data_root, kind=kind, rig=rig, solver=solver, runner=runner, workers=workers, dask_address=dask_address, fps=fps, frames=_frames_option(frames), success_mse=success_mse, only_failed=only_failed, objaverse_cache=objaverse_cache, captions=captions, wait_for_lock=wait)
     summary = run_dataset(params)
     payload = summary.model_dump(include={"run_id", "total", "succeeded", "failed", "success_rate", "shards", "manifest", "report"})
     _emit(payload, as_json, f"run {summary.run_id}: {summary.succeeded}/{summary.total} succeeded; report {summary.report}")

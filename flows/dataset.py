@@ -45,6 +45,7 @@ class DatasetRunParams(BaseModel):
     objaverse_cache: str | None = None
     captions: str | None = None
     shard_target_mb: float = 64.0
+    wait_for_lock: bool = Field(False, description="Wait for another run on the same data root instead of refusing")
 
     def stage_config(self) -> stage.StageConfig:
         return stage.StageConfig(fps=self.fps, frames=self.frames, rig=self.rig, solver=self.solver, success_mse=self.success_mse)
@@ -153,7 +154,7 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
     run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
     start = time.perf_counter()
     root = Path(params.data_root)
-    with stage.data_root_lock(root):
+    with stage.data_root_lock(root, wait=params.wait_for_lock):
         if removed := stage.remove_stale_temporaries(root):
             logger.info("removed %d temporary files left by an interrupted run", removed)
         items = discover_task(params)
