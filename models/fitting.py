@@ -35,7 +35,7 @@ from ..data_schemas.sequence import MeshSequence
 from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
 from .rotations import matrix_to_axis_angle
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
-from .transforms import chain_world_transforms, linear_blend_skinning
+from .transforms import chain_world_transforms, linear_blend_skinning, nearest_rotation
 
 SOLVERS = ("fast", "adam-paper", "lstsq", "anneal")
 
@@ -116,15 +116,6 @@ class FitProblem:
     @property
     def joints(self) -> int:
         return len(self.parents)
-
-
-def nearest_rotation(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> nearest rotations (polar decomposition, det +1)."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    u = u.copy()
-    u[..., :, -1] *= d[..., None]
-    return u @ vt
 
 
 def _rigid_inverse(m: np.ndarray) -> np.ndarray:

@@ -49,6 +49,15 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:4] < 0, -q, q)
 
 
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> the nearest rotations (polar decomposition, det +1)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    u = u.copy()
+    u[..., :, -1] *= d[..., None]
+    return u @ vt
+
+
 def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
     """(..., 3) rotation vectors -> (..., 3, 3), stable near zero angle (Rodrigues)."""
     v = np.asarray(axis_angle, dtype=np.float64)

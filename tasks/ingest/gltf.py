@@ -25,7 +25,7 @@ from ...data_schemas.errors import InputError
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence
-from ...models.transforms import compose_trs, linear_blend_skinning, matrix_to_quaternion, quaternion_to_matrix
+from ...models.transforms import compose_trs, linear_blend_skinning, nearest_rotation, quaternion_to_matrix
 from .base import ReadResult, SampleSpec, guard_allocation, sample_times
 
 READER_VERSION = 1
@@ -602,7 +602,7 @@ def motion_from_world(names: list[str], parents: np.ndarray, world: np.ndarray, 
     ----------
     world : (T, J, 4, 4) joint-to-world transforms; ``parents`` (J,) with parents first
     """
-    rotation = quaternion_to_matrix(matrix_to_quaternion(_orthonormalize(world[..., :3, :3])))
+    rotation = nearest_rotation(world[..., :3, :3])
     rigid = compose_trs(world[..., :3, 3], rotation)
     parent_rigid = np.where((parents < 0)[None, :, None, None], np.eye(4), rigid[:, np.maximum(parents, 0)])
     local = np.linalg.inv(parent_rigid) @ rigid
@@ -614,12 +614,3 @@ def motion_from_world(names: list[str], parents: np.ndarray, world: np.ndarray, 
         local_translations=local[..., :3, 3],
         fps=fps,
     )
-
-
-def _orthonormalize(m: np.ndarray) -> np.ndarray:
-    """Nearest rotation (polar decomposition) of (..., 3, 3) matrices."""
-    u, _, vt = np.linalg.svd(m)
-    r = u @ vt
-    flip = np.linalg.det(r) < 0
-    u[flip, :, -1] *= -1
-    return u @ vt
