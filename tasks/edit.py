@@ -17,6 +17,7 @@ import torch
 from ..data_schemas.errors import InputError
 from ..data_schemas.motion import SkeletonMotion
 from ..models.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from ..models.transforms import nearest_rotation
 
 
 def subtree_joints(motion: SkeletonMotion, roots: list[str]) -> np.ndarray:
@@ -79,10 +80,7 @@ def rescale(motion: SkeletonMotion, factor: float, around: str = "rest") -> Skel
         ref_trans = motion.offsets
     else:
         # Chordal mean per joint (projected back onto rotations): the usual mean of rotations.
-        u, _, vt = np.linalg.svd(motion.local_rotations.mean(axis=0))
-        d = np.sign(np.linalg.det(u @ vt))
-        u[..., :, -1] *= d[..., None]
-        ref_rot = u @ vt
+        ref_rot = nearest_rotation(motion.local_rotations.mean(axis=0))
         ref_trans = motion.local_translations.mean(axis=0)
     relative = np.swapaxes(ref_rot, -1, -2)[None] @ motion.local_rotations
     rotations = ref_rot[None] @ _exp_map(factor * _log_map(relative))

@@ -44,6 +44,7 @@ from ...models.transforms import (
     compose_trs,
     euler_to_matrix,
     matrix_to_quaternion,
+    nearest_rotation,
     quaternion_to_matrix,
     transform_points,
 )
@@ -1058,11 +1059,8 @@ def _stack_range(stack: FbxObject | None) -> tuple[float, float]:
 
 def _rigid(m: np.ndarray) -> np.ndarray:
     """(..., 4, 4) affine -> the nearest rigid transform (rotation by polar decomposition)."""
-    u, _, vt = np.linalg.svd(m[..., :3, :3])
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, 2] *= d[..., None]
     out = np.zeros(m.shape)
-    out[..., :3, :3] = u @ vt
+    out[..., :3, :3] = nearest_rotation(m[..., :3, :3])
     out[..., :3, 3] = m[..., :3, 3]
     out[..., 3, 3] = 1.0
     return out
