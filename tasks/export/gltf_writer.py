@@ -31,6 +31,7 @@ from ...data_schemas.atomic import write_bytes_atomic
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...models.transforms import matrix_to_quaternion
+from ..ingest.gltf import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC
 
 # glTF enums (glTF 2.0 specification, section 5).
 FLOAT = 5126
@@ -40,9 +41,6 @@ ARRAY_BUFFER = 34962
 ELEMENT_ARRAY_BUFFER = 34963
 TRIANGLES = 4
 
-GLB_MAGIC = 0x46546C67  # "glTF"
-CHUNK_JSON = 0x4E4F534A  # "JSON"
-CHUNK_BIN = 0x004E4942  # "BIN\0"
 
 # Influences per vertex in JOINTS_0 / WEIGHTS_0.
 MAX_INFLUENCES = 4
@@ -333,7 +331,7 @@ def pack_glb(document: dict, binary: bytes) -> bytes:
     text += b" " * ((-len(text)) % 4)
     binary += b"\x00" * ((-len(binary)) % 4)
     total = 12 + 8 + len(text) + (8 + len(binary) if binary else 0)
-    out = [struct.pack("<III", GLB_MAGIC, 2, total), struct.pack("<II", len(text), CHUNK_JSON), text]
+    out = [struct.pack("<4sII", GLB_MAGIC, 2, total), struct.pack("<II", len(text), CHUNK_JSON), text]
     if binary:
         out += [struct.pack("<II", len(binary), CHUNK_BIN), binary]
     return b"".join(out)

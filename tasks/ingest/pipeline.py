@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...data_schemas.atomic import write_text_atomic
 from ...data_schemas.errors import InputError
 from ...data_schemas.ingest import IngestedSequence, IngestFailure, IngestReport
 from ...data_schemas.motion import SkeletonMotion
@@ -242,8 +243,6 @@ def ingest_item(item: SourceItem, data_root: str | os.PathLike[str], spec: Sampl
             meta = load_sequence(npz)[1]
         else:  # skeleton-only: the sidecar describes the motion file
             meta = meta.model_copy(update={"frames": motion.frames})
-            from ...data_schemas.atomic import write_text_atomic
-
             write_text_atomic(sidecar_path(npz), meta.model_dump_json(indent=2))
         written.append(sidecar_path(npz))
     except BaseException:
