@@ -44,6 +44,9 @@ def _emit(payload: dict, as_json: bool, human: str) -> None:
 def main(verbose: bool) -> None:
     """skelgen4d: animated meshes to skeleton motion, and text-driven skeletal animation."""
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    if not verbose:  # one line per HTTP call to the local Prefect API drowns the run's own log
+        for noisy in ("httpx", "httpcore", "sentence_transformers"):
+            logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 @main.command()
@@ -366,6 +369,41 @@ def eval_anytop(gt, gen, parents_file, raw, repetitions, seed, as_json) -> None:
     metrics = anytop_metrics(gt_motions, gen_motions, parents or None, raw=raw, repetitions=repetitions, seed=seed)
     keys = ("coverage", "local_diversity", "global_diversity", "inter_diversity", "intra_diversity_diff")
     _emit(metrics, as_json, "  ".join(f"{k}={metrics[k]:.4g}" for k in keys))
+
+
+@eval_group.command("report")
+@click.option("--data-root", required=True, type=click.Path(exists=True, file_okay=False), help="Data root of a dataset run.")
+@click.option("--checkpoints", required=True, type=click.Path(exists=True, file_okay=False), help="Training output folder.")
+@click.option("--out", "out_dir", default=None, type=click.Path(file_okay=False), help="Where evaluation.json/.md go (default: DATA_ROOT/reports).")
+@click.option("--samples", type=int, default=20, show_default=True, help="Generated motions per character.")
+@click.option("--frames", type=int, default=120, show_default=True)
+@click.option("--repetitions", type=int, default=10, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def eval_report(data_root, checkpoints, out_dir, samples, frames, repetitions, seed, device, as_json) -> None:
+    """One report: stage-1 figures, training figures with GRPO reward terms, AnyTop's metrics (a Prefect flow)."""
+    from .evaluate import run_evaluation
+
+    result = run_evaluation(data_root, checkpoints, out_dir=out_dir, samples=samples, frames=frames, repetitions=repetitions, seed=seed, device=device)
+    _emit(result, as_json, Path(result["markdown"]).read_text())
+
+
+@main.command("demo")
+@click.option("--out", default="skelgen4d-data/demo", show_default=True, type=click.Path(file_okay=False))
+@click.option("--creatures", type=int, default=5, show_default=True, help="Zoo creatures to train on (one more is held out and animated).")
+@click.option("--steps", type=int, default=None, help="Training steps for every stage (default: the demo's small budget).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def demo_command(out, creatures, steps, seed, as_json) -> None:
+    """The whole system on built-in data: zoo -> dataset flow -> training -> evaluation -> animation."""
+    from .demo import DEMO_STEPS, DemoParams, run_demo
+
+    params = DemoParams(out=out, creatures=creatures, seed=seed, steps={k: steps for k in DEMO_STEPS} if steps else dict(DEMO_STEPS))
+    result = run_demo(params)
+    human = "\n".join([f"demo finished in {result['seconds']:.0f} s ({result['dataset']['succeeded']}/{result['dataset']['total']} sequences fitted; "
+                        f"animated {result['held_out']['name']}: {result['held_out']['prompt']!r})"] + [f"  {k}: {v}" for k, v in result["outputs"].items()])
+    _emit(result, as_json, human)
 
 
 @main.group("edit")

@@ -1,8 +1,11 @@
 """``process_dataset``: the Prefect flow from sources to Parquet pseudo-skeleton shards.
 
-The flow only composes tasks; the tasks are thin wrappers around ``tasks/dataset.py``. One task run
-per sequence (ingest -> rig -> fit), in parallel on the chosen task runner, cached on the source's
-content hash + stage config + code version; shards, manifest and report follow.
+The flow only composes tasks; the tasks are thin wrappers around ``tasks/dataset.py``. Each
+sequence is one unit of work (ingest -> rig -> fit, its own completion record, bad input recorded
+as its own failure); a task run takes a small batch of them, so Prefect's per-task cost (state
+round trips, result persistence) stays a few percent of the work, and batches run in parallel on
+the chosen task runner, cached on each source's content hash + stage config + code version; shards,
+manifest and report follow.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pydantic import BaseModel, Field
 
 from ..data_schemas.errors import InputError
 from ..tasks import dataset as stage
-from ..tasks.ingest.pipeline import file_sha256, sequence_id
+from ..tasks.ingest.pipeline import sequence_id, source_hash
 from ..tasks.ingest.sources import SourceItem, discover
 
 SourceKind = Literal["auto", "zoo", "generic", "truebones", "diffusion4d"]
@@ -45,6 +48,7 @@ class DatasetRunParams(BaseModel):
     objaverse_cache: str | None = None
     captions: str | None = None
     shard_target_mb: float = 64.0
+    batch_size: int | None = Field(None, ge=1, description="Sequences per task (default: enough tasks to balance the workers, at most 16 sequences each)")
     wait_for_lock: bool = Field(False, description="Wait for another run on the same data root instead of refusing")
 
     def stage_config(self) -> stage.StageConfig:
@@ -64,21 +68,12 @@ class RunSummary(BaseModel):
 
 
 def _discover_items(params: DatasetRunParams) -> tuple[list[SourceItem], list[str]]:
-    """Work items of the run (a zoo output folder means its gltf/ and truebones/ parts)."""
-    source = Path(params.source)
-    kinds = {"zoo": "auto", "generic": "auto"}
-    if params.kind == "zoo" or (params.kind == "auto" and (source / "zoo_manifest.json").exists()):
-        roots = [(source / "gltf", "auto"), (source / "truebones", "truebones")]
-    else:
-        roots = [(source, kinds.get(params.kind, params.kind))]
-    items: list[SourceItem] = []
-    problems: list[str] = []
-    for root, kind in roots:
-        try:
-            items.extend(discover(root, kind, None, params.objaverse_cache, params.captions))
-        except InputError as exc:
-            problems.append(str(exc))
-    return items, problems
+    """Work items of the run, and the source problems that left nothing to discover."""
+    kind = "auto" if params.kind == "generic" else params.kind
+    try:
+        return discover(params.source, kind, None, params.objaverse_cache, params.captions), []
+    except InputError as exc:
+        return [], [str(exc)]
 
 
 @task(name="discover", cache_policy=NO_CACHE)
@@ -96,22 +91,30 @@ def discover_task(params: DatasetRunParams) -> list[SourceItem]:
     return items
 
 
-def _sequence_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
-    """Source bytes + stage config + code version; None (no caching) for missing sources."""
-    item: SourceItem = arguments["item"]
-    record = Path(arguments["data_root"]) / "records" / f"{sequence_id(item)}.json"
-    if item.missing_reason or not Path(item.source).exists() or not record.exists():
-        return None  # nothing to serve: a deleted data root must not be "cached"
-    sha = file_sha256(item.source) + (file_sha256(item.mesh) if item.mesh else "")
-    # The data root is part of the key: another root has its own records and shards.
-    return stage.outcome_cache_key(item, sha, arguments["config"], str(Path(arguments["data_root"]).resolve()))
+def _batch_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
+    """Each item's source bytes + stage config + code version + data root; None (no caching)
+    when an item has no completion record under this data root (a deleted root must not be
+    "served") or its source vanished since discovery."""
+    root = Path(arguments["data_root"])
+    keys = []
+    for item in arguments["items"]:
+        if not (root / "records" / f"{sequence_id(item)}.json").exists():
+            return None
+        if item.missing_reason:
+            sha = "missing"  # recorded as failed without reading anything; a new source is a new item
+        elif Path(item.source).exists() and (not item.mesh or Path(item.mesh).exists()):
+            sha = source_hash(item)
+        else:
+            return None
+        keys.append(stage.outcome_cache_key(item, sha, arguments["config"], str(root.resolve())))
+    return "skelgen4d-batch-" + stage.digest(keys)
 
 
-@task(name="process-sequence", cache_key_fn=_sequence_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True)
-def process_sequence_task(item: SourceItem, data_root: str, config: stage.StageConfig, run_id: str) -> stage.SequenceOutcome:
+@task(name="process-sequences", cache_key_fn=_batch_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True)
+def process_batch_task(items: list[SourceItem], data_root: str, config: stage.StageConfig, run_id: str) -> list[stage.SequenceOutcome]:
     context = TaskRunContext.get()
     attempt = context.task_run.run_count if context and context.task_run else 1
-    return stage.process_item(item, data_root, config, run_id=run_id, attempt=attempt)
+    return stage.process_batch(items, data_root, config, run_id=run_id, attempt=attempt)
 
 
 @task(name="write-shards", cache_policy=NO_CACHE)
@@ -160,19 +163,22 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
         items = discover_task(params)
         config = params.stage_config()
         progress = create_progress_artifact(progress=0.0, key="dataset-progress", description="Sequences processed")
-        futures = [process_sequence_task.submit(item, str(root), config, run_id) for item in items]
+        batches = stage.plan_batches(items, params.workers, params.batch_size)
+        futures = [process_batch_task.submit(batch, str(root), config, run_id) for batch in batches]
         outcomes: list[stage.SequenceOutcome] = []
-        for done, (item, future) in enumerate(zip(items, futures), start=1):
+        done = 0
+        for batch, future in zip(batches, futures):
             future.wait()
             if future.state.is_completed():
-                outcomes.append(future.result())
+                outcomes.extend(future.result())
             else:
-                # Prefect does not fail a flow for unreturned failed futures: record it ourselves.
+                # Prefect does not fail a flow for unreturned failed futures: record them ourselves.
+                # Items of the batch that finished in this run keep their outcome; the rest crashed.
                 message = future.state.message or "task failed"
-                logger.error("sequence %s failed after retries: %s", item.source, message)
-                outcomes.append(stage.crashed_outcome(item, root, f"{item.source}: task failed after retries ({message})", attempts=3, run_id=run_id))
-            if done % max(1, len(items) // 20) == 0 or done == len(items):
-                update_progress_artifact(progress, progress=100.0 * done / len(items))
+                logger.error("a batch of %d sequences failed after retries: %s", len(batch), message)
+                outcomes.extend(stage.outcomes_after_crash(batch, root, run_id, f"task failed after retries ({message})", attempts=3))
+            done += len(batch)
+            update_progress_artifact(progress, progress=100.0 * done / max(1, len(items)))
         if params.only_failed:  # shards hold every sequence of the data root, not only this run's
             known = stage.load_outcomes(root)
             known.update({o.id: o for o in outcomes})

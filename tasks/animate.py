@@ -52,6 +52,9 @@ def animate_mesh(
 ) -> dict:
     """Rig ``mesh`` (its first frame is the rest mesh), generate ``frames`` of motion, export.
 
+    The generator's rotations drive every joint and its translations move the roots; the other
+    joints keep the rig's offsets, so bone lengths are exactly the rig's.
+
     Returns
     -------
     dict with the outputs' paths, joints, frames and seconds per step
@@ -74,6 +77,9 @@ def animate_mesh(
     poses = generator.generate(first_pose, problem.parents, prompt, frames, temperature=temperature, seed=seed)[0]  # (T, J, 6)
     if not np.isfinite(poses).all():
         raise InputError(mesh, "the generator produced non-finite poses")
+    # A skeletal animation keeps the rig's bones: only roots take the generated translations.
+    bones = problem.parents >= 0
+    poses[:, bones, 3:] = first_pose[bones, 3:]
     timings["generate"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -56,10 +56,10 @@ class StageConfig(BaseModel):
     success_mse: float = Field(1e-3, description="criterion ii: sequence MSE (frame-0 unit cube) below this")
 
     def rig_key(self) -> str:
-        return _digest({"rig": self.rig, "code": CODE_VERSION})
+        return digest({"rig": self.rig, "code": CODE_VERSION})
 
     def fit_key(self) -> str:
-        return _digest({"solver": self.solver, "code": CODE_VERSION})
+        return digest({"solver": self.solver, "code": CODE_VERSION})
 
 
 class StageRecord(BaseModel):
@@ -94,13 +94,14 @@ class SequenceOutcome(BaseModel):
     config_key: str = ""
 
 
-def _digest(obj: object) -> str:
+def digest(obj: object) -> str:
+    """A short, stable content digest of a JSON-able value (cache keys, config keys)."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def outcome_cache_key(item: SourceItem, source_sha256: str, config: StageConfig, data_root: str) -> str:
     """Source content + stage config + code version (+ data root): the flow's task cache key."""
-    return _digest({"item": item.model_dump(exclude={"missing_reason"}), "sha": source_sha256, "config": config.model_dump(), "code": CODE_VERSION, "root": data_root})
+    return digest({"item": item.model_dump(exclude={"missing_reason"}), "sha": source_sha256, "config": config.model_dump(), "code": CODE_VERSION, "root": data_root})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,7 +215,7 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
 
     root = Path(data_root)
     seq_id = sequence_id(item)
-    outcome = SequenceOutcome(id=seq_id, source=item.source, dataset=item.dataset, category=item.category, action=item.action, status="failed", run_id=run_id, attempts=attempt, config_key=_digest(config.model_dump()))
+    outcome = SequenceOutcome(id=seq_id, source=item.source, dataset=item.dataset, category=item.category, action=item.action, status="failed", run_id=run_id, attempts=attempt, config_key=digest(config.model_dump()))
     stage = "ingest"
     try:
         start = time.perf_counter()
@@ -258,6 +259,50 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
     return outcome
 
 
+MAX_BATCH = 16  # sequences per task: ~4 s of work at the zoo's ~0.25 s per sequence
+
+
+def plan_batches(items: list[SourceItem], workers: int, batch_size: int | None = None) -> list[list[SourceItem]]:
+    """Consecutive batches of ``items``: ``batch_size`` each, or by default about eight batches per
+    worker (load balance) and at most :data:`MAX_BATCH` sequences per batch (per-task cost)."""
+    if not items:
+        return []
+    size = batch_size or max(1, min(MAX_BATCH, -(-len(items) // (8 * max(1, workers)))))
+    return [items[i : i + size] for i in range(0, len(items), size)]
+
+
+class BatchError(RuntimeError):
+    """Some sequences of a batch raised something other than bad input (retried by the flow)."""
+
+
+def process_batch(items: list[SourceItem], data_root: str | os.PathLike[str], config: StageConfig, run_id: str = "", attempt: int = 1) -> list[SequenceOutcome]:
+    """:func:`process_item` for each item. An unexpected error in one item does not stop the
+    others: they finish (and keep their records), then :class:`BatchError` names the failures so a
+    retry redoes the batch, where the finished items come back from their stage caches."""
+    outcomes, errors = [], []
+    for item in items:
+        try:
+            outcomes.append(process_item(item, data_root, config, run_id=run_id, attempt=attempt))
+        except Exception as exc:  # noqa: BLE001 (re-raised below, after the other items ran)
+            errors.append(f"{item.source}: {type(exc).__name__}: {exc}")
+    if errors:
+        raise BatchError(f"{len(errors)} of {len(items)} sequences raised: " + "; ".join(errors[:3]))
+    return outcomes
+
+
+def outcomes_after_crash(items: list[SourceItem], data_root: str | os.PathLike[str], run_id: str, reason: str, attempts: int) -> list[SequenceOutcome]:
+    """The outcomes of a batch whose task failed for good: each item's record from this run if it
+    finished, else a crash record with ``reason``."""
+    out = []
+    for item in items:
+        record = Path(data_root) / "records" / f"{sequence_id(item)}.json"
+        outcome = SequenceOutcome.model_validate_json(record.read_text()) if record.exists() else None
+        if outcome is None or outcome.run_id != run_id:
+            outcome = crashed_outcome(item, data_root, f"{item.source}: {reason}", attempts, run_id)
+        out.append(outcome)
+    return out
+
+
 def crashed_outcome(item: SourceItem, data_root: str | os.PathLike[str], reason: str, attempts: int, run_id: str) -> SequenceOutcome:
     """Record a sequence whose task failed after its retries (a bug or a persistent I/O error)."""
     outcome = SequenceOutcome(id=sequence_id(item), source=item.source, dataset=item.dataset, category=item.category, action=item.action, status="failed", failed_stage="crash", reason=reason, attempts=attempts, run_id=run_id)
@@ -287,12 +332,21 @@ def write_shards(data_root: str | os.PathLike[str], outcomes: list[SequenceOutco
 
     New shard files get run-unique names; ``shards/_index.json`` (written last, atomically) names the
     current set, and files outside it are removed, so a kill at any point leaves either the old or
-    the new complete set listed, never a mix or a partial file.
+    the new complete set listed, never a mix or a partial file. When the fit rows are the ones the
+    current set was made from, the set is kept as it is.
     """
     root = Path(data_root)
     shard_dir = root / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
     paths = [Path(o.fit_row) for o in sorted(outcomes, key=lambda o: o.id) if o.fit_row and Path(o.fit_row).exists()]
+    # The same fit rows as the current set: keep it (a cached re-run rewrites nothing, so what
+    # reads the shards, e.g. training's fingerprint, sees them unchanged).
+    inputs = digest([(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in paths] + [target_bytes, SHARD_SCHEMA_VERSION])
+    index_path = shard_dir / "_index.json"
+    if index_path.exists():
+        index = json.loads(index_path.read_text())
+        if index.get("inputs") == inputs and all((shard_dir / n).exists() for n in index["files"]):
+            return [str(shard_dir / n) for n in index["files"]]
     written: list[str] = []
     batch: list[pa.Table] = []
     size = 0
@@ -314,7 +368,7 @@ def write_shards(data_root: str | os.PathLike[str], outcomes: list[SequenceOutco
         if size >= target_bytes:
             flush()
     flush()
-    write_text_atomic(shard_dir / "_index.json", json.dumps({"run_id": run_id, "schema_version": SHARD_SCHEMA_VERSION, "files": written}, indent=1))
+    write_text_atomic(index_path, json.dumps({"run_id": run_id, "schema_version": SHARD_SCHEMA_VERSION, "files": written, "inputs": inputs}, indent=1))
     for stale in shard_dir.glob("*.parquet"):
         if stale.name not in written:
             stale.unlink()

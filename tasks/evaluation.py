@@ -731,45 +731,80 @@ def _shard_files(shards_dir: Path) -> list[Path]:
     return sorted(shards_dir.glob("*.parquet"))
 
 
-def motions_from_shards(shards_dir: str | os.PathLike[str]) -> tuple[dict[str, list[np.ndarray]], dict[str, np.ndarray]]:
+@dataclass
+class ShardCharacter:
+    """The successful shard rows of one character (``category``) on its most common skeleton.
+
+    Attributes
+    ----------
+    parents : (J,) int32
+    ids, prompts : per row, sorted by id
+    positions : per row (T, J, 3) float32 global joint positions (frame-0 unit cube)
+    first_poses : per row (J, 6) float32 local axis-angle + translation of frame 0 (P_1)
+    """
+
+    parents: np.ndarray
+    ids: list[str]
+    prompts: list[str]
+    positions: list[np.ndarray]
+    first_poses: list[np.ndarray]
+
+
+def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, ShardCharacter]:
     """Successful rows of pseudo-skeleton shards, one character per ``category``.
 
     Reads the files named by ``_index.json`` (else every ``*.parquet``, sorted); a data root with a
     ``shards/`` folder or a single file also works. Rows are taken in sorted ``id`` order within a
-    category. Each row is reshaped like ``data_schemas.shards.row_arrays`` (``global_positions`` to
-    (frames, joints, 3) float32), reading only the needed columns. Our rigs are per sequence, so
-    one category may hold several skeletons: the most common ``parents`` array (ties: the first in
-    id order) is the category's skeleton and rows on other skeletons are left out, with a warning.
+    category. Our rigs are per sequence, so one category may hold several skeletons: the most
+    common ``parents`` array (ties: the first in id order) is the category's skeleton and rows on
+    other skeletons are left out, with a warning.
+
+    Returns
+    -------
+    category -> :class:`ShardCharacter`, categories in sorted order.
+    """
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    rows: list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]] = []
+    columns = ["id", "category", "prompt", "frames", "joints", "parents", "poses", "global_positions", "success"]
+    for file in _shard_files(Path(shards_dir)):
+        table = pq.read_table(file, columns=columns)
+        table = table.filter(pc.equal(table["success"], True))  # null success counts as failed
+        for rec in table.to_pylist():
+            pos = np.asarray(rec["global_positions"], dtype=np.float32).reshape(rec["frames"], rec["joints"], 3)
+            first = np.asarray(rec["poses"][0], dtype=np.float32).reshape(rec["joints"], 6)
+            rows.append((rec["category"] or "", rec["id"], rec["prompt"] or "", pos, first, tuple(int(p) for p in rec["parents"])))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    characters: dict[str, ShardCharacter] = {}
+    for category in sorted({r[0] for r in rows}):
+        mine = [r for r in rows if r[0] == category]
+        counts = Counter(r[5] for r in mine)
+        top = max(counts.values())
+        skeleton = next(r[5] for r in mine if counts[r[5]] == top)
+        kept = [r for r in mine if r[5] == skeleton]
+        if len(kept) < len(mine):
+            log.warning("category %r: %d of %d rows are on other skeletons and are left out", category, len(mine) - len(kept), len(mine))
+        characters[category] = ShardCharacter(
+            parents=np.asarray(skeleton, dtype=np.int32),
+            ids=[r[1] for r in kept],
+            prompts=[r[2] for r in kept],
+            positions=[r[3] for r in kept],
+            first_poses=[r[4] for r in kept],
+        )
+    return characters
+
+
+def motions_from_shards(shards_dir: str | os.PathLike[str]) -> tuple[dict[str, list[np.ndarray]], dict[str, np.ndarray]]:
+    """:func:`characters_from_shards` as AnyTop's inputs.
 
     Returns
     -------
     motions : category -> list of (T, J, 3) float32.
     parents : category -> (J,) int32.
     """
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    rows: list[tuple[str, str, np.ndarray, tuple[int, ...]]] = []
-    for file in _shard_files(Path(shards_dir)):
-        table = pq.read_table(file, columns=["id", "category", "frames", "joints", "parents", "global_positions", "success"])
-        table = table.filter(pc.equal(table["success"], True))  # null success counts as failed
-        for rec in table.to_pylist():
-            pos = np.asarray(rec["global_positions"], dtype=np.float32).reshape(rec["frames"], rec["joints"], 3)
-            rows.append((rec["category"] or "", rec["id"], pos, tuple(int(p) for p in rec["parents"])))
-    rows.sort(key=lambda r: (r[0], r[1]))
-    motions: dict[str, list[np.ndarray]] = {}
-    parents: dict[str, np.ndarray] = {}
-    for category in sorted({r[0] for r in rows}):
-        mine = [r for r in rows if r[0] == category]
-        counts = Counter(r[3] for r in mine)
-        top = max(counts.values())
-        skeleton = next(r[3] for r in mine if counts[r[3]] == top)
-        kept = [r for r in mine if r[3] == skeleton]
-        if len(kept) < len(mine):
-            log.warning("category %r: %d of %d rows are on other skeletons and are left out", category, len(mine) - len(kept), len(mine))
-        motions[category] = [r[2] for r in kept]
-        parents[category] = np.asarray(skeleton, dtype=np.int32)
-    return motions, parents
+    characters = characters_from_shards(shards_dir)
+    return {c: ch.positions for c, ch in characters.items()}, {c: ch.parents for c, ch in characters.items()}
 
 
 __all__ = [
@@ -785,7 +820,9 @@ __all__ = [
     "avg_per_frame_dist",
     "bone_lengths",
     "character_metrics",
+    "ShardCharacter",
     "character_of",
+    "characters_from_shards",
     "covered_windows",
     "facing_yaw",
     "frame_costs",

@@ -39,6 +39,7 @@ import pyarrow.dataset as pads
 import torch
 
 from .. import __version__
+from ..data_schemas.errors import InputError
 from ..data_schemas.shards import SHARD_SCHEMA_VERSION
 from ..models.grpo import GRPOConfig, RewardConfig, gaussian_kl, gaussian_log_prob, group_advantages, grpo_loss, motion_rewards
 from ..models.kinematics import depth_levels, forward_kinematics, pose_to_local
@@ -271,6 +272,19 @@ class ShardStream:
                     yield buffer.pop(int(rng.integers(len(buffer))))
         while buffer:
             yield buffer.pop(int(rng.integers(len(buffer))))
+
+
+def split_streams(files: list[Path], val_fraction: float, need_validation: bool = False) -> tuple[ShardStream, ShardStream]:
+    """The training and validation streams. An empty split is an error naming the shards (figures
+    "on held-out sequences" over no sequence would be zeros that look like results), except an empty
+    validation split asked for with ``val_fraction=0`` where the stage can do without one."""
+    train, val = ShardStream(files, "train", val_fraction), ShardStream(files, "val", val_fraction)
+    for name, stream in (("training", train), ("validation", val)):
+        if len(stream) == 0 and (name == "training" or val_fraction > 0 or need_validation):
+            where = files[0].parent if files else "the shards"
+            raise InputError(where, f"no successful sequence falls in the {name} split ({len(train) + len(val)} in all, val_fraction {val_fraction}): "
+                                    "add sequences or change val_fraction")
+    return train, val
 
 
 @dataclass
@@ -710,7 +724,7 @@ def train_ae(shards, out_dir: str | os.PathLike[str], config: AETrainConfig = AE
 
     dev = resolve_device(device)
     _seed_all(config.seed)
-    train, val = ShardStream(files, "train", config.val_fraction), ShardStream(files, "val", config.val_fraction)
+    train, val = split_streams(files, config.val_fraction)
     stats = PoseStats.from_state(prior.state["stats"]) if prior.state else compute_pose_stats(train)
     ae = SkeletonAE(config.model).to(dev)
     optim = _Optim(ae.parameters(), config.lr, config.weight_decay, config.grad_clip, dev)
@@ -980,7 +994,7 @@ def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os
 
     dev = resolve_device(device)
     _seed_all(config.seed)
-    train, val = ShardStream(files, "train", config.val_fraction), ShardStream(files, "val", config.val_fraction)
+    train, val = split_streams(files, config.val_fraction)
     frozen = _Frozen(ae, stats, dev)
     if prior.state:
         lat_mean, lat_std = prior.state["latent_mean"], prior.state["latent_std"]
@@ -1178,7 +1192,7 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
     policy = _tf_from_state(tf_state).to(dev)
     sigma = config.grpo.temperature * float(tf_state["sigma"])
     optim = _Optim(policy.parameters(), config.lr, config.weight_decay, config.grad_clip, dev)
-    train, val = ShardStream(files, "train", config.val_fraction), ShardStream(files, "val", config.val_fraction)
+    train, val = split_streams(files, config.val_fraction, need_validation=True)  # the before/after rewards
 
     def conditions(recs: list[SeqRecord]) -> list[_Condition]:
         text = text_encoder.encode([r.prompt for r in recs]).to(dev)

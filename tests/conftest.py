@@ -6,7 +6,10 @@ SKELGEN4D_SHARED_DATA is set and the data is missing (CI).
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -44,3 +47,20 @@ def shared_file(shared_data: Path):
         return path
 
     return get
+
+
+@pytest.fixture(scope="session")
+def validate_glb():
+    """The Khronos glTF validator (npm ``gltf-validator`` under tools/, installed by scripts/test) as
+    a function: GLB path -> its JSON report. Skips without node; fails in CI, where it must exist."""
+    tools = REPO / "tools"
+    if shutil.which("node") is None or not (tools / "node_modules" / "gltf-validator").exists():
+        if os.environ.get("CI"):
+            pytest.fail("node and tools/node_modules/gltf-validator must be installed in CI (npm ci --prefix tools)")
+        pytest.skip("glTF validator not installed (run: npm ci --prefix tools)")
+
+    def run(path: Path) -> dict:
+        out = subprocess.run(["node", str(tools / "gltf_validate.js"), str(path)], capture_output=True, text=True, timeout=120, check=True)
+        return json.loads(out.stdout)
+
+    return run

@@ -19,6 +19,7 @@ import pytest
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.data_schemas.shards import SHARD_SCHEMA, row_arrays
 from skelgen4d.tasks import dataset as stage
+from skelgen4d.tasks.ingest.sources import SourceItem
 from skelgen4d.tasks.zoo import write_zoo
 
 
@@ -75,12 +76,15 @@ def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
     manifest = pq.read_table(first.manifest).to_pylist()
     assert len(manifest) == 3 * first.total and {r["stage"] for r in manifest} == {"ingest", "rig", "fit"}
     report = json.loads(Path(first.report).read_text())
-    assert report["overall"]["success_rate"] == 1.0 and set(report["per_dataset"]) == {"generic", "truebones"}
+    assert report["overall"]["success_rate"] == 1.0 and set(report["per_dataset"]) == {"zoo", "truebones"}
+    # A zoo's GLBs are grouped by creature (from the zoo manifest), like its Truebones part.
+    assert {"zoo/Dog", "zoo/Human", "truebones/Dog", "truebones/Human"} <= set(report["per_category"])
     assert (data / "reports" / "report.md").read_text().startswith("# Dataset run")
 
     # Unchanged data: every stage served from earlier work, same shard content.
     second = _run(source=str(zoo_dir), data_root=str(data))
     assert second.succeeded == first.total and sorted(_shard_ids(data)) == sorted(ids)
+    assert second.shards == first.shards  # the same fit rows: the shard files are kept, not rewritten
     records = stage.load_outcomes(data)
     assert all(all(s.cached for s in r.stages.values()) for r in records.values())
 
@@ -135,6 +139,63 @@ def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path, shared
     ids = _shard_ids(data)
     assert len(ids) == len(set(ids)) == 4 and "truncated" in ids
     _no_partial_files(data)
+
+
+def _flaky_ingest(monkeypatch, failing: str, times: int) -> dict:
+    """Make ingest raise a transient OSError for the source named ``failing``, ``times`` times."""
+    calls: dict[str, int] = {}
+    real = stage.ingest_item
+
+    def ingest(item, *args, **kwargs):
+        name = Path(item.source).name
+        calls[name] = calls.get(name, 0) + 1
+        if name == failing and calls[name] <= times:
+            raise OSError(f"simulated transient read error #{calls[name]}")
+        return real(item, *args, **kwargs)
+
+    monkeypatch.setattr(stage, "ingest_item", ingest)
+    return calls
+
+
+def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_path, monkeypatch):
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    good = sorted((zoo_dir / "gltf").glob("*.glb"))[:3]
+    for glb in good:
+        shutil.copy(glb, folder / glb.name)
+    (folder / "garbage.glb").write_bytes(b"not a glb at all" * 8)
+    calls = _flaky_ingest(monkeypatch, good[0].name, times=1)
+    summary = _run(source=str(folder), data_root=str(tmp_path / "data"), batch_size=1)
+    assert summary.total == 4 and summary.succeeded == 3
+    records = stage.load_outcomes(tmp_path / "data")
+    assert records[good[0].stem].status == "succeeded" and records[good[0].stem].attempts == 2 and calls[good[0].name] == 2
+    assert records["garbage"].failed_stage == "ingest" and records["garbage"].attempts == 1 and calls["garbage.glb"] == 1
+
+
+def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp_path, monkeypatch):
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    good = sorted((zoo_dir / "gltf").glob("*.glb"))[:3]
+    for glb in good:
+        shutil.copy(glb, folder / glb.name)
+    _flaky_ingest(monkeypatch, good[1].name, times=10**6)
+    data = tmp_path / "data"
+    summary = _run(source=str(folder), data_root=str(data), batch_size=3)  # all three in one task
+    assert summary.total == 3 and summary.succeeded == 2 and summary.failed == 1
+    records = stage.load_outcomes(data)
+    crashed = records[good[1].stem]
+    assert crashed.failed_stage == "crash" and "simulated transient read error" in crashed.reason and good[1].name in crashed.reason
+    assert sorted(_shard_ids(data)) == sorted([good[0].stem, good[2].stem])
+    report = json.loads(Path(summary.report).read_text())
+    assert report["overall"]["succeeded"] == 2 and any(r.startswith("crash:") for r in report["failure_reasons"])
+
+
+def test_batches_balance_workers_and_cap_their_size():
+    items = [SourceItem(source=f"/x/{i}.glb", kind="gltf") for i in range(1000)]
+    batches = stage.plan_batches(items, workers=2)
+    assert [i for b in batches for i in b] == items and max(map(len, batches)) == stage.MAX_BATCH
+    assert len(stage.plan_batches(items[:24], workers=2)) == 12 and stage.plan_batches([], 2) == []
+    assert [len(b) for b in stage.plan_batches(items[:5], workers=2, batch_size=2)] == [2, 2, 1]
 
 
 def test_second_run_on_a_locked_root_refuses(tmp_path):

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -20,19 +16,6 @@ from skelgen4d.tasks.ingest.gltf import read_gltf
 from skelgen4d.tasks.ingest.sources import discover
 from skelgen4d.tasks.zoo import write_zoo
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
-
-
-def validate_glb(path: Path) -> dict:
-    """Run the Khronos glTF validator (npm gltf-validator, installed under tools/ by .ci/run)."""
-    if shutil.which("node") is None or not (TOOLS / "node_modules" / "gltf-validator").exists():
-        if os.environ.get("CI"):
-            pytest.fail("node and tools/node_modules/gltf-validator must be installed in CI (npm ci --prefix tools)")
-        pytest.skip("glTF validator not installed (run: npm ci --prefix tools)")
-    out = subprocess.run(["node", str(TOOLS / "gltf_validate.js"), str(path)], capture_output=True, text=True, timeout=120, check=True)
-    return json.loads(out.stdout)
-
-
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
@@ -43,7 +26,7 @@ def fitted(tmp_path_factory):
     return root, outcome
 
 
-def test_exported_glb_validates_and_reads_back(fitted, tmp_path):
+def test_exported_glb_validates_and_reads_back(fitted, tmp_path, validate_glb):
     root, outcome = fitted
     result = export_sequence(outcome.id, root / "data", glb=str(tmp_path / "out.glb"), bvh=str(tmp_path / "out.bvh"))
     report = validate_glb(tmp_path / "out.glb")
@@ -72,7 +55,7 @@ def test_exported_bvh_round_trips_and_parses_independently(fitted, tmp_path):
     assert names[: motion.num_joints] == motion.joint_names
 
 
-def test_zoo_glbs_validate(tmp_path):
+def test_zoo_glbs_validate(tmp_path, validate_glb):
     write_zoo(tmp_path, count=5, vertices=300)
     for glb in sorted((tmp_path / "gltf").glob("*.glb"))[:6] + sorted((tmp_path / "truebones").glob("*/*.glb")):
         report = validate_glb(glb)

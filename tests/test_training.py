@@ -260,6 +260,16 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
     assert Path(tf["files"]["png"]).stat().st_size > 1000 and Path(tf["files"]["csv"]).read_text().startswith("step")
 
 
+def test_an_empty_validation_split_is_a_clear_error(small_shards: Path, tmp_path: Path) -> None:
+    from skelgen4d.data_schemas.errors import InputError
+
+    files = T.shard_files(small_shards)
+    with pytest.raises(InputError, match="no successful sequence falls in the validation split"):
+        T.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1e-12), device="cpu", log=quiet)
+    with pytest.raises(InputError, match="training split"):
+        T.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1.0), device="cpu", log=quiet)
+
+
 def _same_state(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
     for k in a:

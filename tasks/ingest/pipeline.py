@@ -7,6 +7,7 @@ last: its presence marks the sequence complete), ``<id>.rig.npz`` when the sourc
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -35,14 +36,32 @@ REST_POSE_TOLERANCE = 0.05
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
-    """SHA-256 of a file, or of a folder's files in sorted order (frame folders)."""
+    """SHA-256 of a file, or of a folder's files in sorted order (frame folders).
+
+    Digests are remembered per (path, size, mtime) in this process, so the dataset flow's cache
+    key and the ingest stage read each source once.
+    """
     path = Path(path)
-    digest = hashlib.sha256()
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    if len(files) == 1:
+        return _file_digest(*_identity(files[0]))
+    digest = hashlib.sha256()
     for f in files:
-        with f.open("rb") as stream:
-            for block in iter(lambda: stream.read(1 << 20), b""):
-                digest.update(block)
+        digest.update(bytes.fromhex(_file_digest(*_identity(f))))
+    return digest.hexdigest()
+
+
+def _identity(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_size, st.st_mtime_ns
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
     return digest.hexdigest()
 
 
@@ -159,7 +178,8 @@ def sequence_id(item: SourceItem) -> str:
     return slug(stem + (f"__{item.clip}" if item.clip else ""))
 
 
-def _source_hash(item: SourceItem) -> str:
+def source_hash(item: SourceItem) -> str:
+    """The content hash of an item: its source file (or folder) and, if any, its mesh."""
     digest = file_sha256(item.source)
     if item.mesh:
         digest = hashlib.sha256((digest + file_sha256(item.mesh)).encode()).hexdigest()
@@ -210,7 +230,7 @@ def ingest_item(item: SourceItem, data_root: str | os.PathLike[str], spec: Sampl
         raise InputError(item.source, item.missing_reason)
     if not Path(item.source).exists():
         raise InputError(item.source, "no such file or folder")
-    sha = _source_hash(item)
+    sha = source_hash(item)
     if (hit := _cached(npz, sha, spec)) is not None:
         return hit
     result, motion, reader, version = read_item(item, spec)

@@ -51,6 +51,8 @@ def slug(text: str) -> str:
 def detect_kind(path: Path) -> str:
     """Guess a source's kind from its name and contents."""
     if path.is_dir():
+        if (path / "zoo_manifest.json").is_file():
+            return "zoo"
         entries = list(path.iterdir())
         if any(e.is_dir() and any(e.glob("*.bvh")) for e in entries):
             return "truebones"
@@ -82,6 +84,8 @@ def discover(path: str | os.PathLike[str], kind: str = "auto", clip: str | None 
         return [item for f in files for item in discover(f, "auto", clip)]
     if kind == "truebones":
         return discover_truebones(path)
+    if kind == "zoo":
+        return discover_zoo(path)
     if kind == "diffusion4d":
         return discover_diffusion4d(path, objaverse_cache, captions, download)
     if kind in ("gltf", "fbx", "bvh", "meshseq", "mesh"):
@@ -113,6 +117,24 @@ def discover_truebones(root: Path) -> list[SourceItem]:
                 )
             )
     return items
+
+
+def discover_zoo(root: Path) -> list[SourceItem]:
+    """A procedural zoo folder: its animated GLBs (dataset ``zoo``, category and prompt from the
+    zoo manifest, so each creature is one character) and its Truebones-style part."""
+    from ..zoo import MANIFEST_NAME, ZooManifest
+
+    try:
+        manifest = ZooManifest.model_validate_json((root / MANIFEST_NAME).read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(root / MANIFEST_NAME, f"not a readable zoo manifest ({str(exc).splitlines()[0]})") from exc
+    items = [
+        SourceItem(source=str(root / action.gltf), kind="gltf", dataset="zoo", category=creature.name, action=action.name, prompt=action.prompt)
+        for creature in manifest.creatures
+        for action in creature.actions
+    ]
+    truebones = root / "truebones"
+    return items + (discover_truebones(truebones) if truebones.is_dir() else [])
 
 
 def read_uid_list(path: Path) -> list[str]:

@@ -1,0 +1,56 @@
+"""``evaluate``: the evaluation report (stage-1 figures, GRPO reward terms, AnyTop's metrics) as a
+Prefect flow with a markdown artifact, and ``run_evaluation`` for the CLI."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact
+from prefect.cache_policies import NO_CACHE
+from pydantic import BaseModel, Field
+
+from ..tasks import evaluation_report as E
+
+
+class EvaluateParams(BaseModel):
+    """Parameters of an evaluation (the form the Prefect UI shows)."""
+
+    data_root: str = Field(description="Data root of a dataset run (reports/ and shards/)")
+    checkpoints: str = Field(description="Training output folder (ae/, transformer/, grpo/)")
+    out_dir: str | None = Field(None, description="Where evaluation.json/.md go (default: <data root>/reports)")
+    samples: int = 20
+    frames: int = 120
+    temperature: float = 1.0
+    repetitions: int = 10
+    seed: int = 0
+    raw: bool = False
+    device: str = "auto"
+
+    def config(self) -> E.EvaluationConfig:
+        return E.EvaluationConfig(samples=self.samples, frames=self.frames, temperature=self.temperature, repetitions=self.repetitions, seed=self.seed, raw=self.raw)
+
+    def output_dir(self) -> Path:
+        return Path(self.out_dir) if self.out_dir else Path(self.data_root) / "reports"
+
+
+@task(name="evaluation-report", cache_policy=NO_CACHE)
+def evaluation_report_task(params: EvaluateParams) -> dict:
+    report = E.evaluation_report(params.data_root, params.checkpoints, params.config(), device=params.device)
+    json_path, md_path = E.write_evaluation_report(params.output_dir(), report)
+    create_markdown_artifact(key="evaluation-report", markdown=E.report_markdown(report), description="Stage-1 figures, GRPO reward terms, AnyTop metrics")
+    return {"json": str(json_path), "markdown": str(md_path), **E.summary(report)}
+
+
+@flow(name="evaluate", validate_parameters=True)
+def evaluate_flow(params: EvaluateParams) -> dict:
+    """One evaluation report of a dataset run and the models trained on it."""
+    result = evaluation_report_task(params)
+    get_run_logger().info("evaluation report: %s", result["markdown"])
+    return result
+
+
+def run_evaluation(data_root: str | os.PathLike[str], checkpoints: str | os.PathLike[str], **options) -> dict:
+    """Run the ``evaluate`` flow; returns the CLI's JSON object (paths + headline figures)."""
+    return evaluate_flow(EvaluateParams(data_root=str(data_root), checkpoints=str(checkpoints), **options))

@@ -1,0 +1,122 @@
+"""The one-command demo (zoo -> dataset flow -> training -> evaluation -> animation of a held-out
+creature), its animation exports, the evaluation report and its CLI, on a real Prefect server."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skelgen4d.models.transforms import skin_rig
+from skelgen4d.tasks.evaluation import characters_from_shards
+from skelgen4d.tasks.ingest.base import SampleSpec
+from skelgen4d.tasks.ingest.bvh import read_bvh
+from skelgen4d.tasks.ingest.gltf import read_gltf
+
+TINY_STEPS = {"ae": 4, "transformer": 4, "grpo": 2}
+FRAMES = 30
+
+
+def _artifact_keys(flow_run_id) -> set[str]:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
+
+    async def read():
+        async with get_client() as client:
+            runs = await client.read_flow_runs()
+            children = [r.id for r in runs if r.parent_task_run_id is not None or r.id == flow_run_id]
+            return await client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=children)))
+
+    return {a.key for a in asyncio.run(read())}
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    from prefect.testing.utilities import prefect_test_harness
+
+    from skelgen4d.flows.demo import DemoParams, demo_flow
+
+    out = tmp_path_factory.mktemp("demo")
+    params = DemoParams(out=str(out), creatures=4, vertices=400, steps=TINY_STEPS, frames=FRAMES, samples=2)
+    with prefect_test_harness(server_startup_timeout=120):
+        state = demo_flow(params, return_state=True)
+        first = state.result()
+        keys = _artifact_keys(state.state_details.flow_run_id)
+        second = demo_flow(params)
+        from click.testing import CliRunner
+
+        from skelgen4d.flows.cli import main
+
+        cli = CliRunner().invoke(main, ["eval", "report", "--data-root", str(out / "data"), "--checkpoints", str(out / "checkpoints"), "--out", str(out / "cli-report"),
+                                        "--samples", "2", "--repetitions", "2", "--device", "cpu", "--json"])
+    return {"out": out, "first": first, "second": second, "artifacts": keys, "cli": cli}
+
+
+def test_demo_writes_every_output_and_reruns_from_cache(demo):
+    first, second = demo["first"], demo["second"]
+    assert {"checkpoints", "outputs", "seconds"} <= set(first)
+    json.dumps(first)
+    assert set(first["checkpoints"]) == {"ae", "transformer", "grpo"}
+    assert all(Path(p).is_file() for p in first["checkpoints"].values())
+    for key in ("glb", "bvh", "preview", "evaluation_report", "evaluation_json", "dataset_report", "held_out_mesh"):
+        assert Path(first["outputs"][key]).is_file(), key
+    assert first["dataset"]["total"] == first["dataset"]["succeeded"] > 0
+    assert {"evaluation-report", "success-rate-report", "training-report"} <= demo["artifacts"]
+    # The animated creature was held out: no training sequence shows it.
+    name = first["held_out"]["name"]
+    assert name not in characters_from_shards(Path(first["outputs"]["shards"])) and first["held_out"]["frames"] == FRAMES
+    # Nothing changed: every sequence and every training stage comes from the cache.
+    assert second["dataset"]["served_from_cache"] == second["dataset"]["total"]
+    assert all(second["training_cached"].values()) and not any(first["training_cached"].values())
+    assert second["checkpoints"] == first["checkpoints"]
+
+
+def test_animation_exports_validate_round_trip_and_keep_bones(demo, validate_glb):
+    outputs = demo["first"]["outputs"]
+    report = validate_glb(Path(outputs["glb"]))
+    assert report["errors"] == 0, report["messages"]
+    back = read_gltf(outputs["glb"], SampleSpec(frames=None))
+    assert back.sequence.frames == FRAMES and back.sequence.vertices.shape[1] == read_gltf(outputs["held_out_mesh"], SampleSpec(frames=1), require_animation=False).sequence.vertices.shape[1]
+    diag = np.linalg.norm(np.ptp(back.sequence.vertices[0], axis=0))
+    assert np.abs(skin_rig(back.rig, back.motion.world_transforms()) - back.sequence.vertices).max() < 1e-5 * diag
+    # The BVH holds the same skeleton motion, and bones keep their rest lengths in every frame.
+    motion = read_bvh(outputs["bvh"])
+    joints = motion.global_positions()  # (T, J, 3)
+    scale = np.ptp(joints.reshape(-1, 3), axis=0).max()
+    assert np.abs(joints - back.motion.global_positions()).max() < 1e-4 * scale
+    child = np.flatnonzero(motion.parents >= 0)
+    lengths = np.linalg.norm(joints[:, child] - joints[:, motion.parents[child]], axis=-1)  # (T, B)
+    assert np.abs(lengths - lengths[:1]).max() < 1e-4 * scale
+    # And it moves: the generated poses are not the rest pose held still.
+    assert np.abs(joints - joints[:1]).max() > 1e-3 * scale
+    assert Path(outputs["preview"]).read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
+    first = demo["first"]
+    report = json.loads(Path(first["outputs"]["evaluation_json"]).read_text())
+    assert report["stage1"]["overall"]["success_rate"] == 1.0 and report["stage1"]["mse_quantiles"]["max"] < 1e-6
+    rewards = report["stage2"]["grpo_rewards"]
+    assert set(rewards) == {"reward", "greedy_reward", "smooth", "dyn", "bone"}
+    assert all(np.isfinite(rewards[t]["before"]) and np.isfinite(rewards[t]["after"]) for t in rewards)
+    assert np.isfinite(rewards["reward"]["ground_truth"])
+    anytop = report["anytop"]
+    assert set(anytop["per_character"]) == set(characters_from_shards(Path(first["outputs"]["shards"])))
+    assert 0.0 <= anytop["coverage"] <= 100.0 and anytop["local_diversity"] >= 0.0
+    assert all(v["generated_motions"] == 2 for v in anytop["per_character"].values())
+    markdown = Path(first["outputs"]["evaluation_report"]).read_text()
+    for section in ("## Stage 1", "### Motion-GRPO reward terms", "## AnyTop metrics", "**mean ± std**"):
+        assert section in markdown
+    assert first["evaluation"]["success_rate"] == 1.0
+
+
+def test_eval_report_cli_prints_json_and_writes_files(demo):
+    result = demo["cli"]
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.output.strip().splitlines()[-1])
+    assert Path(payload["json"]).parent == demo["out"] / "cli-report" and Path(payload["markdown"]).is_file()
+    assert json.loads(Path(payload["json"]).read_text())["config"]["repetitions"] == 2
+    assert set(payload["anytop"]) >= {"coverage", "local_diversity", "global_diversity", "inter_diversity", "intra_diversity_diff"}
