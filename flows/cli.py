@@ -137,13 +137,14 @@ def bench_fit(sources, solvers, large, device, rig, as_json) -> None:
 @click.option("--sequences", type=int, default=1000, show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--frames", type=int, default=24, show_default=True)
+@click.option("--repeat", type=int, default=1, show_default=True, help="Alternate the plain loop and the 1-worker flow this often; the best of each is compared.")
 @click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the bench folder here.")
 @click.option("--json", "as_json", is_flag=True)
-def bench_dataset(sequences, workers, frames, keep, as_json) -> None:
+def bench_dataset(sequences, workers, frames, repeat, keep, as_json) -> None:
     """The dataset flow on a zoo of N sequences: plain loop vs flow, cached re-run, memory."""
     from .benchmarks import bench_dataset as run_bench
 
-    figures = run_bench(sequences=sequences, workers=workers, frames=frames, keep=keep)
+    figures = run_bench(sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat)
     _emit(figures, as_json, json.dumps(figures, indent=1))
 
 
@@ -195,16 +196,19 @@ def rig_command(source, method, out, export_glb, frames, as_json) -> None:
 @click.option("--clip", default=None)
 @click.option("--fps", type=float, default=30.0, show_default=True)
 @click.option("--frames", default="24", show_default=True)
+@click.option("--temporal-weight", type=float, default=0.0, show_default=True, help="fast: weight of the bones' frame-to-frame motion against the data term.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the PoseTrack (.npz).")
 @click.option("--json", "as_json", is_flag=True)
-def fit_command(source, rig_method, solver, device, clip, fps, frames, out, as_json) -> None:
+def fit_command(source, rig_method, solver, device, clip, fps, frames, temporal_weight, out, as_json) -> None:
     """Fit per-frame skeleton poses to one sequence (errors in the frame-0 unit-cube frame)."""
     from ..models.fitting import FitConfig
     from ..tasks.fit import fit_source
     from ..tasks.ingest.base import SampleSpec
 
     spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
-    _, summary = fit_source(source, rig_method, FitConfig(solver=solver, device=device), spec, out)
+    if temporal_weight and solver != "fast":
+        raise click.UsageError("--temporal-weight applies to the fast solver")
+    _, summary = fit_source(source, rig_method, FitConfig(solver=solver, device=device, temporal_weight=temporal_weight), spec, out)
     _emit(summary, as_json, " ".join(f"{k}={v}" for k, v in summary.items()))
 
 

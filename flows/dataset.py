@@ -164,21 +164,23 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
         config = params.stage_config()
         progress = create_progress_artifact(progress=0.0, key="dataset-progress", description="Sequences processed")
         batches = stage.plan_batches(items, params.workers, params.batch_size)
-        futures = [process_batch_task.submit(batch, str(root), config, run_id) for batch in batches]
         outcomes: list[stage.SequenceOutcome] = []
         done = 0
-        for batch, future in zip(batches, futures):
-            future.wait()
-            if future.state.is_completed():
-                outcomes.extend(future.result())
-            else:
-                # Prefect does not fail a flow for unreturned failed futures: record them ourselves.
-                # Items of the batch that finished in this run keep their outcome; the rest crashed.
-                message = future.state.message or "task failed"
-                logger.error("a batch of %d sequences failed after retries: %s", len(batch), message)
-                outcomes.extend(stage.outcomes_after_crash(batch, root, run_id, f"task failed after retries ({message})", attempts=3))
-            done += len(batch)
-            update_progress_artifact(progress, progress=100.0 * done / max(1, len(items)))
+        in_process_workers = params.workers if params.runner == "threads" else 1
+        with stage.one_compute_thread_per_worker(in_process_workers):
+            futures = [process_batch_task.submit(batch, str(root), config, run_id) for batch in batches]
+            for batch, future in zip(batches, futures):
+                future.wait()
+                if future.state.is_completed():
+                    outcomes.extend(future.result())
+                else:
+                    # Prefect does not fail a flow for unreturned failed futures: record them
+                    # ourselves. Items of the batch that finished in this run keep their outcome.
+                    message = future.state.message or "task failed"
+                    logger.error("a batch of %d sequences failed after retries: %s", len(batch), message)
+                    outcomes.extend(stage.outcomes_after_crash(batch, root, run_id, f"task failed after retries ({message})", attempts=3))
+                done += len(batch)
+                update_progress_artifact(progress, progress=100.0 * done / max(1, len(items)))
         if params.only_failed:  # shards hold every sequence of the data root, not only this run's
             known = stage.load_outcomes(root)
             known.update({o.id: o for o in outcomes})

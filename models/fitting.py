@@ -9,7 +9,7 @@ Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
   through FK and LBS for a fixed number of steps. The reference the others are measured against.
 - ``fast`` (default): weighted Procrustes (Kabsch) per bone in block-coordinate sweeps over all
   frames at once (as Dem Bones / SSDR do), then Levenberg-Marquardt on per-bone rigid transforms
-  until a tolerance. With free local translations, per-bone world transforms and hierarchical
+  until a tolerance, optionally with a temporal smoothness term (``temporal_weight``). With free local translations, per-bone world transforms and hierarchical
   local poses describe the same set of skins, so the result converts exactly to local poses.
 - ``lstsq``: the paper's least-squares ablation: per frame, one linearised least-squares solve
   around the rest pose.
@@ -50,6 +50,10 @@ class FitConfig:
     sweeps: int = 5
     max_lm_steps: int = 20
     tolerance: float = 1e-14  # stop when the MSE is below this or stops improving relatively by 1e-6
+    # Temporal smoothness (fast): weight of sum_t sum_a sum_i w_ia |S_a,t r_i - S_a,t-1 r_i|^2, each
+    # bone's frame-to-frame motion measured on its own weighted rest vertices, against the data
+    # term sum_i |pred_i - x_i|^2 (both in the frame-0 unit cube). 0 (default): frames independent.
+    temporal_weight: float = 0.0
     # adam-paper
     adam_steps: int = 200
     adam_lr: float = 1e-2
@@ -207,6 +211,7 @@ class BoneMoments:
     m0 : (P,), m1 : (P, 3), m2 : (P, 3, 3)
     c : (T, J, 3, 3) = sum_i w_ia x_i r_i^T ; c1 : (T, J, 3) = sum_i w_ia x_i
     target_sq : (T,) = sum_i |x_i|^2
+    own0 : (J,), own1 : (J, 3), own2 : (J, 3, 3) = sum_i w_ia [1, r_i, r_i r_i^T]
     """
 
     def __init__(self, problem: FitProblem):
@@ -229,6 +234,10 @@ class BoneMoments:
         outer = (x[:, :, :, None] * r[None, :, None, :]).transpose(1, 0, 2, 3).reshape(n, -1)
         self.c = (wt @ outer).reshape(j, t, 3, 3).transpose(1, 0, 2, 3)
         self.target_sq = np.sum(x * x, axis=(1, 2))
+        # Plain (not pairwise) weighted moments per bone, for the temporal smoothness term.
+        self.own0 = np.asarray(w.sum(axis=0)).ravel()
+        self.own1 = wt @ r
+        self.own2 = (wt @ (r[:, :, None] * r[:, None, :]).reshape(n, 9)).reshape(j, 3, 3)
         self.joints = j
         # Sums over pairs into their first bone, as one sparse product.
         p = len(self.pair_a)
@@ -352,35 +361,95 @@ def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: 
     return new_rot, new_trans
 
 
+def temporal_terms(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The smoothness term of ``frames`` against their neighbours' current transforms.
+
+    For bone a, frame t and each neighbour t' = t +- 1, with p_i = S_a,t r_i and q_i = S_a,t' r_i:
+    energy sum_i w_ia |p_i - q_i|^2, and the Gauss-Newton Hessian and gradient of half of it over
+    the frame's world twists (the same parametrisation as :func:`normal_equations`).
+
+    Returns H (F, J, 6, 6), g (F, J, 6) and the energy (F,), unweighted.
+    """
+    w0, w1, w2 = moments.own0, moments.own1, moments.own2
+    n_frames = rot.shape[0]
+    hess = np.zeros((len(frames), moments.joints, 6, 6))
+    grad = np.zeros((len(frames), moments.joints, 6))
+    energy = np.zeros(len(frames))
+    eye = np.eye(3)
+
+    def outer(ra, ta, rb, tb):  # sum_i w_i (R_a r_i + t_a)(R_b r_i + t_b)^T  (F, J, 3, 3)
+        ra_w1, rb_w1 = np.einsum("fjik,jk->fji", ra, w1), np.einsum("fjik,jk->fji", rb, w1)
+        return ra @ w2 @ np.swapaxes(rb, -1, -2) + ra_w1[..., :, None] * tb[..., None, :] + ta[..., :, None] * rb_w1[..., None, :] + w0[:, None, None] * ta[..., :, None] * tb[..., None, :]
+
+    for shift in (-1, 1):
+        neighbour = frames + shift
+        ok = (neighbour >= 0) & (neighbour < n_frames)
+        f, nb = frames[ok], neighbour[ok]
+        r, t, rq, tq = rot[f], trans[f], rot[nb], trans[nb]
+        o_pp, o_pq, o_qq = outer(r, t, r, t), outer(r, t, rq, tq), outer(rq, tq, rq, tq)
+        s_p = np.einsum("fjik,jk->fji", r, w1) + w0[:, None] * t
+        s_q = np.einsum("fjik,jk->fji", rq, w1) + w0[:, None] * tq
+        block = np.zeros(o_pp.shape[:2] + (6, 6))
+        block[..., :3, :3] = np.trace(o_pp, axis1=-2, axis2=-1)[..., None, None] * eye - o_pp
+        block[..., :3, 3:] = _skew_np(s_p)
+        block[..., 3:, :3] = -_skew_np(s_p)
+        block[..., 3:, 3:] = w0[:, None, None] * eye
+        hess[ok] += block
+        grad[ok] += np.concatenate([_vee(o_pq - np.swapaxes(o_pq, -1, -2)), s_p - s_q], axis=-1)
+        energy[ok] += (np.trace(o_pp, axis1=-2, axis2=-1) - 2 * np.trace(o_pq, axis1=-2, axis2=-1) + np.trace(o_qq, axis1=-2, axis2=-1)).sum(1)
+    return hess, grad, energy
+
+
+def temporal_energy(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> float:
+    """sum_t sum_a sum_i w_ia |S_a,t r_i - S_a,t-1 r_i|^2 of a whole track (each pair once)."""
+    return 0.5 * float(temporal_terms(moments, rot, trans, np.arange(rot.shape[0]))[2].sum())
+
+
 def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int) -> int:
-    """LM on per-bone world twists; every frame is its own system (frames are independent)."""
+    """LM on per-bone world twists. Without smoothness every frame is its own system; with it,
+    even and odd frames take turns (each half-step holds the other frames fixed, so every accepted
+    step lowers the whole objective)."""
     frames = rot.shape[0]
+    weight = config.temporal_weight
     lam = np.full(frames, 1e-8)
     active = np.ones(frames, dtype=bool)
+    groups = [np.arange(frames)] if weight == 0 else [np.arange(0, frames, 2), np.arange(1, frames, 2)]
     steps = 0
     for steps in range(1, config.max_lm_steps + 1):
-        idx = np.flatnonzero(active)
-        if len(idx) == 0:
+        if not active.any():
             steps -= 1
             break
-        a, g, energy = normal_equations(_subset(moments, idx), rot[idx], trans[idx])
-        diag = np.einsum("tii->ti", a)
-        # Bones that move no vertex have all-zero rows: pin them (unit diagonal, zero gradient) so
-        # the system stays positive definite and their step is zero.
-        unsupported = diag <= 1e-12 * diag.max(axis=1, keepdims=True)
-        damp = lam[idx, None] * diag + unsupported
-        a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += damp
-        step = -_solve_spd(a, g).reshape(len(idx), -1, 6)
-        new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)
-        new_energy = _subset(moments, idx).energy(new_rot, new_trans)
-        better = new_energy < energy
-        take = idx[better]
-        rot[take], trans[take] = new_rot[better], new_trans[better]
-        lam[take] = np.maximum(lam[take] / 10, 1e-12)
-        lam[idx[~better]] *= 10
-        gain = (energy - new_energy) / np.maximum(energy, 1e-300)
-        converged = (better & (gain < 1e-6)) | (~better & (lam[idx] > 1e4)) | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
-        active[idx[converged]] = False
+        for group in groups:
+            idx = group[active[group]]
+            if len(idx) == 0:
+                continue
+            sub = _subset(moments, idx)
+            a, g, energy = normal_equations(sub, rot[idx], trans[idx])
+            if weight:
+                hess, grad, smooth = temporal_terms(moments, rot, trans, idx)
+                a.reshape(len(idx), moments.joints, 6, moments.joints, 6)[:, np.arange(moments.joints), :, np.arange(moments.joints), :] += weight * hess.transpose(1, 0, 2, 3)
+                g = g + weight * grad.reshape(len(idx), -1)
+                energy = energy + weight * smooth
+            diag = np.einsum("tii->ti", a)
+            # Bones that move no vertex have all-zero rows: pin them (unit diagonal, zero gradient)
+            # so the system stays positive definite and their step is zero.
+            unsupported = diag <= 1e-12 * diag.max(axis=1, keepdims=True)
+            a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += lam[idx, None] * diag + unsupported
+            step = -_solve_spd(a, g).reshape(len(idx), -1, 6)
+            new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)
+            new_energy = sub.energy(new_rot, new_trans)
+            if weight:
+                trial_rot, trial_trans = rot.copy(), trans.copy()
+                trial_rot[idx], trial_trans[idx] = new_rot, new_trans
+                new_energy = new_energy + weight * temporal_terms(moments, trial_rot, trial_trans, idx)[2]
+            better = new_energy < energy
+            take = idx[better]
+            rot[take], trans[take] = new_rot[better], new_trans[better]
+            lam[take] = np.maximum(lam[take] / 10, 1e-12)
+            lam[idx[~better]] *= 10
+            gain = (energy - new_energy) / np.maximum(energy, 1e-300)
+            converged = (better & (gain < 1e-6)) | (~better & (lam[idx] > 1e4)) | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
+            active[idx[converged]] = False
     return steps
 
 
@@ -408,7 +477,9 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
         skin_mats[:, bone] = skin_mats[:, parent] if parent >= 0 else np.eye(4)
     world = skin_mats @ problem.bind
     world[..., :3, :3] = nearest_rotation(world[..., :3, :3])
-    return _track(problem, world, "fast", config.sweeps + lm_steps, time.perf_counter() - start, sweeps=float(config.sweeps), lm_steps=float(lm_steps))
+    smoothness = temporal_energy(moments, rot, trans) / problem.rest.shape[0]
+    return _track(problem, world, "fast", config.sweeps + lm_steps, time.perf_counter() - start, sweeps=float(config.sweeps), lm_steps=float(lm_steps),
+                  temporal_weight=float(config.temporal_weight), temporal_energy_per_vertex=smoothness)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -130,6 +130,29 @@ def data_root_lock(data_root: Path, wait: bool = False) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+@contextlib.contextmanager
+def one_compute_thread_per_worker(workers: int) -> Iterator[None]:
+    """With several worker threads in this process, each BLAS/torch call gets one thread.
+
+    Every sequence's solver calls BLAS; with the default of one BLAS thread per core, two worker
+    threads oversubscribe two cores and OpenBLAS's spinning threads slow small factorisations by
+    orders of magnitude. A no-op for one worker.
+    """
+    if workers <= 1:
+        yield
+        return
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def remove_stale_temporaries(data_root: Path) -> int:
     """Delete temp files that a killed run left (``atomic_path`` names them ``.<target>.*``).
 

@@ -59,5 +59,7 @@ def fit_source(source: str | os.PathLike[str], rig_method: str = "source", confi
         "seconds": track.seconds,
         "frames_per_second": track.frames / track.seconds if track.seconds > 0 else float("inf"),
     }
+    if "temporal_weight" in track.extra:
+        summary.update(temporal_weight=track.extra["temporal_weight"], temporal_energy_per_vertex=track.extra["temporal_energy_per_vertex"])
     return track, summary
 

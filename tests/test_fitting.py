@@ -98,6 +98,48 @@ def test_moment_normal_equations_match_a_dense_jacobian():
         assert energy[t] == pytest.approx(e @ e, rel=1e-9, abs=1e-12)
 
 
+def test_temporal_terms_match_a_dense_twin():
+    """The smoothness Hessian, gradient and energy from moments equal the per-vertex sums."""
+    sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    rng = np.random.default_rng(5)
+    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(3, 4, 3, 3)))
+    trans = rng.normal(size=(3, 4, 3)) * 0.1
+    moments = F.BoneMoments(problem)
+    hess, grad, energy = F.temporal_terms(moments, rot, trans, np.array([1]))
+    n = problem.rest.shape[0]
+    weight = np.zeros((n, 4))
+    np.add.at(weight, (np.arange(n)[:, None], problem.weight_indices), problem.weights)
+    p = np.einsum("jik,nk->jni", rot[1], problem.rest) + trans[1][:, None]  # (J, N, 3)
+    e_total, g_total, h_total = 0.0, np.zeros((4, 6)), np.zeros((4, 6, 6))
+    for neighbour in (0, 2):
+        q = np.einsum("jik,nk->jni", rot[neighbour], problem.rest) + trans[neighbour][:, None]
+        d = p - q
+        e_total += np.einsum("nj,jni,jni->", weight, d, d)
+        g_total += np.concatenate([np.einsum("nj,jni->ji", weight, np.cross(p, d)), np.einsum("nj,jni->ji", weight, d)], -1)
+        jac = np.concatenate([-F._skew_np(p), np.broadcast_to(np.eye(3), p.shape + (3,))], -1)  # (J, N, 3, 6)
+        h_total += np.einsum("nj,jnki,jnkl->jil", weight, jac, jac)
+    np.testing.assert_allclose(hess[0], h_total, atol=1e-10)
+    np.testing.assert_allclose(grad[0], g_total, atol=1e-10)
+    assert energy[0] == pytest.approx(e_total, rel=1e-9)
+
+
+def test_temporal_weight_trades_error_for_smoothness():
+    sequence, rig, _ = synthetic(frames=12, amplitude=0.3, seed=2)
+    noisy = MeshSequence(sequence.vertices + np.random.default_rng(1).normal(size=sequence.vertices.shape) * 0.02, sequence.faces, sequence.times)
+    problem = F.FitProblem.from_sequence(noisy, rig)
+    plain = F.fit(problem, F.FitConfig(solver="fast"))
+    weight = 0.1
+    smooth = F.fit(problem, F.FitConfig(solver="fast", temporal_weight=weight))
+    assert plain.extra["temporal_weight"] == 0.0 and smooth.extra["temporal_weight"] == weight
+    # Smoother bone motion at a higher reconstruction error: the trade the weight asks for, and
+    # the weighted objective is lower than at the unsmoothed solution (the solver optimises it).
+    assert smooth.extra["temporal_energy_per_vertex"] < 0.8 * plain.extra["temporal_energy_per_vertex"]
+    assert smooth.mse > plain.mse
+    objective = lambda t: t.mse + weight * t.extra["temporal_energy_per_vertex"]  # noqa: E731
+    assert objective(smooth) < 0.8 * objective(plain)
+
+
 def test_fk_and_skinning_gradcheck():
     sequence, rig, poses = synthetic(frames=1, joints=3, per_bone=4)
     problem = F.FitProblem.from_sequence(sequence, rig)
