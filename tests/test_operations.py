@@ -319,7 +319,7 @@ def test_dask_runner_reports_to_the_server(server, one_file, tmp_path):
 
     run, tasks = _query(server, read)
     assert run.state_type.value == "COMPLETED"
-    assert {t.name.rsplit("-", 1)[0] for t in tasks} >= {"discover", "process-sequence", "write-shards", "manifest-and-report"}
+    assert {t.name.rsplit("-", 1)[0] for t in tasks} >= {"discover", "process-sequences", "write-shards", "manifest-and-report"}
     assert all(t.state_type.value == "COMPLETED" for t in tasks)
 
 
