@@ -48,7 +48,7 @@ class DatasetRunParams(BaseModel):
     objaverse_cache: str | None = None
     captions: str | None = None
     shard_target_mb: float = 64.0
-    batch_size: int | None = Field(None, ge=1, description="Sequences per task (default: enough tasks to balance the workers, at most 16 sequences each)")
+    batch_size: int | None = Field(None, ge=1, description="Sequences per task (default: enough tasks to balance the workers, at most 32 sequences each)")
     wait_for_lock: bool = Field(False, description="Wait for another run on the same data root instead of refusing")
 
     def stage_config(self) -> stage.StageConfig:

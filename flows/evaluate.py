@@ -9,27 +9,21 @@ from pathlib import Path
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 from prefect.cache_policies import NO_CACHE
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from ..tasks import evaluation_report as E
 
 
-class EvaluateParams(BaseModel):
+class EvaluateParams(E.EvaluationConfig):
     """Parameters of an evaluation (the form the Prefect UI shows)."""
 
     data_root: str = Field(description="Data root of a dataset run (reports/ and shards/)")
     checkpoints: str = Field(description="Training output folder (ae/, transformer/, grpo/)")
     out_dir: str | None = Field(None, description="Where evaluation.json/.md go (default: <data root>/reports)")
-    samples: int = 20
-    frames: int = 120
-    temperature: float = 1.0
-    repetitions: int = 10
-    seed: int = 0
-    raw: bool = False
     device: str = "auto"
 
     def config(self) -> E.EvaluationConfig:
-        return E.EvaluationConfig(samples=self.samples, frames=self.frames, temperature=self.temperature, repetitions=self.repetitions, seed=self.seed, raw=self.raw)
+        return E.EvaluationConfig(**self.model_dump(include=set(E.EvaluationConfig.model_fields)))
 
     def output_dir(self) -> Path:
         return Path(self.out_dir) if self.out_dir else Path(self.data_root) / "reports"

@@ -280,9 +280,14 @@ class BoneMoments:
         return self.target_sq - 2 * cross + pred_sq
 
 
-def _procrustes_sweeps(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, sweeps: int, active: np.ndarray) -> None:
-    """Block-coordinate weighted Kabsch per bone (Gauss-Seidel), all frames at once, in place."""
-    for _ in range(sweeps):
+def _procrustes_sweeps(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, sweeps: int, active: np.ndarray, stop_energy: float = 0.0) -> int:
+    """Block-coordinate weighted Kabsch per bone (Gauss-Seidel), all frames at once, in place.
+
+    Stops early once every frame's squared error is below ``stop_energy``; returns the sweeps done.
+    """
+    for done in range(sweeps):
+        if stop_energy > 0 and done > 0 and moments.energy(rot, trans).max() < stop_energy:
+            return done
         for a in range(moments.joints):
             pairs = moments.by_bone[a]
             if len(pairs) == 0:
@@ -303,6 +308,7 @@ def _procrustes_sweeps(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray,
             new_trans = q1 / sum_a - np.einsum("tij,j->ti", new_rot, r_bar)
             rot[active, a] = new_rot[active]
             trans[active, a] = new_trans[active]
+    return sweeps
 
 
 def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -467,7 +473,7 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     t, j = problem.frames, problem.joints
     rot = np.broadcast_to(np.eye(3), (t, j, 3, 3)).copy()
     trans = np.zeros((t, j, 3))
-    _procrustes_sweeps(moments, rot, trans, config.sweeps, np.ones(t, dtype=bool))
+    sweeps = _procrustes_sweeps(moments, rot, trans, config.sweeps, np.ones(t, dtype=bool), stop_energy=config.tolerance * problem.rest.shape[0])
     lm_steps = _levenberg_marquardt(moments, rot, trans, config, problem.rest.shape[0])
     skin_mats = np.zeros((t, j, 4, 4))
     skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
@@ -478,7 +484,7 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     world = skin_mats @ problem.bind
     world[..., :3, :3] = nearest_rotation(world[..., :3, :3])
     smoothness = temporal_energy(moments, rot, trans) / problem.rest.shape[0]
-    return _track(problem, world, "fast", config.sweeps + lm_steps, time.perf_counter() - start, sweeps=float(config.sweeps), lm_steps=float(lm_steps),
+    return _track(problem, world, "fast", sweeps + lm_steps, time.perf_counter() - start, sweeps=float(sweeps), lm_steps=float(lm_steps),
                   temporal_weight=float(config.temporal_weight), temporal_energy_per_vertex=smoothness)
 
 

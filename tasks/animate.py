@@ -18,7 +18,7 @@ from ..models.fitting import FitProblem, world_to_poses
 from ..models.transforms import skin_rig
 from .export.bvh_writer import write_bvh
 from .export.gltf_writer import write_skinned_glb
-from .export.sequence_export import track_to_motion
+from .export.sequence_export import source_appearance, track_to_motion
 from .fit import load_sequence_and_rig
 from .ingest.base import SampleSpec
 
@@ -51,6 +51,8 @@ def animate_mesh(
     device: str = "auto",
 ) -> dict:
     """Rig ``mesh`` (its first frame is the rest mesh), generate ``frames`` of motion, export.
+
+    A glTF mesh keeps its UVs, materials and textures in the exported GLB.
 
     The generator's rotations drive every joint and its translations move the roots; the other
     joints keep the rig's offsets, so bone lengths are exactly the rig's.
@@ -85,7 +87,8 @@ def animate_mesh(
     start = time.perf_counter()
     offset, scale = sequence.normalization()
     motion = track_to_motion(poses, rest_rig.parents, rest_rig.joint_names, offset, scale, fps)
-    outputs = {"glb": str(write_skinned_glb(out_glb, rest_rig, sequence.faces, motion, name=Path(mesh).stem, clip_name=prompt[:60] or "generated"))}
+    look = source_appearance(mesh, sequence.num_vertices, len(sequence.faces))
+    outputs = {"glb": str(write_skinned_glb(out_glb, rest_rig, sequence.faces, motion, appearance=look, name=Path(mesh).stem, clip_name=prompt[:60] or "generated"))}
     if bvh:
         outputs["bvh"] = str(write_bvh(bvh, motion))
     if preview:

@@ -156,6 +156,11 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 200, max_
     return {"seconds": solve_seconds, "mse": mse, "sweeps": sweeps}
 
 
+def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_vertex_error: float | None) -> dict:
+    return {"input": label, "solver": solver, "frames": problem.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(seconds, 4),
+            "frames_per_second": round(problem.frames / seconds, 2), "mse": mse, "max_vertex_error": max_vertex_error}
+
+
 def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu", rig: str = "source") -> dict:
     """Solvers side by side on the same inputs in one process; speed-ups against adam-paper."""
     from ..models.fitting import FitConfig, FitProblem, fit
@@ -178,11 +183,15 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                 if large and label == inputs[-1][0] and solver != "fast":
                     continue  # the per-frame solvers would take hours at this size
                 track = fit(problem, FitConfig(solver=solver, device=device))
-                per_input.append({"input": label, "solver": solver, "frames": track.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(track.seconds, 4), "frames_per_second": round(track.frames / track.seconds, 2), "mse": track.mse, "max_vertex_error": track.max_vertex_error})
+                per_input.append(_fit_row(label, solver, problem, track.seconds, track.mse, track.max_vertex_error))
             fast = next((r for r in per_input if r["solver"] == "fast"), None)
-            dem = None if rig != "source" else dem_bones_transforms(problem, target_mse=max(fast["mse"], 1e-10) if fast else 1e-10) if not (large and label == inputs[-1][0]) else None
+            target = max(fast["mse"], 1e-10) if fast else 1e-10
+            dem = None if rig != "source" else dem_bones_transforms(problem, target_mse=target) if not (large and label == inputs[-1][0]) else None
             if dem is not None:
-                per_input.append({"input": label, "solver": f"dem-bones({dem['sweeps']} sweeps)", "frames": problem.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(dem["seconds"], 4), "frames_per_second": round(problem.frames / dem["seconds"], 2), "mse": dem["mse"], "max_vertex_error": None})
+                per_input.append(_fit_row(label, f"dem-bones({dem['sweeps']} sweeps)", problem, dem["seconds"], dem["mse"], None))
+                # The same stopping rule for ours: done once the MSE is below Dem Bones' target.
+                track = fit(problem, FitConfig(solver="fast", device=device, tolerance=target))
+                per_input.append(_fit_row(label, f"fast(to {target:.0e})", problem, track.seconds, track.mse, track.max_vertex_error))
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:
                 row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None

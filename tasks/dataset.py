@@ -282,7 +282,7 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
     return outcome
 
 
-MAX_BATCH = 16  # sequences per task: ~4 s of work at the zoo's ~0.25 s per sequence
+MAX_BATCH = 32  # sequences per task: ~10 s of work at the zoo's ~0.3 s per sequence; Prefect costs ~0.1-0.2 s a task
 
 
 def plan_batches(items: list[SourceItem], workers: int, batch_size: int | None = None) -> list[list[SourceItem]]:

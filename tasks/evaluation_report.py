@@ -14,11 +14,11 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import BaseModel
 
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
@@ -32,8 +32,7 @@ GRPO_TERMS = ("reward", "greedy_reward", "smooth", "dyn", "bone")
 GRPO_GROUND_TRUTH = {"reward": "gt_reward", "smooth": "gt_reward_smooth", "dyn": "gt_reward_dyn", "bone": "gt_reward_bone"}  # the fitted data's own rewards
 
 
-@dataclass(frozen=True)
-class EvaluationConfig:
+class EvaluationConfig(BaseModel, frozen=True):
     """How many motions to generate per character and how to score them (AnyTop's defaults)."""
 
     samples: int = 20
@@ -98,7 +97,7 @@ def evaluation_report(data_root: str | os.PathLike[str], checkpoints: str | os.P
     start = time.perf_counter()
     from .animate import find_generator
 
-    report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": asdict(config)}
+    report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": config.model_dump()}
     report["stage1"] = stage1_figures(data_root)
     report["stage2"] = stage2_figures(checkpoints)
     generator_path = find_generator(checkpoints)

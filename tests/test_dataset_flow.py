@@ -157,12 +157,17 @@ def _flaky_ingest(monkeypatch, failing: str, times: int) -> dict:
     return calls
 
 
-def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_path, monkeypatch):
+def _three_good_files(zoo_dir: Path, tmp_path: Path) -> tuple[Path, list[Path]]:
     folder = tmp_path / "mixed"
     folder.mkdir()
     good = sorted((zoo_dir / "gltf").glob("*.glb"))[:3]
     for glb in good:
         shutil.copy(glb, folder / glb.name)
+    return folder, good
+
+
+def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_path, monkeypatch):
+    folder, good = _three_good_files(zoo_dir, tmp_path)
     (folder / "garbage.glb").write_bytes(b"not a glb at all" * 8)
     calls = _flaky_ingest(monkeypatch, good[0].name, times=1)
     summary = _run(source=str(folder), data_root=str(tmp_path / "data"), batch_size=1)
@@ -173,11 +178,7 @@ def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_
 
 
 def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp_path, monkeypatch):
-    folder = tmp_path / "mixed"
-    folder.mkdir()
-    good = sorted((zoo_dir / "gltf").glob("*.glb"))[:3]
-    for glb in good:
-        shutil.copy(glb, folder / glb.name)
+    folder, good = _three_good_files(zoo_dir, tmp_path)
     _flaky_ingest(monkeypatch, good[1].name, times=10**6)
     data = tmp_path / "data"
     summary = _run(source=str(folder), data_root=str(data), batch_size=3)  # all three in one task

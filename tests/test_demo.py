@@ -120,3 +120,33 @@ def test_eval_report_cli_prints_json_and_writes_files(demo):
     assert Path(payload["json"]).parent == demo["out"] / "cli-report" and Path(payload["markdown"]).is_file()
     assert json.loads(Path(payload["json"]).read_text())["config"]["repetitions"] == 2
     assert set(payload["anytop"]) >= {"coverage", "local_diversity", "global_diversity", "inter_diversity", "intra_diversity_diff"}
+
+
+def test_animating_a_textured_gltf_keeps_its_uvs_materials_and_texture(demo, shared_file, validate_glb, tmp_path):
+    import struct
+
+    from skelgen4d.tasks.animate import animate_mesh
+    from skelgen4d.tasks.ingest.gltf import load_gltf_document, read_accessor
+
+    fox = shared_file("gltf/Fox.glb")
+    result = animate_mesh(fox, "This model represents a fox creature or object. This animation shows the fox performing the action walk.",
+                          demo["out"] / "checkpoints", tmp_path / "fox.glb", rig="geometric", frames=12, device="cpu")
+    report = validate_glb(Path(result["outputs"]["glb"]))
+    assert report["errors"] == 0, report["messages"]
+    source, out = load_gltf_document(fox), load_gltf_document(result["outputs"]["glb"])
+    prim = out.json["meshes"][0]["primitives"]
+    assert len(prim) == 1 and "TEXCOORD_0" in prim[0]["attributes"]
+    src_prim = source.json["meshes"][0]["primitives"][0]
+    np.testing.assert_allclose(read_accessor(out, prim[0]["attributes"]["TEXCOORD_0"]), read_accessor(source, src_prim["attributes"]["TEXCOORD_0"]), atol=1e-7)
+    material = out.json["materials"][prim[0]["material"]]
+    assert material["name"] == source.json["materials"][src_prim["material"]]["name"]
+    texture = out.json["textures"][material["pbrMetallicRoughness"]["baseColorTexture"]["index"]]
+    image, src_image = out.json["images"][texture["source"]], source.json["images"][0]
+
+    def image_bytes(doc, entry):
+        view = doc.json["bufferViews"][entry["bufferView"]]
+        start = view.get("byteOffset", 0)
+        return doc.buffers[view["buffer"]][start : start + view["byteLength"]]
+
+    assert image_bytes(out, image) == image_bytes(source, src_image) and image["mimeType"] == "image/png"
+    assert struct.unpack(">I", image_bytes(out, image)[16:20])[0] > 0  # a real PNG (its IHDR width)

@@ -21,6 +21,7 @@ from skelgen4d.models.transforms import (
 )
 from skelgen4d.tasks.export.bvh_writer import bvh_text, matrix_to_euler, write_bvh
 from skelgen4d.tasks.export.gltf_writer import build_skinned_glb, top_influences, write_skinned_glb
+from skelgen4d.tasks.ingest.gltf_appearance import Appearance
 
 COMPONENT_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
@@ -238,11 +239,23 @@ def test_glb_skinning_matches_rig_lbs(tmp_path: Path, tiny) -> None:
     np.testing.assert_allclose(skinned_from_file(doc, binary, None, 0), rig.rest_vertices, atol=1e-5 * scale)
 
 
+def test_glb_one_primitive_per_material(tiny) -> None:
+    rig, faces, motion = tiny
+    split = np.arange(len(faces)) % 3 - 1  # -1 (no material), 0, 1
+    look = Appearance(texcoords=None, face_materials=split, materials=[{"name": "a"}, {"name": "b"}], textures=[], samplers=[], images=[])
+    doc, binary = parse_glb(build_skinned_glb(rig, faces, motion, appearance=look))
+    prims = doc["meshes"][0]["primitives"]
+    assert [doc["materials"][p["material"]]["name"] for p in prims] == ["a", "b", "skelgen4d_material"]
+    back = [accessor(doc, binary, p["indices"]).reshape(-1, 3) for p in prims]
+    np.testing.assert_array_equal(np.concatenate(back), np.concatenate([faces[split == 0], faces[split == 1], faces[split == -1]]))
+
+
 def test_glb_named_clips_and_rest_only(tmp_path: Path, tiny) -> None:
     rig, faces, motion = tiny
     _, _, other = tiny_rig_and_motion(frames=9, seed=1)
     uvs = np.random.default_rng(0).uniform(size=(len(rig.rest_vertices), 2))
-    doc, binary = parse_glb(build_skinned_glb(rig, faces, {"a": motion, "b": other}, uvs=uvs))
+    look = Appearance(texcoords=uvs, face_materials=np.full(len(faces), -1), materials=[], textures=[], samplers=[], images=[])
+    doc, binary = parse_glb(build_skinned_glb(rig, faces, {"a": motion, "b": other}, appearance=look))
     assert [a["name"] for a in doc["animations"]] == ["a", "b"]
     np.testing.assert_allclose(accessor(doc, binary, doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]), uvs, atol=1e-7)
     world_b = other.world_transforms()

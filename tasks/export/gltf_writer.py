@@ -32,6 +32,7 @@ from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...models.transforms import matrix_to_quaternion
 from ..ingest.gltf import CHUNK_BIN, CHUNK_JSON, GLB_MAGIC
+from ..ingest.gltf_appearance import Appearance
 
 # glTF enums (glTF 2.0 specification, section 5).
 FLOAT = 5126
@@ -56,6 +57,14 @@ class _GlbBuilder:
         self.length = 0
         self.buffer_views: list[dict] = []
         self.accessors: list[dict] = []
+
+    def add_bytes(self, raw: bytes) -> int:
+        """Append raw bytes (an image) as their own bufferView; return the bufferView index."""
+        self.buffer_views.append({"buffer": 0, "byteOffset": self.length, "byteLength": len(raw)})
+        pad = (-len(raw)) % 4
+        self.chunks.append(raw + b"\x00" * pad)
+        self.length += len(raw) + pad
+        return len(self.buffer_views) - 1
 
     def add(
         self,
@@ -210,7 +219,7 @@ def build_skinned_glb(
     rig: Rig,
     faces: np.ndarray,
     motion: SkeletonMotion | Mapping[str, SkeletonMotion] | None = None,
-    uvs: np.ndarray | None = None,
+    appearance: Appearance | None = None,
     name: str = "skelgen4d",
     clip_name: str | None = None,
     normals: bool = True,
@@ -240,8 +249,8 @@ def build_skinned_glb(
     attributes = {"POSITION": gltf_builder.add(vertices, "VEC3", FLOAT, ARRAY_BUFFER, with_bounds=True)}
     if normals:
         attributes["NORMAL"] = gltf_builder.add(vertex_normals(vertices, faces), "VEC3", FLOAT, ARRAY_BUFFER)
-    if uvs is not None:
-        uv = np.asarray(uvs, dtype=np.float32).reshape(-1, 2)
+    if appearance is not None and appearance.texcoords is not None:
+        uv = np.asarray(appearance.texcoords, dtype=np.float32).reshape(-1, 2)
         if uv.shape[0] != n_vertices:
             raise ValueError(f"{uv.shape[0]} uvs for {n_vertices} vertices")
         attributes["TEXCOORD_0"] = gltf_builder.add(uv, "VEC2", FLOAT, ARRAY_BUFFER)
@@ -250,11 +259,25 @@ def build_skinned_glb(
         raise ValueError("weight index out of the rig's joint range")
     attributes["JOINTS_0"] = gltf_builder.add(joints, "VEC4", UNSIGNED_SHORT, ARRAY_BUFFER)
     attributes["WEIGHTS_0"] = gltf_builder.add(weights, "VEC4", FLOAT, ARRAY_BUFFER)
-    # 65535 is the primitive-restart value, forbidden as an index, hence "<" and not "<=".
-    if n_vertices < 65535:
-        indices = gltf_builder.add(faces.astype(np.uint16).reshape(-1), "SCALAR", UNSIGNED_SHORT, ELEMENT_ARRAY_BUFFER)
-    else:
-        indices = gltf_builder.add(faces.astype(np.uint32).reshape(-1), "SCALAR", UNSIGNED_INT, ELEMENT_ARRAY_BUFFER)
+    materials: list[dict] = []
+    face_materials = np.full(faces.shape[0], -1, dtype=np.int64)
+    if appearance is not None:
+        if appearance.face_materials.shape != (faces.shape[0],):
+            raise ValueError(f"{appearance.face_materials.shape[0]} face materials for {faces.shape[0]} faces")
+        materials = [dict(m) for m in appearance.materials]
+        face_materials = np.asarray(appearance.face_materials, dtype=np.int64)
+    if (face_materials < 0).any():  # faces without a material of their own get a plain grey one
+        materials.append({"name": f"{name}_material", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}})
+        face_materials = np.where(face_materials < 0, len(materials) - 1, face_materials)
+    primitives = []
+    for material in np.unique(face_materials):  # one primitive per material, sharing the attributes
+        group = faces[face_materials == material]
+        # 65535 is the primitive-restart value, forbidden as an index, hence "<" and not "<=".
+        if n_vertices < 65535:
+            indices = gltf_builder.add(group.astype(np.uint16).reshape(-1), "SCALAR", UNSIGNED_SHORT, ELEMENT_ARRAY_BUFFER)
+        else:
+            indices = gltf_builder.add(group.astype(np.uint32).reshape(-1), "SCALAR", UNSIGNED_INT, ELEMENT_ARRAY_BUFFER)
+        primitives.append({"attributes": attributes, "indices": indices, "material": int(material), "mode": TRIANGLES})
 
     inverse_bind = np.linalg.inv(rig.bind_matrices)
     inverse_bind[:, 3, :] = (0.0, 0.0, 0.0, 1.0)  # exact affine last row (the validator checks it)
@@ -307,14 +330,18 @@ def build_skinned_glb(
                 channels.append({"sampler": len(samplers) - 1, "target": {"node": joint_node0 + j, "path": path}})
         animations.append({"name": clip, "samplers": samplers, "channels": channels})
 
+    if appearance is not None and appearance.images:
+        images = [{"bufferView": gltf_builder.add_bytes(data), "mimeType": mime} for data, mime in appearance.images]
+    else:
+        images = []
     binary = gltf_builder.binary()
     document: dict = {
         "asset": {"version": "2.0", "generator": "skelgen4d gltf_writer"},
         "scene": 0,
         "scenes": [{"name": name, "nodes": [0, *roots]}],
         "nodes": nodes,
-        "meshes": [{"name": name, "primitives": [{"attributes": attributes, "indices": indices, "material": 0, "mode": TRIANGLES}]}],
-        "materials": [{"name": f"{name}_material", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}}],
+        "meshes": [{"name": name, "primitives": primitives}],
+        "materials": materials,
         "skins": [skin],
         "accessors": gltf_builder.accessors,
         "bufferViews": gltf_builder.buffer_views,
@@ -322,6 +349,10 @@ def build_skinned_glb(
     }
     if animations:
         document["animations"] = animations
+    if images:
+        document.update(images=images, textures=appearance.textures)
+        if appearance.samplers:
+            document["samplers"] = appearance.samplers
     return pack_glb(document, binary)
 
 
@@ -342,7 +373,7 @@ def write_skinned_glb(
     rig: Rig,
     faces: np.ndarray,
     motion: SkeletonMotion | Mapping[str, SkeletonMotion] | None = None,
-    uvs: np.ndarray | None = None,
+    appearance: Appearance | None = None,
     name: str = "skelgen4d",
     clip_name: str | None = None,
     normals: bool = True,
@@ -358,7 +389,9 @@ def write_skinned_glb(
     motion : one :class:`SkeletonMotion` (one clip named ``clip_name``, default ``name``), a mapping
         of clip name to motion (one animation per clip, all on the rig's joints in rig order), or
         None for a rest-pose file with no animation
-    uvs : optional (N, 2) TEXCOORD_0 (glTF's origin is the image's top-left corner)
+    appearance : optional UVs (N, 2) TEXCOORD_0 and materials with their textures and images
+        (from :func:`~skelgen4d.tasks.ingest.gltf_appearance.read_appearance`); one primitive per
+        material. Without it: one grey material
     name : mesh, node and scene name
     clip_name : animation name when ``motion`` is a single motion
     normals : write area-weighted vertex normals as NORMAL
@@ -368,5 +401,5 @@ def write_skinned_glb(
     Path of the written file.
     """
     path = Path(path)
-    write_bytes_atomic(path, build_skinned_glb(rig, faces, motion, uvs=uvs, name=name, clip_name=clip_name, normals=normals))
+    write_bytes_atomic(path, build_skinned_glb(rig, faces, motion, appearance=appearance, name=name, clip_name=clip_name, normals=normals))
     return path

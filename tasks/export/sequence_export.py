@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -14,8 +15,11 @@ from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import load_sequence
 from ...models.fitting import poses_to_world
 from ..ingest.gltf import motion_from_world
+from ..ingest.gltf_appearance import Appearance, has_appearance, read_appearance
 from .bvh_writer import write_bvh
 from .gltf_writer import write_skinned_glb
+
+log = logging.getLogger(__name__)
 
 
 def track_to_motion(poses: np.ndarray, parents: np.ndarray, names: list[str], offset: np.ndarray, scale: float, fps: float) -> SkeletonMotion:
@@ -26,6 +30,18 @@ def track_to_motion(poses: np.ndarray, parents: np.ndarray, names: list[str], of
     world = poses_to_world(poses.astype(np.float64), parents)
     world[..., :3, 3] = world[..., :3, 3] / scale - offset
     return motion_from_world(names, parents, world, fps)
+
+
+def source_appearance(source: str | os.PathLike[str], n_vertices: int, n_faces: int) -> Appearance | None:
+    """The UVs and materials of a glTF source, when its vertices and faces are the mesh's (else None)."""
+    if not has_appearance(source) or not Path(source).is_file():
+        return None
+    look = read_appearance(source)
+    uv_ok = look.texcoords is None or look.texcoords.shape[0] == n_vertices
+    if not uv_ok or look.face_materials.shape[0] != n_faces:
+        log.warning("%s: its UVs/materials do not match the mesh (%d vertices, %d faces); exporting without them", source, n_vertices, n_faces)
+        return None
+    return look
 
 
 def export_sequence(seq_id: str, data_root: str | os.PathLike[str], glb: str | None = None, bvh: str | None = None) -> dict:
@@ -46,7 +62,8 @@ def export_sequence(seq_id: str, data_root: str | os.PathLike[str], glb: str | N
     motion = track_to_motion(poses, rig.parents, rig.joint_names, offset, scale, row["fps"])
     written = {}
     if glb:
-        written["glb"] = str(write_skinned_glb(glb, rig, sequence.faces, motion, name=seq_id, clip_name=meta.action or seq_id))
+        look = source_appearance(outcome.source, sequence.num_vertices, len(sequence.faces))
+        written["glb"] = str(write_skinned_glb(glb, rig, sequence.faces, motion, appearance=look, name=seq_id, clip_name=meta.action or seq_id))
     if bvh:
         written["bvh"] = str(write_bvh(bvh, motion))
     return {"id": seq_id, "frames": motion.frames, "joints": motion.num_joints, "mse": row["mse"], **written}
