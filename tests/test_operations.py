@@ -323,8 +323,9 @@ def test_dask_runner_reports_to_the_server(server, one_file, tmp_path):
     assert all(t.state_type.value == "COMPLETED" for t in tasks)
 
 
-def test_dask_runner_gives_the_same_shards_as_threads(server, tiny_zoo, tmp_path):
-    """The same run on a local Dask cluster (2 worker processes) writes the same shard rows."""
+def test_dask_and_process_runners_give_the_same_shards_as_threads(server, tiny_zoo, tmp_path):
+    """The same run on a local Dask cluster (2 worker processes) and on Prefect's process pool
+    writes the same shard rows as the default thread runner."""
     pytest.importorskip("prefect_dask")
     import pyarrow.parquet as pq
 
@@ -335,19 +336,20 @@ def test_dask_runner_gives_the_same_shards_as_threads(server, tiny_zoo, tmp_path
     for glb in sorted((tiny_zoo / "gltf").glob("*.glb"))[:3]:
         shutil.copy(glb, source)
     tables = {}
-    for runner in ("threads", "dask"):
+    for runner in ("threads", "dask", "processes"):
         summary = _run_flow(server, source=str(source), data_root=str(tmp_path / runner), runner=runner, rig="source")
         assert summary.succeeded == 3
         rows = [r for shard in current_shards(tmp_path / runner) for r in pq.read_table(shard).to_pylist()]
         tables[runner] = {r["id"]: r for r in rows}
-    assert tables["threads"].keys() == tables["dask"].keys()
-    # Same rows; numbers equal up to BLAS summation order (Dask workers run one BLAS thread each).
+    assert tables["threads"].keys() == tables["dask"].keys() == tables["processes"].keys()
+    # Same rows; numbers equal up to BLAS summation order (workers run one BLAS thread each).
+    numeric = ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")
     for seq_id, row in tables["threads"].items():
-        other = tables["dask"][seq_id]
-        assert {k: v for k, v in row.items() if k not in ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")} == {k: v for k, v in other.items() if k not in ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")}
-        np.testing.assert_allclose(np.array(row["global_positions"]), np.array(other["global_positions"]), atol=1e-6)
-        np.testing.assert_allclose(np.array(row["poses"]), np.array(other["poses"]), atol=1e-4)
-        assert row["mse"] < 1e-12 and other["mse"] < 1e-12
+        for other in (tables["dask"][seq_id], tables["processes"][seq_id]):
+            assert {k: v for k, v in row.items() if k not in numeric} == {k: v for k, v in other.items() if k not in numeric}
+            np.testing.assert_allclose(np.array(row["global_positions"]), np.array(other["global_positions"]), atol=1e-6)
+            np.testing.assert_allclose(np.array(row["poses"]), np.array(other["poses"]), atol=1e-4)
+            assert row["mse"] < 1e-12 and other["mse"] < 1e-12
 
 
 # --- PostgreSQL ---------------------------------------------------------------------------------
