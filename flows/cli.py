@@ -121,12 +121,13 @@ def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
 @click.option("--large", is_flag=True, help="Add a 20k-vertex, 64-joint, 100-frame zoo sequence (fast solver only).")
 @click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
 @click.option("--rig", type=click.Choice(["source", "geometric", "motion"]), default="source", show_default=True)
+@click.option("--max-frames", type=int, default=None, help="Fit only each input's first N frames.")
 @click.option("--json", "as_json", is_flag=True)
-def bench_fit(sources, solvers, large, device, rig, as_json) -> None:
+def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None:
     """Fitting solvers side by side: seconds, frames/s, MSE and speed-up against adam-paper."""
     from ..tasks.bench import bench_fit as run_bench
 
-    figures = run_bench(list(sources), [s.strip() for s in solvers.split(",") if s.strip()], large=large, device=device, rig=rig)
+    figures = run_bench(list(sources), [s.strip() for s in solvers.split(",") if s.strip()], large=large, device=device, rig=rig, max_frames=max_frames)
     lines = [f"{'input':<36} {'solver':<11} {'frames':>6} {'seconds':>9} {'frames/s':>9} {'mse':>10} {'x adam':>7}"]
     for r in figures["results"]:
         lines.append(f"{r['input']:<36} {r['solver']:<11} {r['frames']:>6} {r['seconds']:>9.3f} {r['frames_per_second']:>9.1f} {r['mse']:>10.2e} {r['speedup_vs_adam_paper'] or '':>7}")

@@ -103,7 +103,6 @@ def train_grpo_task(shards: str, fingerprint: str, out_dir: str, config: T.GRPOT
 
 
 _TASKS = {"ae": train_ae_task, "transformer": train_transformer_task, "grpo": train_grpo_task}
-CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}
 
 
 def _report_markdown(results: dict[str, dict], cached: dict[str, bool]) -> str:
@@ -145,11 +144,11 @@ def train_flow(params: TrainParams) -> dict:
         if stage not in stages:
             # A later stage needs this one's finished checkpoint from an earlier run.
             if any(STAGES.index(s) > STAGES.index(stage) for s in stages):
-                upstream = T.finished_result(out / CHECKPOINTS[stage])
+                upstream = T.finished_result(out / T.STAGE_CHECKPOINTS[stage])
                 if upstream is None:
                     raise FileNotFoundError(f"stage {stage!r} has no finished checkpoint in {out}; include it in the stages")
             continue
-        ckpt = out / CHECKPOINTS[stage]
+        ckpt = out / T.STAGE_CHECKPOINTS[stage]
         runner = _TASKS[stage].with_options(refresh_cache=not ckpt.exists(), result_storage=storage)
         state = runner(str(params.shards), fingerprint, str(out), configs[stage], params.device, upstream, return_state=True)
         result = state.result()

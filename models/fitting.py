@@ -202,6 +202,32 @@ def _skew_np(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def pair_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, joints: int) -> tuple[np.ndarray, ...]:
+    """Moments of every ordered bone pair that shares a vertex with positive weights.
+
+    One pass over the (N, K, K) influence products, summed per pair with ``bincount`` (indexing
+    sparse products per pair cost most of a small problem's solve).
+
+    Returns
+    -------
+    pair_a, pair_b : (P,) bone indices (pairs sorted by ``a * joints + b``)
+    m0 : (P,) sum w_a w_b ; m1 : (P, 3) sum w_a w_b r ; m2 : (P, 3, 3) sum w_a w_b r r^T
+    """
+    k = weight_indices.shape[1]
+    first, second = np.repeat(np.arange(k), k), np.tile(np.arange(k), k)
+    product = weights[:, first] * weights[:, second]  # (N, K*K)
+    vertex, combo = np.nonzero(product > 0)
+    ids = weight_indices[vertex, first[combo]].astype(np.int64) * joints + weight_indices[vertex, second[combo]]
+    pairs, inverse = np.unique(ids, return_inverse=True)
+    value = product[vertex, combo]
+    r = rest[vertex]
+    count = len(pairs)
+    m0 = np.bincount(inverse, value, minlength=count)
+    m1 = np.stack([np.bincount(inverse, value * r[:, x], minlength=count) for x in range(3)], -1)
+    m2 = np.stack([np.bincount(inverse, value * r[:, x] * r[:, y], minlength=count) for x in range(3) for y in range(3)], -1).reshape(-1, 3, 3)
+    return pairs // joints, pairs % joints, m0, m1, m2
+
+
 class BoneMoments:
     """Weighted moments of a fitting problem (see the section comment).
 
@@ -220,13 +246,7 @@ class BoneMoments:
         w = scipy.sparse.csr_matrix((problem.weights.ravel(), (rows, problem.weight_indices.ravel())), shape=(n, j))
         w.sum_duplicates()
         r = problem.rest
-        m0 = (w.T @ w).tocoo()
-        self.pair_a, self.pair_b = m0.row.astype(np.int64), m0.col.astype(np.int64)
-        keyed = lambda m: np.asarray(m[self.pair_a, self.pair_b]).ravel()  # noqa: E731
-        m0 = m0.tocsr()
-        self.m0 = keyed(m0)
-        self.m1 = np.stack([keyed((w.T @ w.multiply(r[:, [x]])).tocsr()) for x in range(3)], -1)
-        self.m2 = np.stack([keyed((w.T @ w.multiply(r[:, [x]] * r[:, [y]])).tocsr()) for x in range(3) for y in range(3)], -1).reshape(-1, 3, 3)
+        self.pair_a, self.pair_b, self.m0, self.m1, self.m2 = pair_moments(problem.weight_indices, problem.weights, r, j)
         x = problem.targets  # (T, N, 3)
         t = x.shape[0]
         wt = w.T.tocsr()

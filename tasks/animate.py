@@ -21,8 +21,9 @@ from .export.gltf_writer import write_skinned_glb
 from .export.sequence_export import source_appearance, track_to_motion
 from .fit import load_sequence_and_rig
 from .ingest.base import SampleSpec
+from .training import STAGE_CHECKPOINTS, MotionGenerator
 
-GENERATOR_CHECKPOINTS = ("grpo/grpo.pt", "transformer/transformer.pt")
+GENERATOR_STAGES = ("grpo", "transformer")  # GRPO's policy when fine-tuned, else the pre-trained one
 
 
 def find_generator(checkpoints: str | os.PathLike[str]) -> Path:
@@ -30,9 +31,9 @@ def find_generator(checkpoints: str | os.PathLike[str]) -> Path:
     root = Path(checkpoints)
     if root.is_file():
         return root
-    for relative in GENERATOR_CHECKPOINTS:
-        if (root / relative).exists():
-            return root / relative
+    for stage in GENERATOR_STAGES:
+        if (root / STAGE_CHECKPOINTS[stage]).exists():
+            return root / STAGE_CHECKPOINTS[stage]
     raise InputError(root, "no trained motion generator here (expected grpo/grpo.pt or transformer/transformer.pt; run 'skelgen4d train')")
 
 
@@ -61,8 +62,6 @@ def animate_mesh(
     -------
     dict with the outputs' paths, joints, frames and seconds per step
     """
-    from .training import MotionGenerator
-
     timings: dict[str, float] = {}
     start = time.perf_counter()
     sequence, rest_rig = load_sequence_and_rig(mesh, rig, SampleSpec(frames=1, fps=fps), require_animation=False)

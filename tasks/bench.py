@@ -8,6 +8,7 @@ import statistics
 import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -161,8 +162,11 @@ def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_v
             "frames_per_second": round(problem.frames / seconds, 2), "mse": mse, "max_vertex_error": max_vertex_error}
 
 
-def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu", rig: str = "source") -> dict:
-    """Solvers side by side on the same inputs in one process; speed-ups against adam-paper."""
+def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu", rig: str = "source", max_frames: int | None = None) -> dict:
+    """Solvers side by side on the same inputs in one process; speed-ups against adam-paper.
+
+    ``max_frames`` keeps only each input's first frames (the per-frame solvers cost ~1 s a frame).
+    """
     from ..models.fitting import FitConfig, FitProblem, fit
     from .fit import load_sequence_and_rig
 
@@ -175,6 +179,8 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                 inputs.append((source, FitProblem.from_sequence(sequence, chosen, source)))
         else:
             inputs = default_fit_inputs(Path(tmp), rig)
+        if max_frames is not None:
+            inputs = [(label, replace(problem, targets=problem.targets[:max_frames])) for label, problem in inputs]
         if large:
             inputs.append(large_fit_input())
         for label, problem in inputs:

@@ -23,9 +23,9 @@ from pydantic import BaseModel
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards
-from .training import MotionGenerator, finished_result, positions_from_poses
+from .animate import find_generator
+from .training import STAGE_CHECKPOINTS, MotionGenerator, finished_result, positions_from_poses
 
-STAGE_CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}
 # Motion-GRPO reward terms (DESIGN.md: smoothness, dynamics, bone-length consistency, their sum) and
 # the KL to the reference policy, each before and after fine-tuning where the stage records both.
 GRPO_TERMS = ("reward", "greedy_reward", "smooth", "dyn", "bone")
@@ -95,8 +95,6 @@ def stage2_figures(checkpoints: str | os.PathLike[str]) -> dict:
 def evaluation_report(data_root: str | os.PathLike[str], checkpoints: str | os.PathLike[str], config: EvaluationConfig = EvaluationConfig(), device: str = "auto") -> dict:
     """Stage-1 figures, stage-2 figures and AnyTop's metrics in one JSON-ready dict."""
     start = time.perf_counter()
-    from .animate import find_generator
-
     report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": config.model_dump()}
     report["stage1"] = stage1_figures(data_root)
     report["stage2"] = stage2_figures(checkpoints)

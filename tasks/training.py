@@ -1267,6 +1267,10 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
     return _finish(ckpt, payload(config.steps), result)
 
 
+# Where each stage's checkpoint lives under a training output folder.
+STAGE_CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}
+
+
 def finished_result(ckpt: str | os.PathLike[str]) -> dict | None:
     """The result dict a finished stage stored in its checkpoint, or None."""
     ckpt = Path(ckpt)
