@@ -13,9 +13,15 @@ All geometry is in the sequence's frame-0 unit-cube frame.
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
 from pydantic import BaseModel, Field
+
+from .errors import InputError
 
 SHARD_SCHEMA_VERSION = 1
 
@@ -105,3 +111,21 @@ def row_arrays(row: dict) -> dict[str, np.ndarray]:
         "global_positions": np.asarray(row["global_positions"], dtype=np.float32).reshape(row["frames"], row["joints"], 3),
         "frame_mse": np.asarray(row["frame_mse"], dtype=np.float64),
     }
+
+
+def shard_files(path: str | os.PathLike[str]) -> list[Path]:
+    """The current shard files of a data root (``<root>/shards``), a shards folder or one file.
+
+    A folder's ``_index.json`` (the dataset flow's list of the current complete set) wins over
+    globbing ``*.parquet``. May be empty; a missing path is an :class:`InputError`.
+    """
+    path = Path(path)
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
+        raise InputError(path, "no such shard file or folder")
+    folder = path / "shards" if (path / "shards").is_dir() else path
+    index = folder / "_index.json"
+    if index.exists():
+        return [folder / name for name in json.loads(index.read_text())["files"]]
+    return sorted(folder.glob("*.parquet"))

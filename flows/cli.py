@@ -364,7 +364,7 @@ def eval_anytop(gt, gen, parents_file, raw, repetitions, seed, as_json) -> None:
 
     gt_path = Path(gt)
     if gt_path.is_dir() and (any(gt_path.glob("*.parquet")) or (gt_path / "shards").is_dir()):
-        gt_motions, parents = motions_from_shards(gt_path / "shards" if (gt_path / "shards").is_dir() else gt_path)
+        gt_motions, parents = motions_from_shards(gt_path)
     else:
         gt_motions, parents = load_motion_dir(gt_path), {}
     gen_motions = load_motion_dir(gen)

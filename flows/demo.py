@@ -14,12 +14,11 @@ from pathlib import Path
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
-from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, Field
 
 from ..tasks.animate import animate_mesh
 from ..tasks.demo import DemoData, prepare_demo_data
-from .dataset import DatasetRunParams, process_dataset
+from .dataset import DatasetRunParams, run_dataset
 from .evaluate import EvaluateParams, evaluate_flow
 from .train import TrainParams, train_flow
 
@@ -64,7 +63,7 @@ def demo_flow(params: DemoParams) -> dict:
 
     mark = time.perf_counter()
     dataset = DatasetRunParams(source=data.truebones, kind="truebones", data_root=str(out / "data"), rig="source", frames=None, workers=params.workers)
-    run = process_dataset.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.workers))(dataset)
+    run = run_dataset(dataset)
     seconds["dataset"] = time.perf_counter() - mark
 
     mark = time.perf_counter()

@@ -428,7 +428,13 @@ def temporal_terms(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, fra
 
 def temporal_energy(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> float:
     """sum_t sum_a sum_i w_ia |S_a,t r_i - S_a,t-1 r_i|^2 of a whole track (each pair once)."""
-    return 0.5 * float(temporal_terms(moments, rot, trans, np.arange(rot.shape[0]))[2].sum())
+    if rot.shape[0] < 2:
+        return 0.0
+    # |p - q|^2 = |(R - R') r + (t - t')|^2, summed with the bone's plain weighted moments.
+    d_rot, d_trans = rot[1:] - rot[:-1], trans[1:] - trans[:-1]  # (T-1, J, 3, 3), (T-1, J, 3)
+    quadratic = np.einsum("tjik,jkl,tjil->", d_rot, moments.own2, d_rot)
+    cross = 2 * np.einsum("tjik,jk,tji->", d_rot, moments.own1, d_trans)
+    return float(quadratic + cross + np.einsum("j,tji,tji->", moments.own0, d_trans, d_trans))
 
 
 def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int) -> int:

@@ -20,7 +20,7 @@ the frame-0 unit cube at 30 fps (a zoo walk has r~_dyn around 0.05 to 0.3; its i
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -37,9 +37,6 @@ class RewardConfig:
     l_dyn: float = 1.0
     l_bone: float = 10.0
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 @dataclass
 class GRPOConfig:
@@ -49,9 +46,6 @@ class GRPOConfig:
     adv_eps: float = 1e-4  # eps in A = (r - mean) / (std + eps)
     clip_eps: float | None = None  # PPO-style per-step ratio clipping (None: plain policy gradient)
     ppo_epochs: int = 1  # optimisation passes per sampled group (>1 only makes sense with clip_eps)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def motion_rewards(x: torch.Tensor, parents: np.ndarray | torch.Tensor, config: RewardConfig, joint_mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -21,7 +21,7 @@ generation beyond ``block_size`` simply slides the window (text token + the last
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -38,9 +38,6 @@ class MotionTransformerConfig:
     n_embd: int = 128
     dropout: float = 0.0
     residual: bool = True
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 class CausalSelfAttention(nn.Module):

@@ -19,7 +19,7 @@ Poses are expected already normalised (the trainer stores the mean/std with the 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -41,9 +41,6 @@ class SkeletonAEConfig:
     dec_layers: int = 3
     pos_freqs: int = 16  # sin/cos pairs per structural quantity (index, depth, parent)
     gated: bool = True  # joint-code-gated (FiLM-like) linear paths in the first encoder layer and the read-out
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def joint_depths(parents: np.ndarray) -> np.ndarray:

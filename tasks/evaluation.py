@@ -94,6 +94,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data_schemas.errors import InputError
+from ..data_schemas.shards import shard_files
 
 log = logging.getLogger(__name__)
 
@@ -718,19 +719,6 @@ def load_motion_dir(path: str | os.PathLike[str]) -> dict[str, list[np.ndarray]]
     return dict(sorted(out.items()))
 
 
-def _shard_files(shards_dir: Path) -> list[Path]:
-    if shards_dir.is_file():
-        return [shards_dir]
-    if not shards_dir.is_dir():
-        raise InputError(shards_dir, "no such shard file or folder")
-    if (shards_dir / "shards").is_dir() and not any(shards_dir.glob("*.parquet")):
-        shards_dir = shards_dir / "shards"  # a data root
-    index = shards_dir / "_index.json"
-    if index.exists():  # the current set as written by the dataset flow
-        return [shards_dir / n for n in json.loads(index.read_text())["files"]]
-    return sorted(shards_dir.glob("*.parquet"))
-
-
 @dataclass
 class ShardCharacter:
     """The successful shard rows of one character (``category``) on its most common skeleton.
@@ -768,7 +756,7 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
 
     rows: list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]] = []
     columns = ["id", "category", "prompt", "frames", "joints", "parents", "poses", "global_positions", "success"]
-    for file in _shard_files(Path(shards_dir)):
+    for file in shard_files(shards_dir):
         table = pq.read_table(file, columns=columns)
         table = table.filter(pc.equal(table["success"], True))  # null success counts as failed
         for rec in table.to_pylist():

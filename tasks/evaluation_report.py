@@ -99,7 +99,7 @@ def evaluation_report(data_root: str | os.PathLike[str], checkpoints: str | os.P
     report["stage1"] = stage1_figures(data_root)
     report["stage2"] = stage2_figures(checkpoints)
     generator_path = find_generator(checkpoints)
-    characters = characters_from_shards(Path(data_root) / "shards")
+    characters = characters_from_shards(data_root)
     if not characters:
         raise InputError(data_root, "the shards hold no successful sequence to evaluate against")
     generated = generate_for_characters(MotionGenerator(generator_path, device=device), characters, config)

@@ -41,6 +41,7 @@ import torch
 from .. import __version__
 from ..data_schemas.errors import InputError
 from ..data_schemas.shards import SHARD_SCHEMA_VERSION
+from ..data_schemas.shards import shard_files as current_shard_files
 from ..models.grpo import GRPOConfig, RewardConfig, gaussian_kl, gaussian_log_prob, group_advantages, grpo_loss, motion_rewards
 from ..models.kinematics import depth_levels, forward_kinematics, pose_to_local
 from ..models.motion_transformer import MotionTransformer, MotionTransformerConfig, generate_motion, latent_losses
@@ -139,19 +140,8 @@ def write_zoo_shards(out_dir: str | os.PathLike[str], seed: int = 0, count: int 
 
 
 def shard_files(path: str | os.PathLike[str]) -> list[Path]:
-    """The shard files of a data root (``<root>/shards``) or of a shards folder.
-
-    A folder's ``_index.json`` (stage 1's list of the current complete set) wins over globbing.
-    """
-    path = Path(path)
-    if path.is_file():
-        return [path]
-    folder = path / "shards" if (path / "shards").is_dir() else path
-    index = folder / "_index.json"
-    if index.exists():
-        files = [folder / name for name in json.loads(index.read_text())["files"]]
-    else:
-        files = sorted(folder.glob("*.parquet"))
+    """:func:`~skelgen4d.data_schemas.shards.shard_files`, which must find at least one file."""
+    files = current_shard_files(path)
     if not files:
         raise FileNotFoundError(f"{path}: no Parquet shards (expected <data root>/shards/*.parquet or a folder of shards)")
     return files
@@ -555,11 +545,6 @@ def _norm_tensors(stats: PoseStats, device: torch.device) -> tuple[torch.Tensor,
     return torch.as_tensor(stats.mean, dtype=torch.float32, device=device), torch.as_tensor(stats.std, dtype=torch.float32, device=device)
 
 
-def _normalise(batch: Batch, stats: PoseStats, device: torch.device) -> torch.Tensor:
-    mean, std = _norm_tensors(stats, device)
-    return (batch.poses - mean) / std
-
-
 def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -571,6 +556,10 @@ class _Prior:
 
     state: dict | None = None
     finished: dict | None = None
+
+
+# Where each stage's checkpoint lives under a training output folder (its metrics sit beside it).
+STAGE_CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}
 
 
 def _look_for(ckpt: Path, key: str, resume: bool, log: Log) -> _Prior:
@@ -715,8 +704,8 @@ def train_ae(shards, out_dir: str | os.PathLike[str], config: AETrainConfig = AE
     """
     files = shard_files(shards) if not isinstance(shards, list) else shards
     fingerprint = shards_fingerprint(files)
-    folder = Path(out_dir) / "ae"
-    ckpt = folder / "ae.pt"
+    ckpt = Path(out_dir) / STAGE_CHECKPOINTS["ae"]
+    folder = ckpt.parent
     key = stage_key("ae", fingerprint, _plain(config))
     prior = _look_for(ckpt, key, resume, log)
     if prior.finished is not None:
@@ -985,8 +974,8 @@ def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os
     config = copy.deepcopy(config)
     config.text_encoder = encoder_name
     config.model.latent_dim, config.model.text_dim = ae.config.latent_dim, text_encoder.dim
-    folder = Path(out_dir) / "transformer"
-    ckpt = folder / "transformer.pt"
+    ckpt = Path(out_dir) / STAGE_CHECKPOINTS["transformer"]
+    folder = ckpt.parent
     key = stage_key("transformer", fingerprint, _plain(config), ae_state["key"])
     prior = _look_for(ckpt, key, resume, log)
     if prior.finished is not None:
@@ -1173,8 +1162,8 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
         raise ValueError("GRPO horizon + 1 must fit the transformer's block_size (log-probs use one teacher-forced pass)")
     if config.grpo.ppo_epochs > 1 and config.grpo.clip_eps is None:
         raise ValueError("ppo_epochs > 1 reuses samples off-policy: set clip_eps")
-    folder = Path(out_dir) / "grpo"
-    ckpt = folder / "grpo.pt"
+    ckpt = Path(out_dir) / STAGE_CHECKPOINTS["grpo"]
+    folder = ckpt.parent
     key = stage_key("grpo", fingerprint, _plain(config), tf_state["key"])
     prior = _look_for(ckpt, key, resume, log)
     if prior.finished is not None:
@@ -1265,10 +1254,6 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
     log(f"grpo done: val reward {figures['reward_before']:.5f} -> {figures['reward_after']:.5f}, kl {figures['kl']:.3f}")
     result = {"checkpoint": str(ckpt), "key": key, "metrics": figures, "files": files_out, "trained": True}
     return _finish(ckpt, payload(config.steps), result)
-
-
-# Where each stage's checkpoint lives under a training output folder.
-STAGE_CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}
 
 
 def finished_result(ckpt: str | os.PathLike[str]) -> dict | None:
