@@ -7,10 +7,13 @@ Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
 
 - ``adam-paper``: the paper's method. Frame by frame, warm-started from the previous frame, Adam
   through FK and LBS for a fixed number of steps. The reference the others are measured against.
-- ``fast`` (default): weighted Procrustes (Kabsch) per bone in block-coordinate sweeps over all
-  frames at once (as Dem Bones / SSDR do), then Levenberg-Marquardt on per-bone rigid transforms
-  until a tolerance, optionally with a temporal smoothness term (``temporal_weight``). With free local translations, per-bone world transforms and hierarchical
-  local poses describe the same set of skins, so the result converts exactly to local poses.
+- ``fast`` (default): weighted Procrustes (Kabsch) per bone in block-coordinate (Gauss-Seidel)
+  sweeps, as Dem Bones / SSDR do, compiled (:mod:`.fitting_kernels`), each frame warm-started from
+  the previous one and sweeping until its error is below the tolerance; frames where sweeps
+  converge slowly finish with Levenberg-Marquardt on per-bone rigid transforms. An optional
+  temporal smoothness term (``temporal_weight``) couples the frames in LM. With free local
+  translations, per-bone world transforms and hierarchical local poses describe the same set of
+  skins, so the result converts exactly to local poses.
 - ``lstsq``: the paper's least-squares ablation: per frame, one linearised least-squares solve
   around the rest pose.
 - ``anneal``: the paper's simulated-annealing ablation: per frame, random pose proposals with a
@@ -19,8 +22,10 @@ Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
 
 from __future__ import annotations
 
+import functools
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +37,7 @@ from ..data_schemas.errors import InputError
 from ..data_schemas.pose import PoseTrack
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import MeshSequence
+from . import fitting_kernels as kernels
 from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
 from .rotations import matrix_to_axis_angle
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
@@ -47,7 +53,8 @@ class FitConfig:
     solver: str = "fast"
     device: str = "cpu"  # "cpu", "cuda" or "auto" (torch solvers)
     # fast
-    sweeps: int = 5
+    sweeps: int = 500  # at most, per frame; frames still above the tolerance then go to LM
+    sweep_min_gain: float = 1e-7  # a frame is converged when a sweep lowers its error by a smaller fraction
     max_lm_steps: int = 20
     tolerance: float = 1e-14  # stop when the MSE is below this or stops improving relatively by 1e-6
     # Temporal smoothness (fast): weight of sum_t sum_a sum_i w_ia |S_a,t r_i - S_a,t-1 r_i|^2, each
@@ -83,6 +90,13 @@ class FitProblem:
     weight_indices: np.ndarray
     weights: np.ndarray
 
+    def __post_init__(self) -> None:
+        # The compiled kernels take C-contiguous float64 / int64 arrays.
+        for name in ("targets", "rest", "bind", "weights"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
+        self.weight_indices = np.ascontiguousarray(self.weight_indices, dtype=np.int64)
+        self.parents = np.asarray(self.parents, dtype=np.int64)
+
     @classmethod
     def from_sequence(cls, sequence: MeshSequence, rig: Rig, source: str = "sequence") -> "FitProblem":
         """Normalise both into the sequence's frame-0 unit cube; raises InputError when they disagree."""
@@ -107,10 +121,10 @@ class FitProblem:
         return cls(
             targets=(sequence.vertices.astype(np.float64) + offset) * scale,
             rest=(rig.rest_vertices.astype(np.float64) + offset) * scale,
-            parents=rig.parents.astype(np.int64),
+            parents=rig.parents,
             bind=bind,
-            weight_indices=rig.weight_indices.astype(np.int64),
-            weights=rig.weights.astype(np.float64),
+            weight_indices=rig.weight_indices,
+            weights=rig.weights,
         )
 
     @property
@@ -129,6 +143,26 @@ def _rigid_inverse(m: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -(rt @ m[..., :3, 3, None])[..., 0]
     out[..., 3, 3] = 1
     return out
+
+
+# Frames go to the compiled kernels in chunks of a fixed size, on up to torch's thread count
+# (one per worker in dataset runs): the kernels release the GIL, and with fixed chunks the result
+# does not depend on how many threads ran them.
+FRAME_CHUNK = 16
+
+
+@functools.lru_cache(maxsize=None)
+def _thread_pool(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(threads, thread_name_prefix="skelgen4d-fit")
+
+
+def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
+    """Run ``fn(chunk)`` (a tuple of per-frame arrays) on slices of at most FRAME_CHUNK frames, in
+    threads, and concatenate each array of the results along frames."""
+    chunks = [slice(first, min(first + FRAME_CHUNK, frames)) for first in range(0, frames, FRAME_CHUNK)] or [slice(0, 0)]
+    threads = min(torch.get_num_threads(), len(chunks))
+    parts = [fn(chunk) for chunk in chunks] if threads <= 1 else list(_thread_pool(threads).map(fn, chunks))
+    return tuple(np.concatenate(column) for column in zip(*parts))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -154,9 +188,12 @@ def poses_to_world(poses: np.ndarray, parents: np.ndarray) -> np.ndarray:
 
 def frame_errors(problem: FitProblem, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame MSE and max vertex distance of the skin that ``world`` (T, J, 4, 4) gives."""
-    pred = skin_problem(problem, world @ _rigid_inverse(problem.bind))
-    dist2 = np.sum((pred - problem.targets) ** 2, axis=-1)
-    return dist2.mean(axis=1), np.sqrt(dist2.max(axis=1))
+    skin_mats = np.ascontiguousarray(world @ _rigid_inverse(problem.bind))
+
+    def errors(chunk: slice):
+        return kernels.skin_errors(problem.weight_indices, problem.weights, problem.rest, problem.targets[chunk], skin_mats[chunk])
+
+    return over_frame_chunks(errors, problem.frames)
 
 
 def skin_problem(problem: FitProblem, skin_mats: np.ndarray) -> np.ndarray:
@@ -179,7 +216,7 @@ def _track(problem: FitProblem, world: np.ndarray, solver: str, iterations: int,
 
 
 # ----------------------------------------------------------------------------------------------
-# fast: Procrustes sweeps + Levenberg-Marquardt on per-bone rigid transforms, from moments
+# fast: Kabsch sweeps (compiled) + Levenberg-Marquardt on per-bone rigid transforms, from moments
 #
 # With weights W (N x J) and bone transforms S_a = (R_a, t_a), every quantity both steps need is a
 # polynomial in (R, t) whose coefficients are weighted moments of the rest vertices, either per
@@ -202,32 +239,6 @@ def _skew_np(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def pair_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, joints: int) -> tuple[np.ndarray, ...]:
-    """Moments of every ordered bone pair that shares a vertex with positive weights.
-
-    One pass over the (N, K, K) influence products, summed per pair with ``bincount`` (indexing
-    sparse products per pair cost most of a small problem's solve).
-
-    Returns
-    -------
-    pair_a, pair_b : (P,) bone indices (pairs sorted by ``a * joints + b``)
-    m0 : (P,) sum w_a w_b ; m1 : (P, 3) sum w_a w_b r ; m2 : (P, 3, 3) sum w_a w_b r r^T
-    """
-    k = weight_indices.shape[1]
-    first, second = np.repeat(np.arange(k), k), np.tile(np.arange(k), k)
-    product = weights[:, first] * weights[:, second]  # (N, K*K)
-    vertex, combo = np.nonzero(product > 0)
-    ids = weight_indices[vertex, first[combo]].astype(np.int64) * joints + weight_indices[vertex, second[combo]]
-    pairs, inverse = np.unique(ids, return_inverse=True)
-    value = product[vertex, combo]
-    r = rest[vertex]
-    count = len(pairs)
-    m0 = np.bincount(inverse, value, minlength=count)
-    m1 = np.stack([np.bincount(inverse, value * r[:, x], minlength=count) for x in range(3)], -1)
-    m2 = np.stack([np.bincount(inverse, value * r[:, x] * r[:, y], minlength=count) for x in range(3) for y in range(3)], -1).reshape(-1, 3, 3)
-    return pairs // joints, pairs % joints, m0, m1, m2
-
-
 class BoneMoments:
     """Weighted moments of a fitting problem (see the section comment).
 
@@ -241,32 +252,25 @@ class BoneMoments:
     """
 
     def __init__(self, problem: FitProblem):
-        n, j = problem.rest.shape[0], problem.joints
-        rows = np.repeat(np.arange(n), problem.weight_indices.shape[1])
-        w = scipy.sparse.csr_matrix((problem.weights.ravel(), (rows, problem.weight_indices.ravel())), shape=(n, j))
-        w.sum_duplicates()
-        r = problem.rest
-        self.pair_a, self.pair_b, self.m0, self.m1, self.m2 = pair_moments(problem.weight_indices, problem.weights, r, j)
-        x = problem.targets  # (T, N, 3)
-        t = x.shape[0]
-        wt = w.T.tocsr()
-        self.c1 = (wt @ x.transpose(1, 0, 2).reshape(n, -1)).reshape(j, t, 3).transpose(1, 0, 2)
-        outer = (x[:, :, :, None] * r[None, :, None, :]).transpose(1, 0, 2, 3).reshape(n, -1)
-        self.c = (wt @ outer).reshape(j, t, 3, 3).transpose(1, 0, 2, 3)
-        self.target_sq = np.sum(x * x, axis=(1, 2))
-        # Plain (not pairwise) weighted moments per bone, for the temporal smoothness term.
-        self.own0 = np.asarray(w.sum(axis=0)).ravel()
-        self.own1 = wt @ r
-        self.own2 = (wt @ (r[:, :, None] * r[:, None, :]).reshape(n, 9)).reshape(j, 3, 3)
+        j, p = problem.joints, problem
+        self.pair_start, self.pair_b, self.m0, self.m1, self.m2, self.own0, self.own1, self.own2 = kernels.rest_moments(p.weight_indices, p.weights, p.rest, j)
+        self.pair_a = np.repeat(np.arange(j), np.diff(self.pair_start))
+        self.c, self.c1, self.target_sq = over_frame_chunks(lambda chunk: kernels.target_moments(p.weight_indices, p.weights, p.rest, p.targets[chunk], j), p.frames)
         self.joints = j
-        # Sums over pairs into their first bone, as one sparse product.
+
+    @functools.cached_property
+    def to_first(self) -> scipy.sparse.csr_matrix:
+        """Sums over pairs into their first bone, as one sparse product."""
         p = len(self.pair_a)
-        self.to_first = scipy.sparse.csr_matrix((np.ones(p), (self.pair_a, np.arange(p))), shape=(j, p))
-        self.by_bone = [np.flatnonzero(self.pair_a == a) for a in range(j)]
-        # Index of each bone's (a, a) pair; bones without vertices point at pair 0 with m0 = 0 guarded.
-        self.self_pair = np.zeros(j, dtype=np.int64)
+        return scipy.sparse.csr_matrix((np.ones(p), (self.pair_a, np.arange(p))), shape=(self.joints, p))
+
+    @functools.cached_property
+    def self_pair(self) -> np.ndarray:
+        """Index of each bone's (a, a) pair; bones without vertices point at pair 0 (m0 = 0 guarded)."""
+        out = np.zeros(self.joints, dtype=np.int64)
         diagonal = np.flatnonzero(self.pair_a == self.pair_b)
-        self.self_pair[self.pair_a[diagonal]] = diagonal
+        out[self.pair_a[diagonal]] = diagonal
+        return out
 
     def pair_terms(self, rot: np.ndarray, trans: np.ndarray, pairs: np.ndarray | slice = slice(None)):
         """For pairs p = (a, b): O_p = sum w_a w_b p_b p_a^T, s_a = sum w_a w_b p_a, s_b likewise.
@@ -298,37 +302,6 @@ class BoneMoments:
         pred_sq = np.trace(o, axis1=-2, axis2=-1).sum(1)
         cross = np.einsum("tjik,tjik->t", rot, self.c) + np.einsum("tji,tji->t", trans, self.c1)
         return self.target_sq - 2 * cross + pred_sq
-
-
-def _procrustes_sweeps(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, sweeps: int, active: np.ndarray, stop_energy: float = 0.0) -> int:
-    """Block-coordinate weighted Kabsch per bone (Gauss-Seidel), all frames at once, in place.
-
-    Stops early once every frame's squared error is below ``stop_energy``; returns the sweeps done.
-    """
-    for done in range(sweeps):
-        if stop_energy > 0 and done > 0 and moments.energy(rot, trans).max() < stop_energy:
-            return done
-        for a in range(moments.joints):
-            pairs = moments.by_bone[a]
-            if len(pairs) == 0:
-                continue
-            own = pairs[moments.pair_b[pairs] == a][0]
-            others = pairs[moments.pair_b[pairs] != a]
-            b = moments.pair_b[others]
-            # sum_i w_a q_i r_i^T and sum_i w_a q_i, with q_i = x_i - sum_{b != a} w_b S_b r_i
-            rb = rot[:, b]
-            qr = moments.c[:, a] - np.einsum("tpij,pjk->tik", rb, moments.m2[others]) - np.einsum("tpi,pj->tij", trans[:, b], moments.m1[others])
-            q1 = moments.c1[:, a] - np.einsum("tpij,pj->ti", rb, moments.m1[others]) - np.einsum("tpi,p->ti", trans[:, b], moments.m0[others])
-            sum_a, r_bar = moments.m0[own], moments.m1[own] / moments.m0[own]
-            cross = qr - q1[:, :, None] * r_bar[None, None, :]  # (T, 3, 3) target x source
-            # A tiny pull towards the current rotation keeps bones whose vertices are (nearly)
-            # collinear from spinning about the line, where the data does not decide.
-            cross = cross + 1e-9 * (np.abs(cross).sum(axis=(1, 2))[:, None, None] + 1e-30) * rot[:, a]
-            new_rot = nearest_rotation(cross)
-            new_trans = q1 / sum_a - np.einsum("tij,j->ti", new_rot, r_bar)
-            rot[active, a] = new_rot[active]
-            trans[active, a] = new_trans[active]
-    return sweeps
 
 
 def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -437,14 +410,14 @@ def temporal_energy(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) ->
     return float(quadratic + cross + np.einsum("j,tji,tji->", moments.own0, d_trans, d_trans))
 
 
-def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int) -> int:
-    """LM on per-bone world twists. Without smoothness every frame is its own system; with it,
-    even and odd frames take turns (each half-step holds the other frames fixed, so every accepted
-    step lowers the whole objective)."""
+def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int, active: np.ndarray) -> int:
+    """LM on per-bone world twists of the ``active`` frames (in place). Without smoothness every
+    frame is its own system; with it, even and odd frames take turns (each half-step holds the
+    other frames fixed, so every accepted step lowers the whole objective)."""
     frames = rot.shape[0]
     weight = config.temporal_weight
     lam = np.full(frames, 1e-8)
-    active = np.ones(frames, dtype=bool)
+    active = active.copy()
     groups = [np.arange(frames)] if weight == 0 else [np.arange(0, frames, 2), np.arange(1, frames, 2)]
     steps = 0
     for steps in range(1, config.max_lm_steps + 1):
@@ -496,22 +469,34 @@ def _subset(moments: BoneMoments, frames: np.ndarray) -> BoneMoments:
 def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     start = time.perf_counter()
     moments = BoneMoments(problem)
-    t, j = problem.frames, problem.joints
+    t, j, n = problem.frames, problem.joints, problem.rest.shape[0]
     rot = np.broadcast_to(np.eye(3), (t, j, 3, 3)).copy()
     trans = np.zeros((t, j, 3))
-    sweeps = _procrustes_sweeps(moments, rot, trans, config.sweeps, np.ones(t, dtype=bool), stop_energy=config.tolerance * problem.rest.shape[0])
-    lm_steps = _levenberg_marquardt(moments, rot, trans, config, problem.rest.shape[0])
+    stop_energy = config.tolerance * n
+    # Sweeps take each frame from the rest pose (frame 0) or the previous frame to its optimum;
+    # LM finishes frames where they converge too slowly (strongly coupled bones) to end within the
+    # sweep budget. Where the rig cannot reproduce a frame exactly, sweeps stall at its optimum and
+    # LM gained 1e-4 of the error at 10x the time on geometric rigs: those frames stop there.
+    # The smoothness term couples frames, so with it every frame goes through LM.
+    pairs = (moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2)
+
+    def sweep(chunk: slice):
+        return kernels.kabsch_sweeps(*pairs, moments.c[chunk], moments.c1[chunk], moments.target_sq[chunk], rot[chunk], trans[chunk],
+                                     config.sweeps, stop_energy, config.sweep_min_gain, True)
+
+    sweeps, energy = over_frame_chunks(sweep, t)
+    active = np.ones(t, dtype=bool) if config.temporal_weight else (energy >= stop_energy) & (sweeps >= config.sweeps)
+    lm_steps = _levenberg_marquardt(moments, rot, trans, config, n, active) if active.any() else 0
     skin_mats = np.zeros((t, j, 4, 4))
     skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
     # Bones that move no vertex follow their parent rigidly (their bind-relative pose is kept).
-    for bone in np.flatnonzero(np.bincount(moments.pair_a, minlength=j) == 0):
+    for bone in np.flatnonzero(np.diff(moments.pair_start) == 0):
         parent = problem.parents[bone]
         skin_mats[:, bone] = skin_mats[:, parent] if parent >= 0 else np.eye(4)
-    world = skin_mats @ problem.bind
-    world[..., :3, :3] = nearest_rotation(world[..., :3, :3])
-    smoothness = temporal_energy(moments, rot, trans) / problem.rest.shape[0]
-    return _track(problem, world, "fast", sweeps + lm_steps, time.perf_counter() - start, sweeps=float(sweeps), lm_steps=float(lm_steps),
-                  temporal_weight=float(config.temporal_weight), temporal_energy_per_vertex=smoothness)
+    world = skin_mats @ problem.bind  # rigid to rounding: sweeps and LM keep rotations orthonormal
+    smoothness = temporal_energy(moments, rot, trans) / n
+    return _track(problem, world, "fast", int(sweeps.max(initial=0)) + lm_steps, time.perf_counter() - start, sweeps=float(sweeps.mean()) if t else 0.0,
+                  lm_steps=float(lm_steps), lm_frames=float(active.sum()), temporal_weight=float(config.temporal_weight), temporal_energy_per_vertex=smoothness)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ Quaternions are ``(x, y, z, w)`` (glTF's order). Every function takes any leadin
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 
 EULER_AXES = {"X": 0, "Y": 1, "Z": 2}
 
@@ -50,12 +51,23 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> the nearest rotations (polar decomposition, det +1)."""
-    u, _, vt = np.linalg.svd(m)
+    """(..., 3, 3) -> the nearest rotations (polar decomposition, det +1).
+
+    Matrices that already are rotations to 1e-13 (products of rotations, the common case) are
+    returned as they are: the batched SVD costs ~3 us a matrix.
+    """
+    m = np.asarray(m, dtype=np.float64)
+    gram_error = np.abs(m @ np.swapaxes(m, -1, -2) - np.eye(3)).max(axis=(-2, -1))
+    det = np.einsum("...i,...i->...", m[..., 0, :], np.cross(m[..., 1, :], m[..., 2, :]))
+    todo = (gram_error > 1e-13) | (det <= 0)
+    if not todo.any():
+        return m.copy()
+    out = m.copy()
+    u, _, vt = np.linalg.svd(m[todo])
     d = np.sign(np.linalg.det(u @ vt))
-    u = u.copy()
     u[..., :, -1] *= d[..., None]
-    return u @ vt
+    out[todo] = u @ vt
+    return out
 
 
 def axis_angle_to_matrix(axis_angle: np.ndarray) -> np.ndarray:
@@ -128,6 +140,9 @@ def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray
 def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray, dtype: type = np.float32) -> np.ndarray:
     """Linear blend skinning, vectorised over frames and vertices.
 
+    The per-vertex blended matrices ``sum_k w_k M_k`` of every frame come from one sparse
+    (N x J) weight matrix product, which was 8-11x faster here than gathering matrices per influence.
+
     Parameters
     ----------
     positions : (T, N, 3) or (N, 3) bind-space positions
@@ -139,18 +154,15 @@ def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joi
     -------
     (T, N, 3) skinned positions
     """
-    mats = joint_matrices[..., :3, :].astype(dtype)  # (T, J, 3, 4)
-    if positions.ndim == 2:
-        positions = np.broadcast_to(positions, (mats.shape[0],) + positions.shape)
-    blended = np.zeros(positions.shape[:2] + (3, 4), dtype=dtype)  # (T, N, 3, 4)
-    for k in range(joints.shape[1]):
-        w = weights[:, k].astype(dtype)
-        used = w != 0
-        if not used.any():
-            continue
-        blended[:, used] += w[used, None, None] * mats[:, joints[used, k]]
+    frames, num_joints = joint_matrices.shape[:2]
+    n, k = joints.shape
+    rows = np.repeat(np.arange(n), k)
+    weight_matrix = scipy.sparse.csr_matrix((np.asarray(weights, dtype=dtype).ravel(), (rows, np.asarray(joints).ravel())), shape=(n, num_joints))
+    mats = joint_matrices[..., :3, :].astype(dtype).transpose(1, 0, 2, 3).reshape(num_joints, frames * 12)  # (J, T*12)
+    blended = np.asarray(weight_matrix @ mats).reshape(n, frames, 3, 4)  # (N, T, 3, 4)
     p = positions.astype(dtype)
-    return np.einsum("tnij,tnj->tni", blended[..., :3], p) + blended[..., 3]
+    rotated = np.einsum("ntij,nj->tni", blended[..., :3], p) if p.ndim == 2 else np.einsum("ntij,tnj->tni", blended[..., :3], p)
+    return rotated + blended[..., 3].transpose(1, 0, 2)
 
 
 def skin_rig(rig, world: np.ndarray) -> np.ndarray:

@@ -121,9 +121,15 @@ def large_fit_input(vertices: int = 20000, joints: int = 64, frames: int = 100):
     return f"zoo:{creature.name} {creature.num_vertices}v {creature.num_joints}j {frames}f", FitProblem.from_sequence(sequence, creature.rig)
 
 
-def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 200, max_seconds: float = 60.0) -> dict | None:
+def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 400, repeat: int = 3) -> dict | None:
     """Dem Bones' transforms-only solve (weights fixed, bones free of the hierarchy) on the same
-    problem, sweeping until it reaches ``target_mse``; None when ``py-dem-bones`` is not installed."""
+    problem, with the fewest sweeps that reach ``target_mse``; None when ``py-dem-bones`` is not
+    installed.
+
+    The sweep count is found one sweep per call (untimed, its error measured between calls); the
+    time is then that of one call doing all of them, best of ``repeat``: every call recomputes
+    Dem Bones' data moments, so timing the one-sweep calls would charge it a data pass per sweep.
+    """
     try:
         from py_dem_bones import _py_dem_bones
     except ImportError:
@@ -133,28 +139,37 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 200, max_
     from ..models.fitting import skin_problem
 
     t, n, j = problem.frames, problem.rest.shape[0], problem.joints
-    solver = _py_dem_bones.DemBones()
-    solver.nV, solver.nB, solver.nF, solver.nS = n, j, t, 1
-    solver.fStart, solver.subjectID = np.array([0, t]), np.zeros(t, dtype=int)
-    solver.transAffine = 0.0  # its default (10) regularises towards affine-free bones and stalls near 1e-7
-    solver.nTransIters = 1
-    solver.set_rest_pose(np.ascontiguousarray(problem.rest.T))
-    solver.set_animated_poses(np.ascontiguousarray(problem.targets.transpose(0, 2, 1).reshape(3 * t, n)))
     dense = np.zeros((j, n))
     np.add.at(dense, (problem.weight_indices.T, np.broadcast_to(np.arange(n), problem.weight_indices.T.shape)), problem.weights.T)
-    solver.set_weights(dense)
-    solver.set_transformations(np.tile(np.eye(4), (t, j)))
-    solve_seconds, sweeps, mse = 0.0, 0, float("inf")
-    while sweeps < max_sweeps and solve_seconds < max_seconds:
-        start = time.perf_counter()
-        solver.computeTranformations()
-        solve_seconds += time.perf_counter() - start
+
+    def solver(sweeps: int):
+        dem = _py_dem_bones.DemBones()
+        dem.nV, dem.nB, dem.nF, dem.nS = n, j, t, 1
+        dem.fStart, dem.subjectID = np.array([0, t]), np.zeros(t, dtype=int)
+        dem.transAffine = 0.0  # its default (10) regularises towards affine-free bones and stalls near 1e-7
+        dem.nTransIters = sweeps
+        dem.set_rest_pose(np.ascontiguousarray(problem.rest.T))
+        dem.set_animated_poses(np.ascontiguousarray(problem.targets.transpose(0, 2, 1).reshape(3 * t, n)))
+        dem.set_weights(dense)
+        dem.set_transformations(np.tile(np.eye(4), (t, j)))
+        return dem
+
+    def mse_of(dem) -> float:
+        pred = skin_problem(problem, np.asarray(dem.m).reshape(t, 4, j, 4).transpose(0, 2, 1, 3))
+        return float(np.mean(np.sum((pred - problem.targets) ** 2, axis=-1)))
+
+    stepping, sweeps, mse = solver(1), 0, float("inf")
+    while sweeps < max_sweeps and mse > target_mse:
+        stepping.computeTranformations()
         sweeps += 1
-        pred = skin_problem(problem, np.asarray(solver.m).reshape(t, 4, j, 4).transpose(0, 2, 1, 3))  # not timed
-        mse = float(np.mean(np.sum((pred - problem.targets) ** 2, axis=-1)))
-        if mse <= target_mse:
-            break
-    return {"seconds": solve_seconds, "mse": mse, "sweeps": sweeps}
+        mse = mse_of(stepping)
+    best = float("inf")
+    for _ in range(repeat):
+        dem = solver(sweeps)
+        start = time.perf_counter()
+        dem.computeTranformations()
+        best = min(best, time.perf_counter() - start)
+    return {"seconds": best, "mse": mse_of(dem), "sweeps": sweeps}
 
 
 def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_vertex_error: float | None) -> dict:
@@ -183,12 +198,20 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
             inputs = [(label, replace(problem, targets=problem.targets[:max_frames])) for label, problem in inputs]
         if large:
             inputs.append(large_fit_input())
+        # Loads the compiled kernels (numba's on-disk cache, or a first compile) outside the timings.
+        fit(replace(inputs[0][1], targets=inputs[0][1].targets[:2]), FitConfig(device=device))
+
+        def timed(problem, config: FitConfig):
+            """fast (milliseconds) best of 3, as Dem Bones is; the per-frame solvers once."""
+            tracks = [fit(problem, config) for _ in range(3 if config.solver == "fast" else 1)]
+            return min(tracks, key=lambda track: track.seconds)
+
         for label, problem in inputs:
             per_input = []
             for solver in solvers:
                 if large and label == inputs[-1][0] and solver != "fast":
                     continue  # the per-frame solvers would take hours at this size
-                track = fit(problem, FitConfig(solver=solver, device=device))
+                track = timed(problem, FitConfig(solver=solver, device=device))
                 per_input.append(_fit_row(label, solver, problem, track.seconds, track.mse, track.max_vertex_error))
             fast = next((r for r in per_input if r["solver"] == "fast"), None)
             target = max(fast["mse"], 1e-10) if fast else 1e-10
@@ -196,7 +219,7 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
             if dem is not None:
                 per_input.append(_fit_row(label, f"dem-bones({dem['sweeps']} sweeps)", problem, dem["seconds"], dem["mse"], None))
                 # The same stopping rule for ours: done once the MSE is below Dem Bones' target.
-                track = fit(problem, FitConfig(solver="fast", device=device, tolerance=target))
+                track = timed(problem, FitConfig(solver="fast", device=device, tolerance=target))
                 per_input.append(_fit_row(label, f"fast(to {target:.0e})", problem, track.seconds, track.mse, track.max_vertex_error))
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:

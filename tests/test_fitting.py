@@ -11,7 +11,10 @@ from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.data_schemas.rig import Rig
 from skelgen4d.data_schemas.sequence import MeshSequence
 from skelgen4d.models import fitting as F
+from skelgen4d.models import fitting_kernels as kernels
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local, skin
+from skelgen4d.tasks.export.gltf_writer import write_skinned_glb
+from skelgen4d.tasks.zoo import make_creature
 
 
 def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: float = 0.4, seed: int = 0):
@@ -43,12 +46,15 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     return MeshSequence(targets, np.zeros((0, 3)), np.arange(frames) / 30), rig, poses
 
 
-def test_fast_recovers_exact_lbs():
+@pytest.mark.parametrize("sweeps", [500, 2])
+def test_fast_recovers_exact_lbs(sweeps):
+    """With the default sweep budget the sweeps alone converge; with 2, LM finishes every frame."""
     sequence, rig, _ = synthetic()
-    track = F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="fast"))
-    # The moment energy cancels near 1e-16 of sum |x|^2, which bounds how far LM can see.
+    track = F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="fast", sweeps=sweeps))
+    # The moment energy cancels near 1e-16 of sum |x|^2, which bounds how far either can see.
     assert track.mse < 1e-14 and track.max_vertex_error < 1e-6
     assert track.poses.shape == (6, 5, 6) and track.global_positions.shape == (6, 5, 3)
+    assert (track.extra["lm_frames"] == 6) if sweeps == 2 else (track.extra["lm_steps"] == 0)
 
 
 def test_fast_poses_reproduce_the_skin_through_torch_fk():
@@ -98,6 +104,108 @@ def test_moment_normal_equations_match_a_dense_jacobian():
         assert energy[t] == pytest.approx(e @ e, rel=1e-9, abs=1e-12)
 
 
+def dense_weights(problem) -> np.ndarray:
+    weight = np.zeros((problem.rest.shape[0], problem.joints))
+    np.add.at(weight, (np.arange(problem.rest.shape[0])[:, None], problem.weight_indices), problem.weights)
+    return weight
+
+
+def test_compiled_moments_match_dense_sums():
+    sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    moments = F.BoneMoments(problem)
+    w, r, x = dense_weights(problem), problem.rest, problem.targets
+    for p, (a, b) in enumerate(zip(moments.pair_a, moments.pair_b)):
+        ww = w[:, a] * w[:, b]
+        assert moments.m0[p] == pytest.approx(ww.sum()) and ww.sum() > 0
+        np.testing.assert_allclose(moments.m1[p], ww @ r, atol=1e-12)
+        np.testing.assert_allclose(moments.m2[p], np.einsum("n,ni,nj->ij", ww, r, r), atol=1e-12)
+    assert len(moments.pair_a) == np.count_nonzero(w.T @ w > 0)  # every overlapping pair, once
+    np.testing.assert_allclose(moments.c, np.einsum("na,tni,nj->taij", w, x, r), atol=1e-12)
+    np.testing.assert_allclose(moments.c1, np.einsum("na,tni->tai", w, x), atol=1e-12)
+    np.testing.assert_allclose(moments.own2, np.einsum("na,ni,nj->aij", w, r, r), atol=1e-12)
+    rng = np.random.default_rng(2)
+    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(3, 4, 3, 3)))
+    trans = rng.normal(size=(3, 4, 3)) * 0.1
+    pred = np.einsum("na,taij,nj->tni", w, rot, r) + np.einsum("na,tai->tni", w, trans)
+    for t in range(3):
+        energy = kernels.frame_energy(moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2, moments.c, moments.c1, moments.target_sq, rot, trans, t)
+        assert energy == pytest.approx(np.sum((pred[t] - x[t]) ** 2), rel=1e-9)
+    skin = np.zeros((3, 4, 4, 4))
+    skin[..., :3, :3], skin[..., :3, 3], skin[..., 3, 3] = rot, trans, 1
+    mse, worst = F.frame_errors(problem, skin @ problem.bind)
+    dist = np.linalg.norm(pred - x, axis=-1)
+    np.testing.assert_allclose(mse, (dist**2).mean(axis=1), rtol=1e-9)
+    np.testing.assert_allclose(worst, dist.max(axis=1), rtol=1e-9)
+
+
+@pytest.mark.parametrize("spread", [0.05, 1.0, 3.0])
+def test_rotation_step_finds_the_kabsch_rotation(spread):
+    """Newton steps from a start near (0.05 rad) or far from (1, 3 rad) the optimum give the SVD
+    Kabsch rotation; rank-deficient covariances still give a rotation at the optimum."""
+    rng = np.random.default_rng(int(spread * 10))
+    out = np.empty((3, 3))
+    for trial in range(50):
+        cross = rng.normal(size=(3, 3))
+        if trial % 10 == 0:  # collinear (rank 1) and planar (rank 2) bones
+            cross = np.outer(rng.normal(size=3), rng.normal(size=3)) if trial % 20 == 0 else cross @ np.diag([1.0, 1.0, 0.0])
+        u, _, vt = np.linalg.svd(cross)
+        best = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+        start = F.axis_angle_to_matrix_np(rng.normal(size=3) * spread / np.sqrt(3)) @ best
+        kernels._rotation_step(np.ascontiguousarray(cross), start, out)
+        np.testing.assert_allclose(out @ out.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(out) == pytest.approx(1.0)
+        assert np.trace(out.T @ cross) == pytest.approx(np.trace(best.T @ cross), rel=1e-10, abs=1e-12)
+        if trial % 10:
+            np.testing.assert_allclose(out, best, atol=1e-7)
+
+
+def reference_sweep(problem, rot, trans):
+    """One Gauss-Seidel sweep straight from the vertices: bone a minimises
+    sum_i |w_ia S_a r_i - q_i|^2 with q_i = x_i - sum_{b != a} w_ib S_b r_i, i.e. textbook weighted
+    Kabsch with weights w_ia^2 from r_i onto q_i / w_ia."""
+    w, r = dense_weights(problem), problem.rest
+    for t in range(problem.frames):
+        for a in range(problem.joints):
+            q = problem.targets[t] - sum(w[:, [b]] * (r @ rot[t, b].T + trans[t, b]) for b in range(problem.joints) if b != a)
+            used = w[:, a] > 0
+            if not used.any():
+                continue
+            omega, source, target = w[used, a] ** 2, r[used], q[used] / w[used, a][:, None]
+            source_bar, target_bar = omega @ source / omega.sum(), omega @ target / omega.sum()
+            u, _, vt = np.linalg.svd(np.einsum("n,ni,nj->ij", omega, target - target_bar, source - source_bar))
+            rot[t, a] = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+            trans[t, a] = target_bar - rot[t, a] @ source_bar
+
+
+def test_kabsch_sweeps_match_the_per_vertex_twin():
+    sequence, rig, _ = synthetic(frames=3, joints=5, per_bone=20, amplitude=0.3)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    moments = F.BoneMoments(problem)
+    rot, trans = np.broadcast_to(np.eye(3), (3, 5, 3, 3)).copy(), np.zeros((3, 5, 3))
+    twin_rot, twin_trans = rot.copy(), trans.copy()
+    for _ in range(2):
+        kernels.kabsch_sweeps(moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2, moments.c, moments.c1, moments.target_sq, rot, trans, 1, 0.0, 0.0, False)
+        reference_sweep(problem, twin_rot, twin_trans)
+        np.testing.assert_allclose(rot, twin_rot, atol=1e-9)
+        np.testing.assert_allclose(trans, twin_trans, atol=1e-9)
+
+
+def test_fast_does_not_depend_on_the_thread_count():
+    sequence, rig, _ = synthetic(frames=40, amplitude=0.5)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = F.fit(problem, F.FitConfig(solver="fast"))
+        torch.set_num_threads(2)
+        two = F.fit(problem, F.FitConfig(solver="fast"))
+    finally:
+        torch.set_num_threads(previous)
+    np.testing.assert_array_equal(one.poses, two.poses)
+    np.testing.assert_array_equal(one.frame_mse, two.frame_mse)
+
+
 def test_temporal_terms_match_a_dense_twin():
     """The smoothness Hessian, gradient and energy from moments equal the per-vertex sums."""
     sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
@@ -140,6 +248,30 @@ def test_temporal_weight_trades_error_for_smoothness():
     assert objective(smooth) < 0.8 * objective(plain)
 
 
+def test_linear_blend_skinning_matches_a_per_vertex_twin():
+    """The sparse-product LBS against the textbook sum over each vertex's influences, with a
+    repeated joint index, zero weights, per-frame positions (morph targets) and float32."""
+    from skelgen4d.models.transforms import linear_blend_skinning
+
+    rng = np.random.default_rng(3)
+    frames, n, joints = 3, 50, 6
+    mats = rng.normal(size=(frames, joints, 4, 4))
+    idx = rng.integers(0, joints, (n, 4))
+    idx[0] = [2, 2, 5, 0]
+    w = rng.random((n, 4))
+    w[:, 3] = 0
+    positions = rng.normal(size=(frames, n, 3))
+    twin = np.zeros((frames, n, 3))
+    for t in range(frames):
+        for v in range(n):
+            for k in range(4):
+                twin[t, v] += w[v, k] * (mats[t, idx[v, k], :3, :3] @ positions[t, v] + mats[t, idx[v, k], :3, 3])
+    assert np.allclose(linear_blend_skinning(positions, mats, idx, w, dtype=np.float64), twin, atol=1e-12)
+    assert np.allclose(linear_blend_skinning(positions[0], mats[:1], idx, w, dtype=np.float64), twin[:1], atol=1e-12)
+    single = linear_blend_skinning(positions, mats, idx, w)
+    assert single.dtype == np.float32 and np.allclose(single, twin, atol=1e-4)
+
+
 def test_fk_and_skinning_gradcheck():
     sequence, rig, poses = synthetic(frames=1, joints=3, per_bone=4)
     problem = F.FitProblem.from_sequence(sequence, rig)
@@ -177,3 +309,23 @@ def test_fox_source_rig_reaches_1e_10(shared_file):
         result = read_gltf(shared_file("gltf/Fox.glb"), SampleSpec(clip=clip, frames=None))
         track = F.fit(F.FitProblem.from_sequence(result.sequence, result.rig))
         assert track.mse <= 1e-10, (clip, track.mse)
+
+
+def test_bench_fit_rows_for_every_solver_and_input(tmp_path):
+    """The bench's rows (figures are printed, never asserted): every solver on every input, with
+    speed-ups against adam-paper, and Dem Bones' row when its optional package is installed."""
+    from skelgen4d.tasks.bench import bench_fit
+
+    source = tmp_path / "dog.glb"
+    creature = make_creature("quadruped", seed=1, vertices=400, joints=12)
+    write_skinned_glb(source, creature.rig, creature.faces, creature.motions["walk"])
+    result = bench_fit([str(source)], ["fast", "lstsq"], max_frames=3)
+    rows = {row["solver"]: row for row in result["results"]}
+    assert {"fast", "lstsq"} <= set(rows) and all(row["frames"] == 3 for row in rows.values())
+    assert rows["fast"]["mse"] < 1e-10 and rows["fast"]["speedup_vs_adam_paper"] is None  # float32 file data
+    try:
+        import py_dem_bones  # noqa: F401
+    except ImportError:
+        return
+    dem = next(row for name, row in rows.items() if name.startswith("dem-bones("))
+    assert dem["mse"] <= 1e-10 and rows["fast(to 1e-10)"]["mse"] <= 1e-10

@@ -1,0 +1,344 @@
+"""Compiled (numba) kernels of the ``fast`` solver: the one pass over the data that turns a
+sequence into weighted moments, and block-coordinate Kabsch sweeps on those moments.
+
+Per frame and bone the sweep is a handful of 3x3 products, so numpy's per-call overhead (one
+call per bone and sweep) was most of a small solve; compiled, a sweep over 32 frames of a 30-bone
+rig costs well under a millisecond. Frames are independent here (no smoothness term), so each
+frame sweeps until its own error is below the target and starts from the previous frame's result.
+All arithmetic is float64 and single-threaded: the results do not depend on thread scheduling,
+and a dataset run already keeps every core busy with other sequences.
+
+Notation as in :mod:`.fitting`: weights w_ia, rest vertices r_i, targets x_i, bone transforms
+S_a = (R_a, t_a) acting on rest vertices; pairs p = (a, b) of bones sharing a vertex, sorted by
+``a * joints + b``, with moments M0 = sum w_a w_b, M1 = sum w_a w_b r, M2 = sum w_a w_b r r^T.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+
+
+@numba.njit(**_JIT)
+def rest_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, joints: int):
+    """Moments of every ordered bone pair sharing a vertex with positive weights, and of each bone.
+
+    Parameters
+    ----------
+    weight_indices : (N, K) int64 ; weights : (N, K) float64 ; rest : (N, 3) float64
+
+    Returns
+    -------
+    pair_start : (J + 1,) CSR offsets of each first bone's pairs
+    pair_b : (P,) second bones ; m0 : (P,) ; m1 : (P, 3) ; m2 : (P, 3, 3)
+    own0 : (J,), own1 : (J, 3), own2 : (J, 3, 3) = sum_i w_ia [1, r_i, r_i r_i^T]
+    """
+    n, k = weight_indices.shape
+    index = np.full((joints, joints), -1, dtype=np.int64)
+    for i in range(n):
+        for u in range(k):
+            if weights[i, u] > 0:
+                for v in range(k):
+                    if weights[i, v] > 0:
+                        index[weight_indices[i, u], weight_indices[i, v]] = 0
+    pair_start = np.zeros(joints + 1, dtype=np.int64)
+    count = 0
+    for a in range(joints):
+        for b in range(joints):
+            if index[a, b] == 0:
+                index[a, b] = count
+                count += 1
+        pair_start[a + 1] = count
+    pair_b = np.empty(count, dtype=np.int64)
+    for a in range(joints):
+        for b in range(joints):
+            if index[a, b] >= 0:
+                pair_b[index[a, b]] = b
+    m0 = np.zeros(count)
+    m1 = np.zeros((count, 3))
+    m2 = np.zeros((count, 3, 3))
+    own0 = np.zeros(joints)
+    own1 = np.zeros((joints, 3))
+    own2 = np.zeros((joints, 3, 3))
+    for i in range(n):
+        for u in range(k):
+            wu = weights[i, u]
+            if wu == 0:
+                continue
+            a = weight_indices[i, u]
+            own0[a] += wu
+            for x in range(3):
+                own1[a, x] += wu * rest[i, x]
+                for y in range(3):
+                    own2[a, x, y] += wu * rest[i, x] * rest[i, y]
+            if wu < 0:
+                continue
+            for v in range(k):
+                wv = weights[i, v]
+                if wv <= 0:
+                    continue
+                p = index[weight_indices[i, u], weight_indices[i, v]]
+                w = wu * wv
+                m0[p] += w
+                for x in range(3):
+                    m1[p, x] += w * rest[i, x]
+                    for y in range(3):
+                        m2[p, x, y] += w * rest[i, x] * rest[i, y]
+    return pair_start, pair_b, m0, m1, m2, own0, own1, own2
+
+
+@numba.njit(**_JIT)
+def target_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, targets: np.ndarray, joints: int):
+    """The per-frame moments: one pass over (T, N, K).
+
+    Returns
+    -------
+    c : (T, J, 3, 3) = sum_i w_ia x_i r_i^T ; c1 : (T, J, 3) = sum_i w_ia x_i ; target_sq : (T,)
+    """
+    frames, n = targets.shape[0], targets.shape[1]
+    k = weight_indices.shape[1]
+    c = np.zeros((frames, joints, 3, 3))
+    c1 = np.zeros((frames, joints, 3))
+    target_sq = np.zeros(frames)
+    for t in range(frames):
+        total = 0.0
+        for i in range(n):
+            x0, x1, x2 = targets[t, i, 0], targets[t, i, 1], targets[t, i, 2]
+            total += x0 * x0 + x1 * x1 + x2 * x2
+            r0, r1, r2 = rest[i, 0], rest[i, 1], rest[i, 2]
+            for u in range(k):
+                w = weights[i, u]
+                if w == 0:
+                    continue
+                a = weight_indices[i, u]
+                wx0, wx1, wx2 = w * x0, w * x1, w * x2
+                c1[t, a, 0] += wx0
+                c1[t, a, 1] += wx1
+                c1[t, a, 2] += wx2
+                c[t, a, 0, 0] += wx0 * r0
+                c[t, a, 0, 1] += wx0 * r1
+                c[t, a, 0, 2] += wx0 * r2
+                c[t, a, 1, 0] += wx1 * r0
+                c[t, a, 1, 1] += wx1 * r1
+                c[t, a, 1, 2] += wx1 * r2
+                c[t, a, 2, 0] += wx2 * r0
+                c[t, a, 2, 1] += wx2 * r1
+                c[t, a, 2, 2] += wx2 * r2
+        target_sq[t] = total
+    return c, c1, target_sq
+
+
+@numba.njit(**_JIT)
+def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
+    """The rotation R maximising tr(R^T cross) (weighted Kabsch), by Newton steps from ``rot``.
+
+    With B = cross R0^T and R = exp([w]) R0, tr(R^T cross) ~ tr B + w.v - w^T (tr(B) I - sym B) w / 2,
+    v = vee(B - B^T): each step solves a 3x3 system. Converges quadratically from a warm start,
+    and keeps the current rotation about directions the data leaves free (a tiny damping term),
+    so a bone whose vertices are collinear does not spin about the line. Far from the optimum
+    (the Hessian not positive definite) it takes the gradient step w = v / |tr B| instead, and a
+    start that far off (a jump between frames) that has not converged after a few steps is solved
+    by SVD. 3x3 products are written out: numba hands ``@`` to BLAS, whose call costs more than the product.
+    """
+    r = np.empty((3, 3))
+    b = np.empty((3, 3))
+    e = np.empty((3, 3))
+    r[:] = rot
+    converged = False
+    for _ in range(8):
+        for x in range(3):
+            for y in range(3):
+                b[x, y] = cross[x, 0] * r[y, 0] + cross[x, 1] * r[y, 1] + cross[x, 2] * r[y, 2]
+        v0, v1, v2 = b[2, 1] - b[1, 2], b[0, 2] - b[2, 0], b[1, 0] - b[0, 1]
+        tr = b[0, 0] + b[1, 1] + b[2, 2]
+        scale = abs(b[0, 0]) + abs(b[1, 1]) + abs(b[2, 2]) + abs(b[0, 1]) + abs(b[1, 2]) + abs(b[2, 0]) + abs(b[1, 0]) + abs(b[2, 1]) + abs(b[0, 2]) + 1e-300
+        damp = 1e-9 * scale
+        h00 = tr - b[0, 0] + damp
+        h11 = tr - b[1, 1] + damp
+        h22 = tr - b[2, 2] + damp
+        h01 = -0.5 * (b[0, 1] + b[1, 0])
+        h02 = -0.5 * (b[0, 2] + b[2, 0])
+        h12 = -0.5 * (b[1, 2] + b[2, 1])
+        # Sylvester's criterion for positive definiteness, then Cramer's rule.
+        minor = h00 * h11 - h01 * h01
+        det = h00 * (h11 * h22 - h12 * h12) - h01 * (h01 * h22 - h12 * h02) + h02 * (h01 * h12 - h11 * h02)
+        if h00 > 0 and minor > 0 and det > 0:
+            w0 = (v0 * (h11 * h22 - h12 * h12) - h01 * (v1 * h22 - h12 * v2) + h02 * (v1 * h12 - h11 * v2)) / det
+            w1 = (h00 * (v1 * h22 - h12 * v2) - v0 * (h01 * h22 - h12 * h02) + h02 * (h01 * v2 - v1 * h02)) / det
+            w2 = (h00 * (h11 * v2 - v1 * h12) - h01 * (h01 * v2 - v1 * h02) + v0 * (h01 * h12 - h11 * h02)) / det
+        else:
+            g = 1.0 / (abs(tr) + damp)
+            w0, w1, w2 = v0 * g, v1 * g, v2 * g
+        angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if angle < 1e-300:
+            converged = True
+            break
+        # Rodrigues: exp([w]) = I + sin(a)/a [w] + (1 - cos a)/a^2 [w]^2
+        if angle < 1e-8:
+            sa, ca = 1.0 - angle * angle / 6.0, 0.5 - angle * angle / 24.0
+        else:
+            sa, ca = np.sin(angle) / angle, (1.0 - np.cos(angle)) / (angle * angle)
+        e[0, 0] = 1.0 - ca * (w1 * w1 + w2 * w2)
+        e[1, 1] = 1.0 - ca * (w0 * w0 + w2 * w2)
+        e[2, 2] = 1.0 - ca * (w0 * w0 + w1 * w1)
+        e[0, 1] = -sa * w2 + ca * w0 * w1
+        e[1, 0] = sa * w2 + ca * w0 * w1
+        e[0, 2] = sa * w1 + ca * w0 * w2
+        e[2, 0] = -sa * w1 + ca * w0 * w2
+        e[1, 2] = -sa * w0 + ca * w1 * w2
+        e[2, 1] = sa * w0 + ca * w1 * w2
+        for x in range(3):
+            for y in range(3):
+                b[x, y] = e[x, 0] * r[0, y] + e[x, 1] * r[1, y] + e[x, 2] * r[2, y]
+        r[:] = b
+        if angle < 1e-12:
+            converged = True
+            break
+    if not converged:
+        u, _, vt = np.linalg.svd(cross)
+        r[:] = u @ vt
+        if np.linalg.det(r) < 0:
+            u[:, 2] = -u[:, 2]
+            r[:] = u @ vt
+    # Re-orthonormalise (Gram-Schmidt on the rows) against the drift of repeated products.
+    for row in range(3):
+        for prev in range(row):
+            d = r[row, 0] * r[prev, 0] + r[row, 1] * r[prev, 1] + r[row, 2] * r[prev, 2]
+            for x in range(3):
+                r[row, x] -= d * r[prev, x]
+        norm = np.sqrt(r[row, 0] ** 2 + r[row, 1] ** 2 + r[row, 2] ** 2)
+        for x in range(3):
+            out[row, x] = r[row, x] / norm
+
+
+@numba.njit(**_JIT)
+def frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t: int) -> float:
+    """sum_i |pred_i - x_i|^2 of frame ``t`` from the moments (cancellation-limited near 1e-16
+    of sum |x|^2)."""
+    joints = len(pair_start) - 1
+    pred_sq = 0.0
+    cross = 0.0
+    for a in range(joints):
+        ra, ta = rot[t, a], trans[t, a]
+        for x in range(3):
+            cross += ta[x] * c1[t, a, x]
+            for y in range(3):
+                cross += ra[x, y] * c[t, a, x, y]
+        for p in range(pair_start[a], pair_start[a + 1]):
+            b = pair_b[p]
+            rb, tb = rot[t, b], trans[t, b]
+            # sum w_a w_b (R_a r + t_a) . (R_b r + t_b)
+            for x in range(3):
+                ra_m1 = ra[x, 0] * m1[p, 0] + ra[x, 1] * m1[p, 1] + ra[x, 2] * m1[p, 2]
+                rb_m1 = rb[x, 0] * m1[p, 0] + rb[x, 1] * m1[p, 1] + rb[x, 2] * m1[p, 2]
+                pred_sq += ra_m1 * tb[x] + rb_m1 * ta[x] + m0[p] * ta[x] * tb[x]
+                for y in range(3):
+                    rb_m2 = rb[x, 0] * m2[p, 0, y] + rb[x, 1] * m2[p, 1, y] + rb[x, 2] * m2[p, 2, y]
+                    pred_sq += rb_m2 * ra[x, y]
+    return target_sq[t] - 2.0 * cross + pred_sq
+
+
+@numba.njit(**_JIT)
+def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, max_sweeps: int, stop_energy: float, min_gain: float, warm_start: bool):
+    """Gauss-Seidel sweeps of per-bone weighted Kabsch over each frame, in place.
+
+    Bone a's best rigid transform with the others held fixed matches its weighted vertices to
+    q_i = x_i - sum_{b != a} w_b S_b r_i; its moments come from the pair moments alone. A frame
+    stops once its squared error is below ``stop_energy``, when a sweep lowers it by less than
+    the fraction ``min_gain`` (converged), or after ``max_sweeps``. With ``warm_start`` each frame after the first starts from the
+    previous frame's result.
+
+    Returns
+    -------
+    sweeps : (T,) sweeps done per frame ; energy : (T,) squared error per frame
+    """
+    frames, joints = c.shape[0], c.shape[1]
+    sweeps = np.zeros(frames, dtype=np.int64)
+    energy = np.zeros(frames)
+    qr = np.empty((3, 3))
+    q1 = np.empty(3)
+    cross = np.empty((3, 3))
+    new_rot = np.empty((3, 3))
+    for t in range(frames):
+        if warm_start and t > 0:
+            rot[t] = rot[t - 1]
+            trans[t] = trans[t - 1]
+        previous = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+        for sweep in range(max_sweeps):
+            if previous < stop_energy:
+                break
+            for a in range(joints):
+                own = -1
+                for x in range(3):
+                    q1[x] = c1[t, a, x]
+                    for y in range(3):
+                        qr[x, y] = c[t, a, x, y]
+                for p in range(pair_start[a], pair_start[a + 1]):
+                    b = pair_b[p]
+                    if b == a:
+                        own = p
+                        continue
+                    for x in range(3):
+                        rb_m1 = rot[t, b, x, 0] * m1[p, 0] + rot[t, b, x, 1] * m1[p, 1] + rot[t, b, x, 2] * m1[p, 2]
+                        q1[x] -= rb_m1 + m0[p] * trans[t, b, x]
+                        for y in range(3):
+                            qr[x, y] -= rot[t, b, x, 0] * m2[p, 0, y] + rot[t, b, x, 1] * m2[p, 1, y] + rot[t, b, x, 2] * m2[p, 2, y] + trans[t, b, x] * m1[p, y]
+                if own < 0 or m0[own] <= 0:
+                    continue  # a bone that moves no vertex keeps its transform
+                inv = 1.0 / m0[own]
+                for x in range(3):
+                    for y in range(3):
+                        cross[x, y] = qr[x, y] - q1[x] * m1[own, y] * inv
+                _rotation_step(cross, rot[t, a], new_rot)
+                for x in range(3):
+                    for y in range(3):
+                        rot[t, a, x, y] = new_rot[x, y]
+                for x in range(3):
+                    trans[t, a, x] = q1[x] * inv - (new_rot[x, 0] * m1[own, 0] + new_rot[x, 1] * m1[own, 1] + new_rot[x, 2] * m1[own, 2]) * inv
+            sweeps[t] = sweep + 1
+            current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+            slow = previous - current < min_gain * previous
+            previous = current
+            if slow:
+                break
+        energy[t] = previous
+    return sweeps, energy
+
+
+@numba.njit(**_JIT)
+def skin_errors(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, targets: np.ndarray, skin_mats: np.ndarray):
+    """Per-frame mean squared and largest vertex distance between the LBS of ``rest`` under
+    ``skin_mats`` (T, J, 4, 4) and ``targets`` (T, N, 3), without materialising the skin.
+
+    Returns
+    -------
+    mse : (T,) ; max_error : (T,)
+    """
+    frames, n = targets.shape[0], targets.shape[1]
+    k = weight_indices.shape[1]
+    mse = np.zeros(frames)
+    max_error = np.zeros(frames)
+    blended = np.empty((3, 4))
+    for t in range(frames):
+        total, worst = 0.0, 0.0
+        for i in range(n):
+            blended[:] = 0.0
+            for u in range(k):
+                w = weights[i, u]
+                if w == 0:
+                    continue
+                m = skin_mats[t, weight_indices[i, u]]
+                for x in range(3):
+                    for y in range(4):
+                        blended[x, y] += w * m[x, y]
+            d2 = 0.0
+            for x in range(3):
+                d = blended[x, 0] * rest[i, 0] + blended[x, 1] * rest[i, 1] + blended[x, 2] * rest[i, 2] + blended[x, 3] - targets[t, i, x]
+                d2 += d * d
+            total += d2
+            worst = max(worst, d2)
+        mse[t] = total / max(n, 1)
+        max_error[t] = np.sqrt(worst)
+    return mse, max_error
