@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -147,21 +149,40 @@ def _rigid_inverse(m: np.ndarray) -> np.ndarray:
 
 # Frames go to the compiled kernels in chunks of a fixed size, on up to torch's thread count
 # (one per worker in dataset runs): the kernels release the GIL, and with fixed chunks the result
-# does not depend on how many threads ran them.
+# does not depend on how many threads ran them. Each chunk's first frame starts from the rest
+# pose, as frame 0 does, instead of from the frame before it.
 FRAME_CHUNK = 16
+_POOL_PREFIX = "skelgen4d-fit"
+_pool: tuple[ThreadPoolExecutor, int] | None = None  # (pool, its thread count), grown on demand
+_pool_lock = threading.Lock()
 
 
-@functools.lru_cache(maxsize=None)
-def _thread_pool(threads: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(threads, thread_name_prefix="skelgen4d-fit")
+def _forget_pool() -> None:
+    global _pool
+    _pool = None  # a forked child has none of its parent's threads
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 
 
 def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
     """Run ``fn(chunk)`` (a tuple of per-frame arrays) on slices of at most FRAME_CHUNK frames, in
     threads, and concatenate each array of the results along frames."""
+    global _pool
     chunks = [slice(first, min(first + FRAME_CHUNK, frames)) for first in range(0, frames, FRAME_CHUNK)] or [slice(0, 0)]
     threads = min(torch.get_num_threads(), len(chunks))
-    parts = [fn(chunk) for chunk in chunks] if threads <= 1 else list(_thread_pool(threads).map(fn, chunks))
+    if threads <= 1 or threading.current_thread().name.startswith(_POOL_PREFIX):  # nested: no new threads
+        parts = [fn(chunk) for chunk in chunks]
+    else:
+        with _pool_lock:
+            if _pool is None or _pool[1] < threads:
+                if _pool is not None:
+                    _pool[0].shutdown(wait=False)
+                _pool = (ThreadPoolExecutor(threads, thread_name_prefix=_POOL_PREFIX), threads)
+            pool = _pool[0]
+        # ``threads`` tasks, each running every threads-th chunk: never more threads busy than asked.
+        done = list(pool.map(lambda first: [(index, fn(chunks[index])) for index in range(first, len(chunks), threads)], range(threads)))
+        parts = [part for _, part in sorted((pair for group in done for pair in group), key=lambda pair: pair[0])]
     return tuple(np.concatenate(column) for column in zip(*parts))
 
 

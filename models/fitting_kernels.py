@@ -5,8 +5,9 @@ Per frame and bone the sweep is a handful of 3x3 products, so numpy's per-call o
 call per bone and sweep) was most of a small solve; compiled, a sweep over 32 frames of a 30-bone
 rig costs well under a millisecond. Frames are independent here (no smoothness term), so each
 frame sweeps until its own error is below the target and starts from the previous frame's result.
-All arithmetic is float64 and single-threaded: the results do not depend on thread scheduling,
-and a dataset run already keeps every core busy with other sequences.
+All arithmetic is float64 and each call single-threaded (numba's parallel layers are not safe to
+enter from several threads at once); callers spread chunks of frames over threads, as the
+kernels release the GIL.
 
 Notation as in :mod:`.fitting`: weights w_ia, rest vertices r_i, targets x_i, bone transforms
 S_a = (R_a, t_a) acting on rest vertices; pairs p = (a, b) of bones sharing a vertex, sorted by
@@ -23,7 +24,7 @@ _JIT = dict(cache=True, nogil=True)
 
 @numba.njit(**_JIT)
 def rest_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, joints: int):
-    """Moments of every ordered bone pair sharing a vertex with positive weights, and of each bone.
+    """Moments of every ordered bone pair sharing a vertex with non-zero weights, and of each bone.
 
     Parameters
     ----------
@@ -39,9 +40,9 @@ def rest_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarr
     index = np.full((joints, joints), -1, dtype=np.int64)
     for i in range(n):
         for u in range(k):
-            if weights[i, u] > 0:
+            if weights[i, u] != 0:
                 for v in range(k):
-                    if weights[i, v] > 0:
+                    if weights[i, v] != 0:
                         index[weight_indices[i, u], weight_indices[i, v]] = 0
     pair_start = np.zeros(joints + 1, dtype=np.int64)
     count = 0
@@ -73,11 +74,9 @@ def rest_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarr
                 own1[a, x] += wu * rest[i, x]
                 for y in range(3):
                     own2[a, x, y] += wu * rest[i, x] * rest[i, y]
-            if wu < 0:
-                continue
             for v in range(k):
                 wv = weights[i, v]
-                if wv <= 0:
+                if wv == 0:
                     continue
                 p = index[weight_indices[i, u], weight_indices[i, v]]
                 w = wu * wv
@@ -138,14 +137,22 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
     v = vee(B - B^T): each step solves a 3x3 system. Converges quadratically from a warm start,
     and keeps the current rotation about directions the data leaves free (a tiny damping term),
     so a bone whose vertices are collinear does not spin about the line. Far from the optimum
-    (the Hessian not positive definite) it takes the gradient step w = v / |tr B| instead, and a
-    start that far off (a jump between frames) that has not converged after a few steps is solved
-    by SVD. 3x3 products are written out: numba hands ``@`` to BLAS, whose call costs more than the product.
+    (the Hessian not positive definite) it takes the gradient step w = v / |tr B| instead; only a
+    Newton step can end it (a vanishing gradient step may sit on a saddle, e.g. a start turned by
+    180 degrees), and a start that has not converged after a few steps is solved by SVD. A
+    vanishing ``cross`` (a bone whose data says nothing) keeps ``rot``. 3x3 products are written out: numba hands ``@`` to BLAS, whose call costs more than the product.
     """
     r = np.empty((3, 3))
     b = np.empty((3, 3))
     e = np.empty((3, 3))
     r[:] = rot
+    scale = 0.0
+    for x in range(3):
+        for y in range(3):
+            scale += abs(cross[x, y])
+    if scale <= 1e-250:  # (NaN goes on, to the SVD, which raises)
+        out[:] = rot
+        return
     converged = False
     for _ in range(8):
         for x in range(3):
@@ -153,7 +160,6 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
                 b[x, y] = cross[x, 0] * r[y, 0] + cross[x, 1] * r[y, 1] + cross[x, 2] * r[y, 2]
         v0, v1, v2 = b[2, 1] - b[1, 2], b[0, 2] - b[2, 0], b[1, 0] - b[0, 1]
         tr = b[0, 0] + b[1, 1] + b[2, 2]
-        scale = abs(b[0, 0]) + abs(b[1, 1]) + abs(b[2, 2]) + abs(b[0, 1]) + abs(b[1, 2]) + abs(b[2, 0]) + abs(b[1, 0]) + abs(b[2, 1]) + abs(b[0, 2]) + 1e-300
         damp = 1e-9 * scale
         h00 = tr - b[0, 0] + damp
         h11 = tr - b[1, 1] + damp
@@ -164,7 +170,8 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
         # Sylvester's criterion for positive definiteness, then Cramer's rule.
         minor = h00 * h11 - h01 * h01
         det = h00 * (h11 * h22 - h12 * h12) - h01 * (h01 * h22 - h12 * h02) + h02 * (h01 * h12 - h11 * h02)
-        if h00 > 0 and minor > 0 and det > 0:
+        newton = h00 > 0 and minor > 0 and det > 0
+        if newton:
             w0 = (v0 * (h11 * h22 - h12 * h12) - h01 * (v1 * h22 - h12 * v2) + h02 * (v1 * h12 - h11 * v2)) / det
             w1 = (h00 * (v1 * h22 - h12 * v2) - v0 * (h01 * h22 - h12 * h02) + h02 * (h01 * v2 - v1 * h02)) / det
             w2 = (h00 * (h11 * v2 - v1 * h12) - h01 * (h01 * v2 - v1 * h02) + v0 * (h01 * h12 - h11 * h02)) / det
@@ -173,7 +180,7 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
             w0, w1, w2 = v0 * g, v1 * g, v2 * g
         angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if angle < 1e-300:
-            converged = True
+            converged = newton
             break
         # Rodrigues: exp([w]) = I + sin(a)/a [w] + (1 - cos a)/a^2 [w]^2
         if angle < 1e-8:
@@ -194,7 +201,7 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
                 b[x, y] = e[x, 0] * r[0, y] + e[x, 1] * r[1, y] + e[x, 2] * r[2, y]
         r[:] = b
         if angle < 1e-12:
-            converged = True
+            converged = newton
             break
     if not converged:
         u, _, vt = np.linalg.svd(cross)
@@ -299,9 +306,9 @@ def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, 
                     trans[t, a, x] = q1[x] * inv - (new_rot[x, 0] * m1[own, 0] + new_rot[x, 1] * m1[own, 1] + new_rot[x, 2] * m1[own, 2]) * inv
             sweeps[t] = sweep + 1
             current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
-            slow = previous - current < min_gain * previous
+            stalled = previous - current <= min_gain * abs(previous)
             previous = current
-            if slow:
+            if stalled:
                 break
         energy[t] = previous
     return sweeps, energy
@@ -338,7 +345,8 @@ def skin_errors(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarra
                 d = blended[x, 0] * rest[i, 0] + blended[x, 1] * rest[i, 1] + blended[x, 2] * rest[i, 2] + blended[x, 3] - targets[t, i, x]
                 d2 += d * d
             total += d2
-            worst = max(worst, d2)
+            if d2 > worst or d2 != d2:  # a NaN stays the worst
+                worst = d2
         mse[t] = total / max(n, 1)
         max_error[t] = np.sqrt(worst)
     return mse, max_error

@@ -54,19 +54,18 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> the nearest rotations (polar decomposition, det +1).
 
     Matrices that already are rotations to 1e-13 (products of rotations, the common case) are
-    returned as they are: the batched SVD costs ~3 us a matrix.
+    returned as they are: the batched SVD costs ~3 us a matrix. NaN goes to the SVD, which raises.
     """
-    m = np.asarray(m, dtype=np.float64)
+    m = np.asarray(m)
     gram_error = np.abs(m @ np.swapaxes(m, -1, -2) - np.eye(3)).max(axis=(-2, -1))
     det = np.einsum("...i,...i->...", m[..., 0, :], np.cross(m[..., 1, :], m[..., 2, :]))
-    todo = (gram_error > 1e-13) | (det <= 0)
-    if not todo.any():
-        return m.copy()
+    todo = ~(gram_error <= 1e-13) | ~(det > 0)
     out = m.copy()
-    u, _, vt = np.linalg.svd(m[todo])
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, -1] *= d[..., None]
-    out[todo] = u @ vt
+    if todo.any():
+        u, _, vt = np.linalg.svd(m[todo])
+        d = np.sign(np.linalg.det(u @ vt))
+        u[..., :, -1] *= d[..., None]
+        out[todo] = u @ vt
     return out
 
 
@@ -156,8 +155,9 @@ def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joi
     """
     frames, num_joints = joint_matrices.shape[:2]
     n, k = joints.shape
-    rows = np.repeat(np.arange(n), k)
-    weight_matrix = scipy.sparse.csr_matrix((np.asarray(weights, dtype=dtype).ravel(), (rows, np.asarray(joints).ravel())), shape=(n, num_joints))
+    used = np.asarray(weights).ravel() != 0  # zero-weight slots may hold padding indices
+    rows = np.repeat(np.arange(n), k)[used]
+    weight_matrix = scipy.sparse.csr_matrix((np.asarray(weights, dtype=dtype).ravel()[used], (rows, np.asarray(joints).ravel()[used])), shape=(n, num_joints))
     mats = joint_matrices[..., :3, :].astype(dtype).transpose(1, 0, 2, 3).reshape(num_joints, frames * 12)  # (J, T*12)
     blended = np.asarray(weight_matrix @ mats).reshape(n, frames, 3, 4)  # (N, T, 3, 4)
     p = positions.astype(dtype)

@@ -270,6 +270,8 @@ def test_linear_blend_skinning_matches_a_per_vertex_twin():
     assert np.allclose(linear_blend_skinning(positions[0], mats[:1], idx, w, dtype=np.float64), twin[:1], atol=1e-12)
     single = linear_blend_skinning(positions, mats, idx, w)
     assert single.dtype == np.float32 and np.allclose(single, twin, atol=1e-4)
+    padded = np.where(w == 0, -1, idx)  # zero-weight slots may hold any index
+    assert np.allclose(linear_blend_skinning(positions, mats, padded, w, dtype=np.float64), twin, atol=1e-12)
 
 
 def test_fk_and_skinning_gradcheck():
@@ -329,3 +331,44 @@ def test_bench_fit_rows_for_every_solver_and_input(tmp_path):
         return
     dem = next(row for name, row in rows.items() if name.startswith("dem-bones("))
     assert dem["mse"] <= 1e-10 and rows["fast(to 1e-10)"]["mse"] <= 1e-10
+
+
+def test_rotation_step_leaves_saddles_and_keeps_silent_bones():
+    """From the identity, diag(3, -2, -1) is a saddle of tr(R^T C) (zero gradient): the optimum
+    (tr 6) is still found. A bone whose covariance vanishes keeps its rotation."""
+    out = np.empty((3, 3))
+    for diagonal in ([3.0, -2.0, -1.0], [-3.0, -2.0, 1.0]):
+        kernels._rotation_step(np.diag(diagonal), np.eye(3), out)
+        assert np.trace(out.T @ np.diag(diagonal)) == pytest.approx(6.0)
+    turned = F.axis_angle_to_matrix_np(np.array([0.0, 0.0, np.pi / 2]))
+    kernels._rotation_step(np.zeros((3, 3)), turned, out)
+    np.testing.assert_array_equal(out, turned)
+
+
+def test_fast_fits_a_half_turn_and_stops_at_zero_error():
+    """A rigid box turned by exactly 180 degrees (a saddle for a start at the rest pose), then
+    a fit asked for zero error: sweeps stop when they stop gaining, well inside their budget."""
+    grid = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], indexing="ij"), -1).reshape(-1, 3)
+    rest = grid * [1.0, 0.5, 0.25]  # axis-aligned and symmetric: the covariance is diagonal
+    half_turn = F.axis_angle_to_matrix_np(np.array([np.pi, 0.0, 0.0]))
+    targets = np.stack([rest, rest @ half_turn.T, rest @ F.axis_angle_to_matrix_np(np.array([0.0, np.pi, 0.0])).T])
+    rig = Rig(["root"], np.array([-1]), np.eye(4)[None], rest, np.zeros((len(rest), 1), dtype=np.int64), np.ones((len(rest), 1)))
+    problem = F.FitProblem.from_sequence(MeshSequence(targets, np.zeros((0, 3)), np.arange(3) / 30), rig)
+    track = F.fit(problem, F.FitConfig(tolerance=0.0))
+    assert track.mse < 1e-20 and track.extra["sweeps"] < 20 and track.extra["lm_frames"] == 0
+
+
+def test_frame_chunks_nest_and_report_nan():
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        inner = lambda chunk: (np.arange(40)[chunk],)  # noqa: E731
+        outer = F.over_frame_chunks(lambda chunk: (F.over_frame_chunks(inner, 40)[0][chunk],), 40)  # a nested call runs serially
+        np.testing.assert_array_equal(outer[0], np.arange(40))
+    finally:
+        torch.set_num_threads(previous)
+    sequence, rig, _ = synthetic(frames=2)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem.targets[1, 3] = np.nan
+    mse, worst = F.frame_errors(problem, np.repeat(problem.bind[None], 2, axis=0))
+    assert np.isfinite(mse[0]) and np.isfinite(worst[0]) and np.isnan(mse[1]) and np.isnan(worst[1])
