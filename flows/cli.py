@@ -193,7 +193,7 @@ def rig_command(source, method, out, export_glb, frames, as_json) -> None:
 @click.argument("source")
 @click.option("--rig", "rig_method", type=click.Choice(["source", "geometric", "motion", "unirig"]), default="source", show_default=True, help="The file's own skin, or a rigger.")
 @click.option("--solver", type=click.Choice(["fast", "adam-paper", "lstsq", "anneal"]), default="fast", show_default=True)
-@click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True)
+@click.option("--device", type=click.Choice(["cpu", "cuda", "auto"]), default="cpu", show_default=True, help="For the torch solvers; fast always runs on the CPU (the JSON says where it ran).")
 @click.option("--clip", default=None)
 @click.option("--fps", type=float, default=30.0, show_default=True)
 @click.option("--frames", default="24", show_default=True)

@@ -618,6 +618,12 @@ def solve_anneal(problem: FitProblem, config: FitConfig) -> PoseTrack:
     return _poses_track(problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start)
 
 
+def solver_device(config: FitConfig) -> str:
+    """Where the configured solver runs: ``fast`` on the CPU whatever ``device`` asks (its
+    compiled kernels are CPU code), the torch solvers on ``device``."""
+    return "cpu" if config.solver == "fast" else str(resolve_device(config.device))
+
+
 def fit(problem: FitProblem, config: FitConfig = FitConfig()) -> PoseTrack:
     """Fit per-frame poses with the configured solver."""
     solvers = {"fast": solve_fast, "adam-paper": solve_adam_paper, "lstsq": solve_lstsq, "anneal": solve_anneal}

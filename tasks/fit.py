@@ -9,7 +9,7 @@ from ..data_schemas.errors import InputError
 from ..data_schemas.pose import PoseTrack
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import MeshSequence, load_sequence, sidecar_path
-from ..models.fitting import FitConfig, FitProblem, fit
+from ..models.fitting import FitConfig, FitProblem, fit, solver_device
 from .ingest.base import SampleSpec
 from .ingest.pipeline import read_item
 from .ingest.sources import discover
@@ -50,6 +50,7 @@ def fit_source(source: str | os.PathLike[str], rig_method: str = "source", confi
         track.save(out)
     summary = {
         "solver": config.solver,
+        "device": solver_device(config),
         "rig": rig_method,
         "frames": track.frames,
         "joints": rig.num_joints,

@@ -372,3 +372,24 @@ def test_frame_chunks_nest_and_report_nan():
     problem.targets[1, 3] = np.nan
     mse, worst = F.frame_errors(problem, np.repeat(problem.bind[None], 2, axis=0))
     assert np.isfinite(mse[0]) and np.isfinite(worst[0]) and np.isnan(mse[1]) and np.isnan(worst[1])
+
+
+def test_fit_cli_prints_the_issue_fields(tmp_path):
+    """`skelgen4d fit --json` prints the documented fields; fast says it ran on the CPU even
+    when CUDA is asked for, and the PoseTrack it writes loads back."""
+    import json
+
+    from click.testing import CliRunner
+
+    from skelgen4d.data_schemas.pose import PoseTrack
+    from skelgen4d.flows.cli import main
+
+    source = tmp_path / "dog.glb"
+    creature = make_creature("quadruped", seed=1, vertices=400, joints=12)
+    write_skinned_glb(source, creature.rig, creature.faces, creature.motions["walk"])
+    result = CliRunner().invoke(main, ["fit", str(source), "--device", "cuda", "--frames", "all", "--out", str(tmp_path / "track.npz"), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    assert {"solver", "rig", "frames", "joints", "vertices", "mse", "max_vertex_error", "seconds", "frames_per_second"} <= set(summary)
+    assert summary["device"] == "cpu" and summary["solver"] == "fast" and summary["mse"] < 1e-10
+    assert PoseTrack.load(tmp_path / "track.npz").frames == summary["frames"]
