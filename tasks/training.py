@@ -263,6 +263,17 @@ class ShardStream:
         while buffer:
             yield buffer.pop(int(rng.integers(len(buffer))))
 
+    def batches(self, size: int) -> Iterator[list[SeqRecord]]:
+        """The sequences in file order, in lists of at most ``size``: one list in memory at a time."""
+        batch: list[SeqRecord] = []
+        for rec in self.sequences():
+            batch.append(rec)
+            if len(batch) == size:
+                yield batch
+                batch = []
+        if batch:
+            yield batch
+
 
 def split_streams(files: list[Path], val_fraction: float, need_validation: bool = False) -> tuple[ShardStream, ShardStream]:
     """The training and validation streams. An empty split is an error naming the shards (figures
@@ -650,10 +661,7 @@ def evaluate_ae(ae: SkeletonAE, stream: ShardStream, stats: PoseStats, device: t
     sums = {"ae": 0.0, "mean_pose": 0.0, "channel_mean": 0.0, "seq_mean_pose": 0.0}
     pos_err = {"ae": 0.0, "mean_pose": 0.0}
     count, joints_n = 0, 0
-    recs: list[SeqRecord] = []
-
-    def flush() -> None:
-        nonlocal count, joints_n
+    for recs in stream.batches(batch_size):
         batch = collate(recs, stream.max_joints).trimmed().to(device)
         pn = (batch.poses - mean) / std
         code = ae.code(batch.parents, batch.depth, batch.joint_mask)
@@ -673,14 +681,6 @@ def evaluate_ae(ae: SkeletonAE, stream: ShardStream, stats: PoseStats, device: t
                 x = positions_from_poses(pred * std + mean, rec.parents)
                 pos_err[name] += float((x - truth).norm(dim=-1).sum())
             joints_n += T * Jb
-        recs.clear()
-
-    for rec in stream.sequences():
-        recs.append(rec)
-        if len(recs) == batch_size:
-            flush()
-    if recs:
-        flush()
     out = {f"{k}_val_loss" if k != "ae" else "val_loss": v / max(count, 1) for k, v in sums.items()}
     out["val_position_error"] = pos_err["ae"] / max(joints_n, 1)
     out["mean_pose_val_position_error"] = pos_err["mean_pose"] / max(joints_n, 1)
@@ -826,24 +826,13 @@ def latent_stats(frozen: _Frozen, stream: ShardStream, batch_size: int = 16) -> 
     """Mean/std per latent dimension over all training frames (float64 sums)."""
     s1 = s2 = None
     n = 0
-    recs: list[SeqRecord] = []
-
-    def flush():
-        nonlocal s1, s2, n
+    for recs in stream.batches(batch_size):
         batch = collate(recs, stream.max_joints).trimmed().to(frozen.device)
         pn, code, m = frozen.inputs(batch)
         z = frozen.ae.encode(pn, code, m)[batch.time_mask].double()  # (N, D)
         s1 = z.sum(0) if s1 is None else s1 + z.sum(0)
         s2 = (z * z).sum(0) if s2 is None else s2 + (z * z).sum(0)
         n += z.shape[0]
-        recs.clear()
-
-    for rec in stream.sequences():
-        recs.append(rec)
-        if len(recs) == batch_size:
-            flush()
-    if recs:
-        flush()
     mean = s1 / n
     std = (s2 / n - mean**2).clamp(min=1e-8).sqrt().clamp(min=1e-3)
     return mean.float().cpu(), std.float().cpu()
@@ -944,9 +933,8 @@ def policy_sigma(tf: MotionTransformer, frozen: _Frozen, stream: ShardStream, te
     """RMS one-step latent residual on the training split: the MLE of a shared Gaussian std."""
     tf.eval()
     se, n = 0.0, 0
-    recs = list(stream.sequences())
-    for k in range(0, len(recs), batch_size):
-        chunk = [SeqRecord(r.id, r.prompt, r.poses[: tf.config.block_size], r.positions[: tf.config.block_size], r.parents) for r in recs[k : k + batch_size]]
+    for recs in stream.batches(batch_size):
+        chunk = [SeqRecord(r.id, r.prompt, r.poses[: tf.config.block_size], r.positions[: tf.config.block_size], r.parents) for r in recs]
         batch = collate(chunk).trimmed().to(frozen.device)
         pn, code, m = frozen.inputs(batch)
         z = frozen.latents(pn, code, m)
