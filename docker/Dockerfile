@@ -2,7 +2,7 @@
 #   docker build -f docker/Dockerfile -t skelgen4d:cpu .                          # CPU (default)
 #   docker build -f docker/Dockerfile --build-arg VARIANT=cuda -t skelgen4d:cuda .   # NVIDIA GPUs
 #   docker run --rm -v "$PWD/data:/data" skelgen4d:cpu ingest /data/in --out /data/out
-#   docker run --rm --gpus all skelgen4d:cuda fit /data/x.glb --device cuda
+#   docker run --rm --gpus all skelgen4d:cuda fit /data/x.glb --solver adam-paper --device cuda
 # docker/compose.yaml runs it as Prefect server, workers and Dask cluster (docker/README.md).
 #
 # Both variants share this Python base; they differ only in the torch wheel. The CUDA wheels
@@ -24,7 +24,8 @@ COPY models ./models
 COPY tasks ./tasks
 COPY flows ./flows
 # torch first from its index (the default PyPI wheel on the CPU variant would be the multi-GB CUDA
-# build); then the package with the exact pins, and prefect-dask for the Dask runner/workers.
+# build); then the package with the exact pins, and prefect-dask for the Dask runner/workers. The
+# last step compiles the fitting kernels into numba's on-disk cache, once, not in every container.
 RUN set -eu; \
     case "$VARIANT" in \
       cpu) index="${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}" ;; \
@@ -34,6 +35,7 @@ RUN set -eu; \
     pip install --index-url "$index" torch==2.13.0; \
     pip install -c constraints.txt . prefect-dask; \
     python -c "import torch, prefect_dask, skelgen4d.flows.dataset; print('torch', torch.__version__, 'CUDA', torch.version.cuda)"; \
-    if [ "$VARIANT" = cuda ]; then python -c "import torch, sys; sys.exit(torch.version.cuda is None)"; fi
+    if [ "$VARIANT" = cuda ]; then python -c "import torch, sys; sys.exit(torch.version.cuda is None)"; fi; \
+    python -c "import numpy as np; from skelgen4d.models import fitting as F; n = 8; F.fit(F.FitProblem(np.zeros((2, n, 3)), np.random.rand(n, 3), np.array([-1]), np.eye(4)[None], np.zeros((n, 1), int), np.ones((n, 1))))"
 ENTRYPOINT ["skelgen4d"]
 CMD ["--help"]
