@@ -41,7 +41,7 @@ from .ingest.pipeline import ingest_item, sequence_id
 from .ingest.sources import SourceItem
 
 # Bump when a stage's output for the same input and config changes.
-CODE_VERSION = f"{__version__}+stage1.1"
+CODE_VERSION = f"{__version__}+stage1.2"  # 1.2: the compiled fast solver
 STAGES = ("ingest", "rig", "fit")
 
 
