@@ -130,6 +130,34 @@ def target_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.nda
 
 
 @numba.njit(**_JIT)
+def _minimal_turn(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (3,), into ``out``."""
+    k0, k1, k2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+    sin = np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+    cos = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    if sin < 1e-12:
+        if cos > 0:
+            out[:] = np.eye(3)
+            return
+        # Opposite: a half turn about any axis perpendicular to a.
+        k0, k1, k2 = (0.0, -a[2], a[1]) if abs(a[0]) < 0.9 else (-a[2], 0.0, a[0])
+        sin, norm = 0.0, np.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+        k0, k1, k2 = k0 / norm, k1 / norm, k2 / norm
+    else:
+        k0, k1, k2 = k0 / sin, k1 / sin, k2 / sin
+    c = 1.0 - cos  # R = I + sin [k] + (1 - cos) [k]^2
+    out[0, 0] = 1.0 - c * (k1 * k1 + k2 * k2)
+    out[1, 1] = 1.0 - c * (k0 * k0 + k2 * k2)
+    out[2, 2] = 1.0 - c * (k0 * k0 + k1 * k1)
+    out[0, 1] = -sin * k2 + c * k0 * k1
+    out[1, 0] = sin * k2 + c * k0 * k1
+    out[0, 2] = sin * k1 + c * k0 * k2
+    out[2, 0] = -sin * k1 + c * k0 * k2
+    out[1, 2] = -sin * k0 + c * k1 * k2
+    out[2, 1] = sin * k0 + c * k1 * k2
+
+
+@numba.njit(**_JIT)
 def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
     """The rotation R maximising tr(R^T cross) (weighted Kabsch), by Newton steps from ``rot``.
 
@@ -204,11 +232,17 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
             converged = newton
             break
     if not converged:
-        u, _, vt = np.linalg.svd(cross)
-        r[:] = u @ vt
-        if np.linalg.det(r) < 0:
-            u[:, 2] = -u[:, 2]
+        u, sigma, vt = np.linalg.svd(cross)
+        if sigma[1] <= 1e-9 * sigma[0]:
+            # Collinear vertices: the data fixes only where R sends v1 (to u1). Turn ``rot``
+            # minimally to do so, instead of the arbitrary spin about the line the SVD picks.
+            _minimal_turn(rot @ np.ascontiguousarray(vt[0]), u[:, 0], b)
+            r[:] = b @ rot
+        else:
             r[:] = u @ vt
+            if np.linalg.det(r) < 0:
+                u[:, 2] = -u[:, 2]
+                r[:] = u @ vt
     # Re-orthonormalise (Gram-Schmidt on the rows) against the drift of repeated products.
     for row in range(3):
         for prev in range(row):

@@ -393,3 +393,20 @@ def test_fit_cli_prints_the_issue_fields(tmp_path):
     assert {"solver", "rig", "frames", "joints", "vertices", "mse", "max_vertex_error", "seconds", "frames_per_second"} <= set(summary)
     assert summary["device"] == "cpu" and summary["solver"] == "fast" and summary["mse"] < 1e-10
     assert PoseTrack.load(tmp_path / "track.npz").frames == summary["frames"]
+
+
+def test_rotation_step_keeps_the_spin_of_a_collinear_bone():
+    """Collinear vertices leave the spin about their line free: from a far start (the SVD path)
+    the step maps the line as the data asks and is the optimal rotation nearest the start."""
+    rng = np.random.default_rng(8)
+    out = np.empty((3, 3))
+    for _ in range(20):
+        u1, v1 = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
+        cross = 2.0 * np.outer(u1, v1)
+        start = F.axis_angle_to_matrix_np(rng.normal(size=3) * 1.5)
+        kernels._rotation_step(cross, start, out)
+        np.testing.assert_allclose(out @ v1, u1, atol=1e-9)
+        closeness = np.trace(out @ start.T)
+        for angle in np.linspace(-np.pi, np.pi, 13):
+            other = F.axis_angle_to_matrix_np(u1 * angle) @ out  # also optimal: spun about the line
+            assert closeness >= np.trace(other @ start.T) - 1e-9
