@@ -130,6 +130,20 @@ def target_moments(weight_indices: np.ndarray, weights: np.ndarray, rest: np.nda
 
 
 @numba.njit(**_JIT)
+def _rodrigues(k0: float, k1: float, k2: float, s: float, c: float, out: np.ndarray) -> None:
+    """``out = I + s [k]x + c [k]x^2`` (3, 3): a rotation for s = sin(a)/|k|, c = (1 - cos a)/|k|^2."""
+    out[0, 0] = 1.0 - c * (k1 * k1 + k2 * k2)
+    out[1, 1] = 1.0 - c * (k0 * k0 + k2 * k2)
+    out[2, 2] = 1.0 - c * (k0 * k0 + k1 * k1)
+    out[0, 1] = -s * k2 + c * k0 * k1
+    out[1, 0] = s * k2 + c * k0 * k1
+    out[0, 2] = s * k1 + c * k0 * k2
+    out[2, 0] = -s * k1 + c * k0 * k2
+    out[1, 2] = -s * k0 + c * k1 * k2
+    out[2, 1] = s * k0 + c * k1 * k2
+
+
+@numba.njit(**_JIT)
 def _minimal_turn(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (3,), into ``out``."""
     k0, k1, k2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
@@ -145,16 +159,7 @@ def _minimal_turn(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
         k0, k1, k2 = k0 / norm, k1 / norm, k2 / norm
     else:
         k0, k1, k2 = k0 / sin, k1 / sin, k2 / sin
-    c = 1.0 - cos  # R = I + sin [k] + (1 - cos) [k]^2
-    out[0, 0] = 1.0 - c * (k1 * k1 + k2 * k2)
-    out[1, 1] = 1.0 - c * (k0 * k0 + k2 * k2)
-    out[2, 2] = 1.0 - c * (k0 * k0 + k1 * k1)
-    out[0, 1] = -sin * k2 + c * k0 * k1
-    out[1, 0] = sin * k2 + c * k0 * k1
-    out[0, 2] = sin * k1 + c * k0 * k2
-    out[2, 0] = -sin * k1 + c * k0 * k2
-    out[1, 2] = -sin * k0 + c * k1 * k2
-    out[2, 1] = sin * k0 + c * k1 * k2
+    _rodrigues(k0, k1, k2, sin, 1.0 - cos, out)
 
 
 @numba.njit(**_JIT)
@@ -210,20 +215,12 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
         if angle < 1e-300:
             converged = newton
             break
-        # Rodrigues: exp([w]) = I + sin(a)/a [w] + (1 - cos a)/a^2 [w]^2
+        # exp([w]) = I + sin(a)/a [w] + (1 - cos a)/a^2 [w]^2
         if angle < 1e-8:
             sa, ca = 1.0 - angle * angle / 6.0, 0.5 - angle * angle / 24.0
         else:
             sa, ca = np.sin(angle) / angle, (1.0 - np.cos(angle)) / (angle * angle)
-        e[0, 0] = 1.0 - ca * (w1 * w1 + w2 * w2)
-        e[1, 1] = 1.0 - ca * (w0 * w0 + w2 * w2)
-        e[2, 2] = 1.0 - ca * (w0 * w0 + w1 * w1)
-        e[0, 1] = -sa * w2 + ca * w0 * w1
-        e[1, 0] = sa * w2 + ca * w0 * w1
-        e[0, 2] = sa * w1 + ca * w0 * w2
-        e[2, 0] = -sa * w1 + ca * w0 * w2
-        e[1, 2] = -sa * w0 + ca * w1 * w2
-        e[2, 1] = sa * w0 + ca * w1 * w2
+        _rodrigues(w0, w1, w2, sa, ca, e)
         for x in range(3):
             for y in range(3):
                 b[x, y] = e[x, 0] * r[0, y] + e[x, 1] * r[1, y] + e[x, 2] * r[2, y]
