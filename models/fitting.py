@@ -180,9 +180,9 @@ def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
                     _pool[0].shutdown(wait=False)
                 _pool = (ThreadPoolExecutor(threads, thread_name_prefix=_POOL_PREFIX), threads)
             pool = _pool[0]
-        # ``threads`` tasks, each running every threads-th chunk: never more threads busy than asked.
-        done = list(pool.map(lambda first: [(index, fn(chunks[index])) for index in range(first, len(chunks), threads)], range(threads)))
-        parts = [part for _, part in sorted((pair for group in done for pair in group), key=lambda pair: pair[0])]
+        # ``threads`` tasks, task i running chunks i, i + threads, ...: never more threads busy than asked.
+        groups = list(pool.map(lambda first: [fn(chunk) for chunk in chunks[first::threads]], range(threads)))
+        parts = [groups[index % threads][index // threads] for index in range(len(chunks))]
     return tuple(np.concatenate(column) for column in zip(*parts))
 
 
@@ -273,11 +273,11 @@ class BoneMoments:
     """
 
     def __init__(self, problem: FitProblem):
-        j, p = problem.joints, problem
-        self.pair_start, self.pair_b, self.m0, self.m1, self.m2, self.own0, self.own1, self.own2 = kernels.rest_moments(p.weight_indices, p.weights, p.rest, j)
+        self.joints = j = problem.joints
+        indices, weights, rest = problem.weight_indices, problem.weights, problem.rest
+        self.pair_start, self.pair_b, self.m0, self.m1, self.m2, self.own0, self.own1, self.own2 = kernels.rest_moments(indices, weights, rest, j)
         self.pair_a = np.repeat(np.arange(j), np.diff(self.pair_start))
-        self.c, self.c1, self.target_sq = over_frame_chunks(lambda chunk: kernels.target_moments(p.weight_indices, p.weights, p.rest, p.targets[chunk], j), p.frames)
-        self.joints = j
+        self.c, self.c1, self.target_sq = over_frame_chunks(lambda chunk: kernels.target_moments(indices, weights, rest, problem.targets[chunk], j), problem.frames)
 
     @functools.cached_property
     def to_first(self) -> scipy.sparse.csr_matrix:

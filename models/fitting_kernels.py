@@ -173,7 +173,8 @@ def _rotation_step(cross: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
     (the Hessian not positive definite) it takes the gradient step w = v / |tr B| instead; only a
     Newton step can end it (a vanishing gradient step may sit on a saddle, e.g. a start turned by
     180 degrees), and a start that has not converged after a few steps is solved by SVD. A
-    vanishing ``cross`` (a bone whose data says nothing) keeps ``rot``. 3x3 products are written out: numba hands ``@`` to BLAS, whose call costs more than the product.
+    vanishing ``cross`` (a bone whose data says nothing) keeps ``rot``. 3x3 products are written
+    out: numba hands ``@`` to BLAS, whose call costs more than the product.
     """
     r = np.empty((3, 3))
     b = np.empty((3, 3))
@@ -285,8 +286,8 @@ def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, 
     Bone a's best rigid transform with the others held fixed matches its weighted vertices to
     q_i = x_i - sum_{b != a} w_b S_b r_i; its moments come from the pair moments alone. A frame
     stops once its squared error is below ``stop_energy``, when a sweep lowers it by less than
-    the fraction ``min_gain`` (converged), or after ``max_sweeps``. With ``warm_start`` each frame after the first starts from the
-    previous frame's result.
+    the fraction ``min_gain`` (converged), or after ``max_sweeps``. With ``warm_start`` each frame
+    after the first starts from the previous frame's result.
 
     Returns
     -------

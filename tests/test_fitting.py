@@ -46,6 +46,20 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     return MeshSequence(targets, np.zeros((0, 3)), np.arange(frames) / 30), rig, poses
 
 
+def random_bone_transforms(frames: int, joints: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations near the identity (T, J, 3, 3) and small translations (T, J, 3)."""
+    rng = np.random.default_rng(seed)
+    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(frames, joints, 3, 3)))
+    return rot, rng.normal(size=(frames, joints, 3)) * 0.1
+
+
+def dense_weights(problem) -> np.ndarray:
+    """(N, J) weights from the top-k columns."""
+    weight = np.zeros((problem.rest.shape[0], problem.joints))
+    np.add.at(weight, (np.arange(problem.rest.shape[0])[:, None], problem.weight_indices), problem.weights)
+    return weight
+
+
 @pytest.mark.parametrize("sweeps", [500, 2])
 def test_fast_recovers_exact_lbs(sweeps):
     """With the default sweep budget the sweeps alone converge; with 2, LM finishes every frame."""
@@ -81,9 +95,7 @@ def test_moment_normal_equations_match_a_dense_jacobian():
     """The moment-based A and g equal J^T J and J^T e from an explicit per-vertex Jacobian."""
     sequence, rig, _ = synthetic(frames=2, joints=4, per_bone=10)
     problem = F.FitProblem.from_sequence(sequence, rig)
-    rng = np.random.default_rng(3)
-    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(2, 4, 3, 3)))
-    trans = rng.normal(size=(2, 4, 3)) * 0.1
+    rot, trans = random_bone_transforms(2, 4, seed=3)
     moments = F.BoneMoments(problem)
     a, g, energy = F.normal_equations(moments, rot, trans)
     n = problem.rest.shape[0]
@@ -104,12 +116,6 @@ def test_moment_normal_equations_match_a_dense_jacobian():
         assert energy[t] == pytest.approx(e @ e, rel=1e-9, abs=1e-12)
 
 
-def dense_weights(problem) -> np.ndarray:
-    weight = np.zeros((problem.rest.shape[0], problem.joints))
-    np.add.at(weight, (np.arange(problem.rest.shape[0])[:, None], problem.weight_indices), problem.weights)
-    return weight
-
-
 def test_compiled_moments_match_dense_sums():
     sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
     problem = F.FitProblem.from_sequence(sequence, rig)
@@ -124,9 +130,7 @@ def test_compiled_moments_match_dense_sums():
     np.testing.assert_allclose(moments.c, np.einsum("na,tni,nj->taij", w, x, r), atol=1e-12)
     np.testing.assert_allclose(moments.c1, np.einsum("na,tni->tai", w, x), atol=1e-12)
     np.testing.assert_allclose(moments.own2, np.einsum("na,ni,nj->aij", w, r, r), atol=1e-12)
-    rng = np.random.default_rng(2)
-    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(3, 4, 3, 3)))
-    trans = rng.normal(size=(3, 4, 3)) * 0.1
+    rot, trans = random_bone_transforms(3, 4, seed=2)
     pred = np.einsum("na,taij,nj->tni", w, rot, r) + np.einsum("na,tai->tni", w, trans)
     for t in range(3):
         energy = kernels.frame_energy(moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2, moments.c, moments.c1, moments.target_sq, rot, trans, t)
@@ -210,14 +214,10 @@ def test_temporal_terms_match_a_dense_twin():
     """The smoothness Hessian, gradient and energy from moments equal the per-vertex sums."""
     sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
     problem = F.FitProblem.from_sequence(sequence, rig)
-    rng = np.random.default_rng(5)
-    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(3, 4, 3, 3)))
-    trans = rng.normal(size=(3, 4, 3)) * 0.1
+    rot, trans = random_bone_transforms(3, 4, seed=5)
     moments = F.BoneMoments(problem)
     hess, grad, energy = F.temporal_terms(moments, rot, trans, np.array([1]))
-    n = problem.rest.shape[0]
-    weight = np.zeros((n, 4))
-    np.add.at(weight, (np.arange(n)[:, None], problem.weight_indices), problem.weights)
+    weight = dense_weights(problem)
     p = np.einsum("jik,nk->jni", rot[1], problem.rest) + trans[1][:, None]  # (J, N, 3)
     e_total, g_total, h_total = 0.0, np.zeros((4, 6)), np.zeros((4, 6, 6))
     for neighbour in (0, 2):
