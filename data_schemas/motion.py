@@ -83,12 +83,20 @@ class SkeletonMotion:
                 local_rotations=self.local_rotations,
                 local_translations=self.local_translations,
                 global_positions=self.global_positions(),
-                info=np.array(json.dumps({"fps": self.fps, "channel_orders": self.channel_orders, "format_version": MOTION_FORMAT_VERSION})),
+                info=np.array(
+                    json.dumps(
+                        {
+                            "fps": self.fps,
+                            "channel_orders": self.channel_orders,
+                            "format_version": MOTION_FORMAT_VERSION,
+                        }
+                    )
+                ),
             )
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "SkeletonMotion":
+    def load(cls, path: str | os.PathLike[str]) -> SkeletonMotion:
         try:
             with np.load(path, allow_pickle=False) as data:
                 info = json.loads(str(data["info"]))

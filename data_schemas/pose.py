@@ -62,15 +62,34 @@ class PoseTrack:
                 global_positions=self.global_positions.astype(np.float32),
                 frame_mse=self.frame_mse,
                 frame_max_error=self.frame_max_error,
-                info=np.array(json.dumps({"solver": self.solver, "iterations": self.iterations, "seconds": self.seconds, "extra": self.extra, "format_version": POSE_FORMAT_VERSION})),
+                info=np.array(
+                    json.dumps(
+                        {
+                            "solver": self.solver,
+                            "iterations": self.iterations,
+                            "seconds": self.seconds,
+                            "extra": self.extra,
+                            "format_version": POSE_FORMAT_VERSION,
+                        }
+                    )
+                ),
             )
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "PoseTrack":
+    def load(cls, path: str | os.PathLike[str]) -> PoseTrack:
         try:
             with np.load(path, allow_pickle=False) as data:
                 info = json.loads(str(data["info"]))
-                return cls(data["poses"], data["global_positions"], data["frame_mse"], data["frame_max_error"], info["solver"], info["iterations"], info["seconds"], info.get("extra", {}))
+                return cls(
+                    data["poses"],
+                    data["global_positions"],
+                    data["frame_mse"],
+                    data["frame_max_error"],
+                    info["solver"],
+                    info["iterations"],
+                    info["seconds"],
+                    info.get("extra", {}),
+                )
         except (OSError, ValueError, KeyError) as exc:
             raise InputError(path, f"not a pose track file ({exc})") from exc

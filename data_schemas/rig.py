@@ -78,12 +78,14 @@ class Rig:
                 rest_vertices=self.rest_vertices,
                 weight_indices=self.weight_indices,
                 weights=self.weights,
-                info=np.array(json.dumps({"method": self.method, "extra": self.extra, "format_version": RIG_FORMAT_VERSION})),
+                info=np.array(
+                    json.dumps({"method": self.method, "extra": self.extra, "format_version": RIG_FORMAT_VERSION})
+                ),
             )
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "Rig":
+    def load(cls, path: str | os.PathLike[str]) -> Rig:
         try:
             with np.load(path, allow_pickle=False) as data:
                 info = json.loads(str(data["info"]))

@@ -108,7 +108,9 @@ def row_arrays(row: dict) -> dict[str, np.ndarray]:
         "parents": np.asarray(row["parents"], dtype=np.int32),
         "rest_joint_positions": np.asarray(row["rest_joint_positions"], dtype=np.float32).reshape(-1, 3),
         "poses": np.asarray(row["poses"], dtype=np.float32).reshape(row["frames"], row["joints"], 6),
-        "global_positions": np.asarray(row["global_positions"], dtype=np.float32).reshape(row["frames"], row["joints"], 3),
+        "global_positions": np.asarray(row["global_positions"], dtype=np.float32).reshape(
+            row["frames"], row["joints"], 3
+        ),
         "frame_mse": np.asarray(row["frame_mse"], dtype=np.float64),
     }
 

@@ -29,7 +29,7 @@ class _MemorySampler:
             self.samples.append(proc.memory_info().rss)
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> "_MemorySampler":
+    def __enter__(self) -> _MemorySampler:
         self._thread.start()
         return self
 
@@ -40,7 +40,12 @@ class _MemorySampler:
     def figures(self) -> dict:
         mb = [s / 2**20 for s in self.samples] or [0.0]
         quarter = max(1, len(mb) // 4)
-        return {"start_mb": round(mb[0], 1), "peak_mb": round(max(mb), 1), "first_quarter_mean_mb": round(sum(mb[:quarter]) / quarter, 1), "last_quarter_mean_mb": round(sum(mb[-quarter:]) / quarter, 1)}
+        return {
+            "start_mb": round(mb[0], 1),
+            "peak_mb": round(max(mb), 1),
+            "first_quarter_mean_mb": round(sum(mb[:quarter]) / quarter, 1),
+            "last_quarter_mean_mb": round(sum(mb[-quarter:]) / quarter, 1),
+        }
 
 
 def _cpu_seconds() -> float:
@@ -77,7 +82,15 @@ def _timed(run) -> tuple[float, float]:
     return time.perf_counter() - start, _cpu_seconds() - cpu
 
 
-def bench_dataset(sequences: int = 1000, workers: int = 2, frames: int = 24, vertices: int = 300, keep: str | None = None, rig: str = "source", repeat: int = 1) -> dict:
+def bench_dataset(
+    sequences: int = 1000,
+    workers: int = 2,
+    frames: int = 24,
+    vertices: int = 300,
+    keep: str | None = None,
+    rig: str = "source",
+    repeat: int = 1,
+) -> dict:
     """A zoo of about ``sequences`` sequences: a plain loop, the flow, and the flow again (cached).
 
     Imports, first-call costs and the ephemeral Prefect server's start are paid by a warm-up (one
@@ -92,19 +105,33 @@ def bench_dataset(sequences: int = 1000, workers: int = 2, frames: int = 24, ver
     try:
         per_creature = 7  # about 3.6 actions, each as a GLB and as a Truebones BVH
         manifest = write_zoo(tmp / "zoo", seed=0, count=max(1, round(sequences / per_creature)), vertices=vertices)
-        params = DatasetRunParams(source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers, rig=rig)
+        params = DatasetRunParams(
+            source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers, rig=rig
+        )
         items, _ = _discover_items(params)
         config = params.stage_config()
         for item in items[:3]:
             stage.process_item(item, tmp / "warm-up", config)
         # The ephemeral Prefect server starts once per process (and stays up): time it on its own.
-        warm_up_flow, _ = _timed(lambda: run_dataset(params.model_copy(update={"source": str(tmp / "zoo" / "truebones" / manifest.creatures[0].name), "kind": "truebones", "data_root": str(tmp / "warm-up-flow")})))
+        warm_up_flow, _ = _timed(
+            lambda: run_dataset(
+                params.model_copy(
+                    update={
+                        "source": str(tmp / "zoo" / "truebones" / manifest.creatures[0].name),
+                        "kind": "truebones",
+                        "data_root": str(tmp / "warm-up-flow"),
+                    }
+                )
+            )
+        )
         loops, flows = [], []
         for rep in range(repeat):
             loops.append(_timed(lambda: _plain_loop(items, tmp / f"loop-{rep}", config)))
             root = tmp / f"flow_1_worker-{rep}"
             with _MemorySampler() as memory:
-                seconds, cpu = _timed(lambda: run_dataset(params.model_copy(update={"data_root": str(root), "workers": 1})))
+                seconds, cpu = _timed(
+                    lambda: run_dataset(params.model_copy(update={"data_root": str(root), "workers": 1}))
+                )
             flows.append((seconds, cpu, memory.figures(), _work_seconds(root)))
         loop_seconds, loop_cpu = min(loops)
         seconds, cpu, memory, work = min(flows, key=lambda f: f[0])
@@ -115,17 +142,32 @@ def bench_dataset(sequences: int = 1000, workers: int = 2, frames: int = 24, ver
             "plain_loop_seconds": round(loop_seconds, 2),
             "plain_loop_seconds_all": [round(s, 2) for s, _ in loops],
             "plain_loop_cpu_seconds": round(loop_cpu, 1),
-            "flow_1_worker": {"seconds": round(seconds, 2), "seconds_all": [round(f[0], 2) for f in flows], "cpu_seconds": round(cpu, 1), "memory": memory,
-                              "overhead_vs_loop": round(seconds / loop_seconds - 1, 3), "sequence_work_share": round(work / seconds, 3)},
+            "flow_1_worker": {
+                "seconds": round(seconds, 2),
+                "seconds_all": [round(f[0], 2) for f in flows],
+                "cpu_seconds": round(cpu, 1),
+                "memory": memory,
+                "overhead_vs_loop": round(seconds / loop_seconds - 1, 3),
+                "sequence_work_share": round(work / seconds, 3),
+            },
         }
         root = tmp / f"flow_{workers}_workers"
         with _MemorySampler() as memory:
             seconds, cpu = _timed(lambda: run_dataset(params.model_copy(update={"data_root": str(root)})))
-        figures[f"flow_{workers}_workers"] = {"seconds": round(seconds, 2), "cpu_seconds": round(cpu, 1), "memory": memory.figures(), "speedup_vs_loop": round(loop_seconds / seconds, 2),
-                                              "sequence_work_share": round(_work_seconds(root) / workers / seconds, 3)}
+        figures[f"flow_{workers}_workers"] = {
+            "seconds": round(seconds, 2),
+            "cpu_seconds": round(cpu, 1),
+            "memory": memory.figures(),
+            "speedup_vs_loop": round(loop_seconds / seconds, 2),
+            "sequence_work_share": round(_work_seconds(root) / workers / seconds, 3),
+        }
         with _MemorySampler() as memory:
             cached, _ = _timed(lambda: run_dataset(params.model_copy(update={"data_root": str(root)})))
-        figures["second_run_cached"] = {"seconds": round(cached, 2), "speedup": round(seconds / cached, 1), "memory": memory.figures()}
+        figures["second_run_cached"] = {
+            "seconds": round(cached, 2),
+            "speedup": round(seconds / cached, 1),
+            "memory": memory.figures(),
+        }
         return figures
     finally:
         if not keep:

@@ -17,7 +17,12 @@ from pathlib import Path
 from typing import Literal
 
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
 from prefect.cache_policies import NO_CACHE
 from prefect.context import TaskRunContext
 from pydantic import BaseModel, Field
@@ -48,11 +53,17 @@ class DatasetRunParams(BaseModel):
     objaverse_cache: str | None = None
     captions: str | None = None
     shard_target_mb: float = 64.0
-    batch_size: int | None = Field(None, ge=1, description="Sequences per task (default: enough tasks to balance the workers, at most 32 sequences each)")
+    batch_size: int | None = Field(
+        None,
+        ge=1,
+        description="Sequences per task (default: enough tasks to balance the workers, at most 32 sequences each)",
+    )
     wait_for_lock: bool = Field(False, description="Wait for another run on the same data root instead of refusing")
 
     def stage_config(self) -> stage.StageConfig:
-        return stage.StageConfig(fps=self.fps, frames=self.frames, rig=self.rig, solver=self.solver, success_mse=self.success_mse)
+        return stage.StageConfig(
+            fps=self.fps, frames=self.frames, rig=self.rig, solver=self.solver, success_mse=self.success_mse
+        )
 
 
 class RunSummary(BaseModel):
@@ -110,25 +121,43 @@ def _batch_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
     return "skelgen4d-batch-" + stage.digest(keys)
 
 
-@task(name="process-sequences", cache_key_fn=_batch_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True)
-def process_batch_task(items: list[SourceItem], data_root: str, config: stage.StageConfig, run_id: str) -> list[stage.SequenceOutcome]:
+@task(
+    name="process-sequences", cache_key_fn=_batch_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True
+)
+def process_batch_task(
+    items: list[SourceItem], data_root: str, config: stage.StageConfig, run_id: str
+) -> list[stage.SequenceOutcome]:
     context = TaskRunContext.get()
     attempt = context.task_run.run_count if context and context.task_run else 1
     return stage.process_batch(items, data_root, config, run_id=run_id, attempt=attempt)
 
 
 @task(name="write-shards", cache_policy=NO_CACHE)
-def write_shards_task(data_root: str, outcomes: list[stage.SequenceOutcome], run_id: str, target_mb: float) -> list[str]:
+def write_shards_task(
+    data_root: str, outcomes: list[stage.SequenceOutcome], run_id: str, target_mb: float
+) -> list[str]:
     return stage.write_shards(data_root, outcomes, run_id, int(target_mb * 2**20))
 
 
 @task(name="manifest-and-report", cache_policy=NO_CACHE)
-def report_task(data_root: str, outcomes: list[stage.SequenceOutcome], shards: list[str], config: stage.StageConfig, seconds: float, run_id: str) -> tuple[str, str, dict]:
+def report_task(
+    data_root: str,
+    outcomes: list[stage.SequenceOutcome],
+    shards: list[str],
+    config: stage.StageConfig,
+    seconds: float,
+    run_id: str,
+) -> tuple[str, str, dict]:
     manifest = stage.write_manifest(data_root, shards)
     report = stage.build_report(outcomes, config, seconds, run_id)
     json_path, md_path = stage.write_report(data_root, report)
-    create_markdown_artifact(key="success-rate-report", markdown=stage.report_markdown(report), description="Success-rate report")
-    table = [{"scope": name, **{k: round(v, 4) if isinstance(v, float) else v for k, v in rate.items()}} for name, rate in [("overall", report["overall"])] + list(report["per_category"].items())]
+    create_markdown_artifact(
+        key="success-rate-report", markdown=stage.report_markdown(report), description="Success-rate report"
+    )
+    table = [
+        {"scope": name, **{k: round(v, 4) if isinstance(v, float) else v for k, v in rate.items()}}
+        for name, rate in [("overall", report["overall"])] + list(report["per_category"].items())
+    ]
     create_table_artifact(key="success-rate", table=table, description="Success rate overall and per category")
     return str(manifest), str(json_path), report
 
@@ -144,7 +173,9 @@ def task_runner_for(params: DatasetRunParams):
     try:
         from prefect_dask import DaskTaskRunner
     except ImportError as exc:
-        raise InputError("--runner dask", "needs the 'prefect-dask' package (a dependency of skelgen4d: reinstall it)") from exc
+        raise InputError(
+            "--runner dask", "needs the 'prefect-dask' package (a dependency of skelgen4d: reinstall it)"
+        ) from exc
     if params.dask_address:
         return DaskTaskRunner(address=params.dask_address)
     return DaskTaskRunner(cluster_kwargs={"n_workers": params.workers, "threads_per_worker": 1, "processes": True})
@@ -178,7 +209,11 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
                     # ourselves. Items of the batch that finished in this run keep their outcome.
                     message = future.state.message or "task failed"
                     logger.error("a batch of %d sequences failed after retries: %s", len(batch), message)
-                    outcomes.extend(stage.outcomes_after_crash(batch, root, run_id, f"task failed after retries ({message})", attempts=3))
+                    outcomes.extend(
+                        stage.outcomes_after_crash(
+                            batch, root, run_id, f"task failed after retries ({message})", attempts=3
+                        )
+                    )
                 done += len(batch)
                 update_progress_artifact(progress, progress=100.0 * done / max(1, len(items)))
         if params.only_failed:  # shards hold every sequence of the data root, not only this run's
@@ -191,8 +226,25 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
         seconds = time.perf_counter() - start
         manifest, report_path, report = report_task(str(root), outcomes, shards, config, seconds, run_id)
     overall = report["overall"]
-    logger.info("run %s: %d/%d succeeded (%.1f%%) in %.1fs", run_id, overall["succeeded"], overall["total"], 100 * overall["success_rate"], seconds)
-    return RunSummary(run_id=run_id, total=overall["total"], succeeded=overall["succeeded"], failed=overall["total"] - overall["succeeded"], success_rate=overall["success_rate"], shards=shards, manifest=manifest, report=report_path, seconds=seconds)
+    logger.info(
+        "run %s: %d/%d succeeded (%.1f%%) in %.1fs",
+        run_id,
+        overall["succeeded"],
+        overall["total"],
+        100 * overall["success_rate"],
+        seconds,
+    )
+    return RunSummary(
+        run_id=run_id,
+        total=overall["total"],
+        succeeded=overall["succeeded"],
+        failed=overall["total"] - overall["succeeded"],
+        success_rate=overall["success_rate"],
+        shards=shards,
+        manifest=manifest,
+        report=report_path,
+        seconds=seconds,
+    )
 
 
 def run_dataset(params: DatasetRunParams) -> RunSummary:

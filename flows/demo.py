@@ -47,8 +47,18 @@ def demo_data_task(params: DemoParams) -> DemoData:
 def animate_task(data: DemoData, checkpoints: str, out_dir: str, frames: int, seed: int) -> dict:
     out = Path(out_dir)
     name = data.held_out_name
-    return animate_mesh(data.held_out_mesh, data.prompt, checkpoints, out / f"{name}.glb", rig="geometric", frames=frames, seed=seed,
-                        bvh=out / f"{name}.bvh", preview=out / f"{name}.gif", device="cpu")
+    return animate_mesh(
+        data.held_out_mesh,
+        data.prompt,
+        checkpoints,
+        out / f"{name}.glb",
+        rig="geometric",
+        frames=frames,
+        seed=seed,
+        bvh=out / f"{name}.bvh",
+        preview=out / f"{name}.gif",
+        device="cpu",
+    )
 
 
 @flow(name="demo", validate_parameters=True)
@@ -62,17 +72,36 @@ def demo_flow(params: DemoParams) -> dict:
     seconds["zoo"] = time.perf_counter() - start
 
     mark = time.perf_counter()
-    dataset = DatasetRunParams(source=data.truebones, kind="truebones", data_root=str(out / "data"), rig="source", frames=None, workers=params.workers)
+    dataset = DatasetRunParams(
+        source=data.truebones,
+        kind="truebones",
+        data_root=str(out / "data"),
+        rig="source",
+        frames=None,
+        workers=params.workers,
+    )
     run = run_dataset(dataset)
     seconds["dataset"] = time.perf_counter() - mark
 
     mark = time.perf_counter()
     checkpoints = out / "checkpoints"
-    trained = train_flow(TrainParams(shards=dataset.data_root, out_dir=str(checkpoints), steps=params.steps, device="cpu", seed=params.seed))
+    trained = train_flow(
+        TrainParams(
+            shards=dataset.data_root, out_dir=str(checkpoints), steps=params.steps, device="cpu", seed=params.seed
+        )
+    )
     seconds["train"] = time.perf_counter() - mark
 
     mark = time.perf_counter()
-    evaluation = evaluate_flow(EvaluateParams(data_root=dataset.data_root, checkpoints=str(checkpoints), samples=params.samples, seed=params.seed, device="cpu"))
+    evaluation = evaluate_flow(
+        EvaluateParams(
+            data_root=dataset.data_root,
+            checkpoints=str(checkpoints),
+            samples=params.samples,
+            seed=params.seed,
+            device="cpu",
+        )
+    )
     seconds["evaluate"] = time.perf_counter() - mark
 
     mark = time.perf_counter()
@@ -87,14 +116,30 @@ def demo_flow(params: DemoParams) -> dict:
         "shards": str(out / "data" / "shards"),
         "held_out_mesh": data.held_out_mesh,
     }
-    logger.info("demo: %d/%d sequences fitted, animated %s (%r); outputs: %s", run.succeeded, run.total, data.held_out_name, data.prompt, outputs)
+    logger.info(
+        "demo: %d/%d sequences fitted, animated %s (%r); outputs: %s",
+        run.succeeded,
+        run.total,
+        data.held_out_name,
+        data.prompt,
+        outputs,
+    )
     return {
         "checkpoints": {stage: result["checkpoint"] for stage, result in trained["results"].items()},
         "outputs": outputs,
         "seconds": round(time.perf_counter() - start, 2),
         "stage_seconds": {k: round(v, 2) for k, v in seconds.items()},
-        "held_out": {"name": data.held_out_name, "prompt": data.prompt, "joints": animation["joints"], "frames": animation["frames"]},
-        "dataset": {"total": run.total, "succeeded": run.succeeded, "served_from_cache": json.loads(Path(run.report).read_text())["throughput"]["fully_cached"]},
+        "held_out": {
+            "name": data.held_out_name,
+            "prompt": data.prompt,
+            "joints": animation["joints"],
+            "frames": animation["frames"],
+        },
+        "dataset": {
+            "total": run.total,
+            "succeeded": run.succeeded,
+            "served_from_cache": json.loads(Path(run.report).read_text())["throughput"]["fully_cached"],
+        },
         "training_cached": trained["cached"],
         "evaluation": {k: v for k, v in evaluation.items() if k not in ("json", "markdown")},
     }

@@ -44,7 +44,10 @@ def training_flow():
     try:
         module = importlib.import_module(f"{__package__}.train")
     except Exception as exc:  # a module being written must not take the dataset deployments down
-        warnings.warn(f"flows/train.py exists but does not import ({type(exc).__name__}: {exc}); no training deployment", stacklevel=2)
+        warnings.warn(
+            f"flows/train.py exists but does not import ({type(exc).__name__}: {exc}); no training deployment",
+            stacklevel=2,
+        )
         return None
     from prefect import Flow
 
@@ -57,7 +60,9 @@ def dataset_parameters(source: str, data_root: str, **overrides: Any) -> dict[st
 
     Only the fields set here are stored, so the UI's form shows the flow's own defaults for the rest.
     """
-    params = DatasetRunParams(source=str(source), data_root=str(data_root), **{k: v for k, v in overrides.items() if v is not None})
+    params = DatasetRunParams(
+        source=str(source), data_root=str(data_root), **{k: v for k, v in overrides.items() if v is not None}
+    )
     return {"params": params.model_dump(mode="json", exclude_unset=True)}
 
 
@@ -94,7 +99,9 @@ def build_deployments(
         name=name,
         schedules=[Cron(cron, timezone=timezone, slug=f"{name}-cron")] if cron else None,
         paused=paused,
-        parameters=dataset_parameters(source, data_root, runner=runner, workers=workers, dask_address=dask_address, frames=frames, **params),
+        parameters=dataset_parameters(
+            source, data_root, runner=runner, workers=workers, dask_address=dask_address, frames=frames, **params
+        ),
         description=f"Dataset processing of {source} into {data_root}" + (f" ({cron} {timezone})" if cron else ""),
         tags=TAGS + ["dataset"],
         work_pool_name=work_pool_name,
@@ -122,7 +129,15 @@ def build_deployments(
     return deployments
 
 
-def serve_deployments(source: str, data_root: str, cron: str | None = DEFAULT_CRON, timezone: str = "UTC", *, limit: int | None = None, **kwargs: Any) -> None:
+def serve_deployments(
+    source: str,
+    data_root: str,
+    cron: str | None = DEFAULT_CRON,
+    timezone: str = "UTC",
+    *,
+    limit: int | None = None,
+    **kwargs: Any,
+) -> None:
     """Register the deployments with the server (``PREFECT_API_URL``) and run their runs here.
 
     Blocks until interrupted (Ctrl-C pauses the schedules). Needs a real server: start one with
@@ -135,7 +150,10 @@ def serve_deployments(source: str, data_root: str, cron: str | None = DEFAULT_CR
     if not PREFECT_API_URL.value():
         from ..data_schemas.errors import InputError
 
-        raise InputError("PREFECT_API_URL", "not set: serving needs a running server (skelgen4d server; export PREFECT_API_URL=http://127.0.0.1:4200/api)")
+        raise InputError(
+            "PREFECT_API_URL",
+            "not set: serving needs a running server (skelgen4d server; export PREFECT_API_URL=http://127.0.0.1:4200/api)",
+        )
     kwargs.pop("work_pool_name", None)  # served deployments run here, not on a pool
     deployments = build_deployments(source, data_root, cron, timezone, **kwargs)
     serve(*deployments, **({"limit": limit} if limit is not None else {}))

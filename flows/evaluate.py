@@ -33,7 +33,11 @@ class EvaluateParams(E.EvaluationConfig):
 def evaluation_report_task(params: EvaluateParams) -> dict:
     report = E.evaluation_report(params.data_root, params.checkpoints, params.config(), device=params.device)
     json_path, md_path = E.write_evaluation_report(params.output_dir(), report)
-    create_markdown_artifact(key="evaluation-report", markdown=E.report_markdown(report), description="Stage-1 figures, GRPO reward terms, AnyTop metrics")
+    create_markdown_artifact(
+        key="evaluation-report",
+        markdown=E.report_markdown(report),
+        description="Stage-1 figures, GRPO reward terms, AnyTop metrics",
+    )
     return {"json": str(json_path), "markdown": str(md_path), **E.summary(report)}
 
 

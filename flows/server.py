@@ -30,7 +30,15 @@ from pathlib import Path
 from ..data_schemas.errors import InputError
 
 # Settings a server child must not inherit from the caller (they would point it elsewhere).
-_INHERITED = ("PREFECT_API_URL", "PREFECT_UI_API_URL", "PREFECT_SERVER_UI_API_URL", "PREFECT_UI_URL", "PREFECT_API_DATABASE_CONNECTION_URL", "PREFECT_SERVER_DATABASE_CONNECTION_URL", "PREFECT_PROFILE")
+_INHERITED = (
+    "PREFECT_API_URL",
+    "PREFECT_UI_API_URL",
+    "PREFECT_SERVER_UI_API_URL",
+    "PREFECT_UI_URL",
+    "PREFECT_API_DATABASE_CONNECTION_URL",
+    "PREFECT_SERVER_DATABASE_CONNECTION_URL",
+    "PREFECT_PROFILE",
+)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -51,7 +59,14 @@ def api_url(host: str = "127.0.0.1", port: int = 4200) -> str:
     return f"http://{_url_host(host)}:{port}/api"
 
 
-def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | None = None, home: str | os.PathLike | None = None, ui_api_url: str | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
+def server_env(
+    host: str = "127.0.0.1",
+    port: int = 4200,
+    database_url: str | None = None,
+    home: str | os.PathLike | None = None,
+    ui_api_url: str | None = None,
+    base: dict[str, str] | None = None,
+) -> dict[str, str]:
     """The environment of a ``prefect server start`` child: offline, this host/port, this database."""
     env = {k: v for k, v in (os.environ if base is None else base).items() if k not in _INHERITED}
     env.update(
@@ -69,7 +84,10 @@ def server_env(host: str = "127.0.0.1", port: int = 4200, database_url: str | No
         env["PREFECT_HOME"] = str(home)
     if database_url:
         if not database_url.startswith(("postgresql+asyncpg://", "sqlite+aiosqlite://")):
-            raise InputError(database_url, "the database URL must be postgresql+asyncpg://USER[:PASSWORD]@HOST:PORT/DB (or sqlite+aiosqlite:///PATH)")
+            raise InputError(
+                database_url,
+                "the database URL must be postgresql+asyncpg://USER[:PASSWORD]@HOST:PORT/DB (or sqlite+aiosqlite:///PATH)",
+            )
         env["PREFECT_API_DATABASE_CONNECTION_URL"] = database_url
     return env
 
@@ -80,8 +98,15 @@ def _server_command() -> list[str]:
 
 def _print_banner(host: str, port: int, database_url: str | None, home: str | None) -> None:
     ui = api_url(host, port).removesuffix("/api")
-    db = _redact(database_url) if database_url else f"SQLite under {home or os.environ.get('PREFECT_HOME', '~/.prefect')}"
-    print(f"Prefect UI:  {ui}\nAPI:         {ui}/api\nDatabase:    {db}\nSend runs here with:  export PREFECT_API_URL={ui}/api", flush=True)
+    db = (
+        _redact(database_url)
+        if database_url
+        else f"SQLite under {home or os.environ.get('PREFECT_HOME', '~/.prefect')}"
+    )
+    print(
+        f"Prefect UI:  {ui}\nAPI:         {ui}/api\nDatabase:    {db}\nSend runs here with:  export PREFECT_API_URL={ui}/api",
+        flush=True,
+    )
 
 
 def _redact(url: str) -> str:
@@ -110,7 +135,14 @@ class ServerProcess:
         self.url = api_url(host, port)
         self.ui_url = self.url.removesuffix("/api")
         self._log = open(log_path, "ab")
-        self.process = subprocess.Popen(_server_command(), env=env, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.process = subprocess.Popen(
+            _server_command(),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     def log_tail(self, chars: int = 4000) -> str:
         try:
@@ -122,12 +154,16 @@ class ServerProcess:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
-                raise RuntimeError(f"the Prefect server exited with code {self.process.returncode} before it was healthy; log {self.log_path}:\n{self.log_tail()}")
+                raise RuntimeError(
+                    f"the Prefect server exited with code {self.process.returncode} before it was healthy; log {self.log_path}:\n{self.log_tail()}"
+                )
             if health(self.url):
                 return
             time.sleep(0.25)
         self.stop()
-        raise RuntimeError(f"the Prefect server at {self.url} was not healthy after {timeout:.0f} s; log {self.log_path}:\n{self.log_tail()}")
+        raise RuntimeError(
+            f"the Prefect server at {self.url} was not healthy after {timeout:.0f} s; log {self.log_path}:\n{self.log_tail()}"
+        )
 
     def stop(self, timeout: float = 20.0) -> None:
         if self.process.poll() is None:
@@ -142,7 +178,15 @@ class ServerProcess:
         self._log.close()
 
 
-def start_server(host: str = "127.0.0.1", port: int = 4200, database_url: str | None = None, foreground: bool = True, home: str | os.PathLike | None = None, ui_api_url: str | None = None, timeout: float = 120.0) -> int | ServerProcess:
+def start_server(
+    host: str = "127.0.0.1",
+    port: int = 4200,
+    database_url: str | None = None,
+    foreground: bool = True,
+    home: str | os.PathLike | None = None,
+    ui_api_url: str | None = None,
+    timeout: float = 120.0,
+) -> int | ServerProcess:
     """Start a Prefect server and print its UI URL.
 
     SQLite under ``PREFECT_HOME`` (``home``, default the current one) unless ``database_url``
@@ -155,11 +199,20 @@ def start_server(host: str = "127.0.0.1", port: int = 4200, database_url: str | 
     ``foreground=False`` returns a healthy ``ServerProcess`` that the caller stops with ``.stop()``.
     """
     # Unset arguments fall back on the settings already in the environment (a user's exports).
-    database_url = database_url or os.environ.get("PREFECT_API_DATABASE_CONNECTION_URL") or os.environ.get("PREFECT_SERVER_DATABASE_CONNECTION_URL")
+    database_url = (
+        database_url
+        or os.environ.get("PREFECT_API_DATABASE_CONNECTION_URL")
+        or os.environ.get("PREFECT_SERVER_DATABASE_CONNECTION_URL")
+    )
     ui_api_url = ui_api_url or os.environ.get("PREFECT_SERVER_UI_API_URL") or os.environ.get("PREFECT_UI_API_URL")
     env = server_env(host, port, database_url, home, ui_api_url)
     # Also in this process's environment, for what it starts next (prefect commands, workers).
-    for key in ("PREFECT_SERVER_API_HOST", "PREFECT_SERVER_API_PORT", "PREFECT_SERVER_ANALYTICS_ENABLED", "DO_NOT_TRACK"):
+    for key in (
+        "PREFECT_SERVER_API_HOST",
+        "PREFECT_SERVER_API_PORT",
+        "PREFECT_SERVER_ANALYTICS_ENABLED",
+        "DO_NOT_TRACK",
+    ):
         os.environ[key] = env[key]
     if database_url:
         os.environ["PREFECT_API_DATABASE_CONNECTION_URL"] = database_url
@@ -167,7 +220,10 @@ def start_server(host: str = "127.0.0.1", port: int = 4200, database_url: str | 
         try:
             s.bind((host, port))
         except OSError as exc:
-            raise InputError(f"{host}:{port}", f"cannot listen there ({exc.strerror}): is another server running? pick another --port") from exc
+            raise InputError(
+                f"{host}:{port}",
+                f"cannot listen there ({exc.strerror}): is another server running? pick another --port",
+            ) from exc
     prefect_home = env.get("PREFECT_HOME")
     if prefect_home:
         Path(prefect_home).mkdir(parents=True, exist_ok=True)
@@ -200,7 +256,13 @@ def start_server(host: str = "127.0.0.1", port: int = 4200, database_url: str | 
 
 
 @contextlib.contextmanager
-def running_server(port: int | None = None, database_url: str | None = None, home: str | os.PathLike | None = None, host: str = "127.0.0.1", timeout: float = 120.0) -> Iterator[str]:
+def running_server(
+    port: int | None = None,
+    database_url: str | None = None,
+    home: str | os.PathLike | None = None,
+    host: str = "127.0.0.1",
+    timeout: float = 120.0,
+) -> Iterator[str]:
     """A Prefect server subprocess for the block; yields its API URL (``http://127.0.0.1:PORT/api``).
 
     ``port`` defaults to a free one, ``home`` (its ``PREFECT_HOME``: SQLite database, server.log)

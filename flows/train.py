@@ -82,21 +82,32 @@ def _logger_fn():
 
 
 @task(name="train-ae", cache_key_fn=_stage_cache_key, persist_result=True, result_serializer="json")
-def train_ae_task(shards: str, fingerprint: str, out_dir: str, config: T.AETrainConfig, device: str, upstream: dict | None = None) -> dict:
+def train_ae_task(
+    shards: str, fingerprint: str, out_dir: str, config: T.AETrainConfig, device: str, upstream: dict | None = None
+) -> dict:
     result = T.train_ae(shards, out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("ae metrics: %s", json.dumps(result["metrics"]))
     return result
 
 
 @task(name="train-transformer", cache_key_fn=_stage_cache_key, persist_result=True, result_serializer="json")
-def train_transformer_task(shards: str, fingerprint: str, out_dir: str, config: T.TransformerTrainConfig, device: str, upstream: dict | None = None) -> dict:
+def train_transformer_task(
+    shards: str,
+    fingerprint: str,
+    out_dir: str,
+    config: T.TransformerTrainConfig,
+    device: str,
+    upstream: dict | None = None,
+) -> dict:
     result = T.train_transformer(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("transformer metrics: %s", json.dumps(result["metrics"]))
     return result
 
 
 @task(name="train-grpo", cache_key_fn=_stage_cache_key, persist_result=True, result_serializer="json")
-def train_grpo_task(shards: str, fingerprint: str, out_dir: str, config: T.GRPOTrainConfig, device: str, upstream: dict | None = None) -> dict:
+def train_grpo_task(
+    shards: str, fingerprint: str, out_dir: str, config: T.GRPOTrainConfig, device: str, upstream: dict | None = None
+) -> dict:
     result = T.train_grpo(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("grpo metrics: %s", json.dumps(result["metrics"]))
     return result
@@ -146,18 +157,26 @@ def train_flow(params: TrainParams) -> dict:
             if any(STAGES.index(s) > STAGES.index(stage) for s in stages):
                 upstream = T.finished_result(out / T.STAGE_CHECKPOINTS[stage])
                 if upstream is None:
-                    raise FileNotFoundError(f"stage {stage!r} has no finished checkpoint in {out}; include it in the stages")
+                    raise FileNotFoundError(
+                        f"stage {stage!r} has no finished checkpoint in {out}; include it in the stages"
+                    )
             continue
         ckpt = out / T.STAGE_CHECKPOINTS[stage]
         runner = _TASKS[stage].with_options(refresh_cache=not ckpt.exists(), result_storage=storage)
-        state = runner(str(params.shards), fingerprint, str(out), configs[stage], params.device, upstream, return_state=True)
+        state = runner(
+            str(params.shards), fingerprint, str(out), configs[stage], params.device, upstream, return_state=True
+        )
         result = state.result()
         cached[stage] = state.name == "Cached"
         results[stage] = result
         upstream = result
-        logger.info("%s %s: %s", stage, "served from cache" if cached[stage] else "trained", json.dumps(result["metrics"]))
+        logger.info(
+            "%s %s: %s", stage, "served from cache" if cached[stage] else "trained", json.dumps(result["metrics"])
+        )
 
-    create_markdown_artifact(key="training-report", markdown=_report_markdown(results, cached), description="Stage-2 training figures")
+    create_markdown_artifact(
+        key="training-report", markdown=_report_markdown(results, cached), description="Stage-2 training figures"
+    )
     return {"results": results, "cached": cached}
 
 
@@ -186,7 +205,15 @@ def run_training(
     """
     per_stage = {s: int(steps) for s in stages} if isinstance(steps, int) else dict(steps or {})
     out = Path(out_dir) if out_dir is not None else default_out_dir(data_root_or_shards_dir)
-    params = TrainParams(shards=str(data_root_or_shards_dir), out_dir=str(out), stages=list(stages), steps=per_stage, device=device, text_encoder=text_encoder, seed=seed)
+    params = TrainParams(
+        shards=str(data_root_or_shards_dir),
+        out_dir=str(out),
+        stages=list(stages),
+        steps=per_stage,
+        device=device,
+        text_encoder=text_encoder,
+        seed=seed,
+    )
     flow_out = train_flow(params)
     payload: dict = {"checkpoints": {}}
     for stage, result in flow_out["results"].items():

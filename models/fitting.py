@@ -100,15 +100,21 @@ class FitProblem:
         self.parents = np.asarray(self.parents, dtype=np.int64)
 
     @classmethod
-    def from_sequence(cls, sequence: MeshSequence, rig: Rig, source: str = "sequence") -> "FitProblem":
+    def from_sequence(cls, sequence: MeshSequence, rig: Rig, source: str = "sequence") -> FitProblem:
         """Normalise both into the sequence's frame-0 unit cube; raises InputError when they disagree."""
         if rig.rest_vertices.shape[0] != sequence.num_vertices:
-            raise InputError(source, f"rig has {rig.rest_vertices.shape[0]} vertices, sequence has {sequence.num_vertices}")
+            raise InputError(
+                source, f"rig has {rig.rest_vertices.shape[0]} vertices, sequence has {sequence.num_vertices}"
+            )
         if rig.num_joints == 0:
             raise InputError(source, "rig has no joints")
         if not np.isfinite(sequence.vertices).all():
             raise InputError(source, "sequence has non-finite vertices")
-        if not (np.isfinite(rig.bind_matrices).all() and np.isfinite(rig.rest_vertices).all() and np.isfinite(rig.weights).all()):
+        if not (
+            np.isfinite(rig.bind_matrices).all()
+            and np.isfinite(rig.rest_vertices).all()
+            and np.isfinite(rig.weights).all()
+        ):
             raise InputError(source, "rig has non-finite values")
         if rig.weight_indices.min() < 0 or rig.weight_indices.max() >= rig.num_joints:
             raise InputError(source, "rig weight indices out of range")
@@ -169,7 +175,9 @@ def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
     """Run ``fn(chunk)`` (a tuple of per-frame arrays) on slices of at most FRAME_CHUNK frames, in
     threads, and concatenate each array of the results along frames."""
     global _pool
-    chunks = [slice(first, min(first + FRAME_CHUNK, frames)) for first in range(0, frames, FRAME_CHUNK)] or [slice(0, 0)]
+    chunks = [slice(first, min(first + FRAME_CHUNK, frames)) for first in range(0, frames, FRAME_CHUNK)] or [
+        slice(0, 0)
+    ]
     threads = min(torch.get_num_threads(), len(chunks))
     if threads <= 1 or threading.current_thread().name.startswith(_POOL_PREFIX):  # nested: no new threads
         parts = [fn(chunk) for chunk in chunks]
@@ -212,7 +220,9 @@ def frame_errors(problem: FitProblem, world: np.ndarray) -> tuple[np.ndarray, np
     skin_mats = np.ascontiguousarray(world @ _rigid_inverse(problem.bind))
 
     def errors(chunk: slice):
-        return kernels.skin_errors(problem.weight_indices, problem.weights, problem.rest, problem.targets[chunk], skin_mats[chunk])
+        return kernels.skin_errors(
+            problem.weight_indices, problem.weights, problem.rest, problem.targets[chunk], skin_mats[chunk]
+        )
 
     return over_frame_chunks(errors, problem.frames)
 
@@ -222,7 +232,9 @@ def skin_problem(problem: FitProblem, skin_mats: np.ndarray) -> np.ndarray:
     return linear_blend_skinning(problem.rest, skin_mats, problem.weight_indices, problem.weights, dtype=np.float64)
 
 
-def _track(problem: FitProblem, world: np.ndarray, solver: str, iterations: int, seconds: float, **extra: float) -> PoseTrack:
+def _track(
+    problem: FitProblem, world: np.ndarray, solver: str, iterations: int, seconds: float, **extra: float
+) -> PoseTrack:
     mse, max_err = frame_errors(problem, world)
     return PoseTrack(
         poses=world_to_poses(world, problem.parents).astype(np.float32),
@@ -275,9 +287,13 @@ class BoneMoments:
     def __init__(self, problem: FitProblem):
         self.joints = j = problem.joints
         indices, weights, rest = problem.weight_indices, problem.weights, problem.rest
-        self.pair_start, self.pair_b, self.m0, self.m1, self.m2, self.own0, self.own1, self.own2 = kernels.rest_moments(indices, weights, rest, j)
+        self.pair_start, self.pair_b, self.m0, self.m1, self.m2, self.own0, self.own1, self.own2 = kernels.rest_moments(
+            indices, weights, rest, j
+        )
         self.pair_a = np.repeat(np.arange(j), np.diff(self.pair_start))
-        self.c, self.c1, self.target_sq = over_frame_chunks(lambda chunk: kernels.target_moments(indices, weights, rest, problem.targets[chunk], j), problem.frames)
+        self.c, self.c1, self.target_sq = over_frame_chunks(
+            lambda chunk: kernels.target_moments(indices, weights, rest, problem.targets[chunk], j), problem.frames
+        )
 
     @functools.cached_property
     def to_first(self) -> scipy.sparse.csr_matrix:
@@ -325,7 +341,9 @@ class BoneMoments:
         return self.target_sq - 2 * cross + pred_sq
 
 
-def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def normal_equations(
+    moments: BoneMoments, rot: np.ndarray, trans: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Newton system over per-bone world twists (omega, u), ``p -> p + omega x p + u``.
 
     Returns A (T, 6J, 6J), g (T, 6J) (gradient of half the squared error) and the energy (T,).
@@ -344,7 +362,9 @@ def normal_equations(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) -
     # g_a = sum_i w_a [p_a x e_i ; e_i], e = pred - x
     pred_cross = moments.sum_by_first(_vee(o - np.swapaxes(o, -1, -2)))
     pred_sum = moments.sum_by_first(s_b)
-    target_cross = _vee(moments.c @ np.swapaxes(rot, -1, -2) - rot @ np.swapaxes(moments.c, -1, -2)) + np.cross(trans, moments.c1)
+    target_cross = _vee(moments.c @ np.swapaxes(rot, -1, -2) - rot @ np.swapaxes(moments.c, -1, -2)) + np.cross(
+        trans, moments.c1
+    )
     g = np.concatenate([pred_cross - target_cross, pred_sum - moments.c1], axis=-1).reshape(t, 6 * j)
     cross = np.einsum("tjik,tjik->t", rot, moments.c) + np.einsum("tji,tji->t", trans, moments.c1)
     energy = moments.target_sq - 2 * cross + np.trace(o, axis1=-2, axis2=-1).sum(1)
@@ -365,7 +385,9 @@ def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def apply_twist(
+    moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Apply world twists (T, J, 6) = (omega, u) to the bones, rotating about each bone's centroid.
 
     To first order ``p -> p + omega x p + u`` whatever the pivot; rotating about the bone's own
@@ -373,7 +395,9 @@ def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: 
     far-away bone small, which is what makes large Gauss-Newton steps land.
     """
     own = moments.self_pair
-    centroid = np.einsum("tjik,jk->tji", rot, moments.m1[own] / np.maximum(moments.m0[own], 1e-300)[:, None]) + trans  # (T, J, 3)
+    centroid = (
+        np.einsum("tjik,jk->tji", rot, moments.m1[own] / np.maximum(moments.m0[own], 1e-300)[:, None]) + trans
+    )  # (T, J, 3)
     rot_step = axis_angle_to_matrix_np(step[..., :3])
     omega, u = step[..., :3], step[..., 3:]
     new_rot = nearest_rotation(rot_step @ rot)
@@ -381,7 +405,9 @@ def apply_twist(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, step: 
     return new_rot, new_trans
 
 
-def temporal_terms(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def temporal_terms(
+    moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, frames: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The smoothness term of ``frames`` against their neighbours' current transforms.
 
     For bone a, frame t and each neighbour t' = t +- 1, with p_i = S_a,t r_i and q_i = S_a,t' r_i:
@@ -399,7 +425,12 @@ def temporal_terms(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, fra
 
     def outer(ra, ta, rb, tb):  # sum_i w_i (R_a r_i + t_a)(R_b r_i + t_b)^T  (F, J, 3, 3)
         ra_w1, rb_w1 = np.einsum("fjik,jk->fji", ra, w1), np.einsum("fjik,jk->fji", rb, w1)
-        return ra @ w2 @ np.swapaxes(rb, -1, -2) + ra_w1[..., :, None] * tb[..., None, :] + ta[..., :, None] * rb_w1[..., None, :] + w0[:, None, None] * ta[..., :, None] * tb[..., None, :]
+        return (
+            ra @ w2 @ np.swapaxes(rb, -1, -2)
+            + ra_w1[..., :, None] * tb[..., None, :]
+            + ta[..., :, None] * rb_w1[..., None, :]
+            + w0[:, None, None] * ta[..., :, None] * tb[..., None, :]
+        )
 
     for shift in (-1, 1):
         neighbour = frames + shift
@@ -416,7 +447,11 @@ def temporal_terms(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, fra
         block[..., 3:, 3:] = w0[:, None, None] * eye
         hess[ok] += block
         grad[ok] += np.concatenate([_vee(o_pq - np.swapaxes(o_pq, -1, -2)), s_p - s_q], axis=-1)
-        energy[ok] += (np.trace(o_pp, axis1=-2, axis2=-1) - 2 * np.trace(o_pq, axis1=-2, axis2=-1) + np.trace(o_qq, axis1=-2, axis2=-1)).sum(1)
+        energy[ok] += (
+            np.trace(o_pp, axis1=-2, axis2=-1)
+            - 2 * np.trace(o_pq, axis1=-2, axis2=-1)
+            + np.trace(o_qq, axis1=-2, axis2=-1)
+        ).sum(1)
     return hess, grad, energy
 
 
@@ -431,7 +466,9 @@ def temporal_energy(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) ->
     return float(quadratic + cross + np.einsum("j,tji,tji->", moments.own0, d_trans, d_trans))
 
 
-def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int, active: np.ndarray) -> int:
+def _levenberg_marquardt(
+    moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int, active: np.ndarray
+) -> int:
     """LM on per-bone world twists of the ``active`` frames (in place). Without smoothness every
     frame is its own system; with it, even and odd frames take turns (each half-step holds the
     other frames fixed, so every accepted step lowers the whole objective)."""
@@ -453,7 +490,9 @@ def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarra
             a, g, energy = normal_equations(sub, rot[idx], trans[idx])
             if weight:
                 hess, grad, smooth = temporal_terms(moments, rot, trans, idx)
-                a.reshape(len(idx), moments.joints, 6, moments.joints, 6)[:, np.arange(moments.joints), :, np.arange(moments.joints), :] += weight * hess.transpose(1, 0, 2, 3)
+                a.reshape(len(idx), moments.joints, 6, moments.joints, 6)[
+                    :, np.arange(moments.joints), :, np.arange(moments.joints), :
+                ] += weight * hess.transpose(1, 0, 2, 3)
                 g = g + weight * grad.reshape(len(idx), -1)
                 energy = energy + weight * smooth
             diag = np.einsum("tii->ti", a)
@@ -474,7 +513,11 @@ def _levenberg_marquardt(moments: BoneMoments, rot: np.ndarray, trans: np.ndarra
             lam[take] = np.maximum(lam[take] / 10, 1e-12)
             lam[idx[~better]] *= 10
             gain = (energy - new_energy) / np.maximum(energy, 1e-300)
-            converged = (better & (gain < 1e-6)) | (~better & (lam[idx] > 1e4)) | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
+            converged = (
+                (better & (gain < 1e-6))
+                | (~better & (lam[idx] > 1e4))
+                | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
+            )
             active[idx[converged]] = False
     return steps
 
@@ -502,8 +545,18 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     pairs = (moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2)
 
     def sweep(chunk: slice):
-        return kernels.kabsch_sweeps(*pairs, moments.c[chunk], moments.c1[chunk], moments.target_sq[chunk], rot[chunk], trans[chunk],
-                                     config.sweeps, stop_energy, config.sweep_min_gain, True)
+        return kernels.kabsch_sweeps(
+            *pairs,
+            moments.c[chunk],
+            moments.c1[chunk],
+            moments.target_sq[chunk],
+            rot[chunk],
+            trans[chunk],
+            config.sweeps,
+            stop_energy,
+            config.sweep_min_gain,
+            True,
+        )
 
     sweeps, energy = over_frame_chunks(sweep, t)
     active = np.ones(t, dtype=bool) if config.temporal_weight else (energy >= stop_energy) & (sweeps >= config.sweeps)
@@ -516,8 +569,18 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
         skin_mats[:, bone] = skin_mats[:, parent] if parent >= 0 else np.eye(4)
     world = skin_mats @ problem.bind  # rigid to rounding: sweeps and LM keep rotations orthonormal
     smoothness = temporal_energy(moments, rot, trans) / n
-    return _track(problem, world, "fast", int(sweeps.max(initial=0)) + lm_steps, time.perf_counter() - start, sweeps=float(sweeps.mean()) if t else 0.0,
-                  lm_steps=float(lm_steps), lm_frames=float(active.sum()), temporal_weight=float(config.temporal_weight), temporal_energy_per_vertex=smoothness)
+    return _track(
+        problem,
+        world,
+        "fast",
+        int(sweeps.max(initial=0)) + lm_steps,
+        time.perf_counter() - start,
+        sweeps=float(sweeps.mean()) if t else 0.0,
+        lm_steps=float(lm_steps),
+        lm_frames=float(active.sum()),
+        temporal_weight=float(config.temporal_weight),
+        temporal_energy_per_vertex=smoothness,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -541,9 +604,13 @@ class _TorchProblem:
         self.idx = torch.as_tensor(problem.weight_indices, dtype=torch.long, device=device)
         self.w = torch.as_tensor(problem.weights, dtype=dtype, device=device)
         self.targets = torch.as_tensor(problem.targets, dtype=dtype, device=device)
-        parent_bind = np.where((problem.parents < 0)[:, None, None], np.eye(4), problem.bind[np.maximum(problem.parents, 0)])
+        parent_bind = np.where(
+            (problem.parents < 0)[:, None, None], np.eye(4), problem.bind[np.maximum(problem.parents, 0)]
+        )
         rest_local = _rigid_inverse(parent_bind) @ problem.bind
-        rest_pose = np.concatenate([matrix_to_axis_angle(torch.from_numpy(rest_local[:, :3, :3])).numpy(), rest_local[:, :3, 3]], axis=-1)
+        rest_pose = np.concatenate(
+            [matrix_to_axis_angle(torch.from_numpy(rest_local[:, :3, :3])).numpy(), rest_local[:, :3, 3]], axis=-1
+        )
         self.rest_pose = torch.as_tensor(rest_pose, dtype=dtype, device=device)
 
     def vertices(self, pose: torch.Tensor) -> torch.Tensor:
@@ -574,7 +641,9 @@ def solve_adam_paper(problem: FitProblem, config: FitConfig) -> PoseTrack:
             loss.backward()
             optim.step()
         out.append(pose.detach().cpu().numpy().copy())
-    return _poses_track(problem, np.stack(out), "adam-paper", config.adam_steps * problem.frames, time.perf_counter() - start)
+    return _poses_track(
+        problem, np.stack(out), "adam-paper", config.adam_steps * problem.frames, time.perf_counter() - start
+    )
 
 
 def solve_lstsq(problem: FitProblem, config: FitConfig) -> PoseTrack:
@@ -615,7 +684,9 @@ def solve_anneal(problem: FitProblem, config: FitConfig) -> PoseTrack:
                         best, best_energy = cand, e
             pose = best  # the next frame starts from this frame's best pose
             out.append(best.cpu().numpy().copy())
-    return _poses_track(problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start)
+    return _poses_track(
+        problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start
+    )
 
 
 def solver_device(config: FitConfig) -> str:

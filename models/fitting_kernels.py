@@ -280,7 +280,22 @@ def frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t
 
 
 @numba.njit(**_JIT)
-def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, max_sweeps: int, stop_energy: float, min_gain: float, warm_start: bool):
+def kabsch_sweeps(
+    pair_start,
+    pair_b,
+    m0,
+    m1,
+    m2,
+    c,
+    c1,
+    target_sq,
+    rot,
+    trans,
+    max_sweeps: int,
+    stop_energy: float,
+    min_gain: float,
+    warm_start: bool,
+):
     """Gauss-Seidel sweeps of per-bone weighted Kabsch over each frame, in place.
 
     Bone a's best rigid transform with the others held fixed matches its weighted vertices to
@@ -323,7 +338,12 @@ def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, 
                         rb_m1 = rot[t, b, x, 0] * m1[p, 0] + rot[t, b, x, 1] * m1[p, 1] + rot[t, b, x, 2] * m1[p, 2]
                         q1[x] -= rb_m1 + m0[p] * trans[t, b, x]
                         for y in range(3):
-                            qr[x, y] -= rot[t, b, x, 0] * m2[p, 0, y] + rot[t, b, x, 1] * m2[p, 1, y] + rot[t, b, x, 2] * m2[p, 2, y] + trans[t, b, x] * m1[p, y]
+                            qr[x, y] -= (
+                                rot[t, b, x, 0] * m2[p, 0, y]
+                                + rot[t, b, x, 1] * m2[p, 1, y]
+                                + rot[t, b, x, 2] * m2[p, 2, y]
+                                + trans[t, b, x] * m1[p, y]
+                            )
                 if own < 0 or m0[own] <= 0:
                     continue  # a bone that moves no vertex keeps its transform
                 inv = 1.0 / m0[own]
@@ -335,7 +355,10 @@ def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, 
                     for y in range(3):
                         rot[t, a, x, y] = new_rot[x, y]
                 for x in range(3):
-                    trans[t, a, x] = q1[x] * inv - (new_rot[x, 0] * m1[own, 0] + new_rot[x, 1] * m1[own, 1] + new_rot[x, 2] * m1[own, 2]) * inv
+                    trans[t, a, x] = (
+                        q1[x] * inv
+                        - (new_rot[x, 0] * m1[own, 0] + new_rot[x, 1] * m1[own, 1] + new_rot[x, 2] * m1[own, 2]) * inv
+                    )
             sweeps[t] = sweep + 1
             current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
             stalled = previous - current <= min_gain * abs(previous)
@@ -347,7 +370,9 @@ def kabsch_sweeps(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, 
 
 
 @numba.njit(**_JIT)
-def skin_errors(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, targets: np.ndarray, skin_mats: np.ndarray):
+def skin_errors(
+    weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarray, targets: np.ndarray, skin_mats: np.ndarray
+):
     """Per-frame mean squared and largest vertex distance between the LBS of ``rest`` under
     ``skin_mats`` (T, J, 4, 4) and ``targets`` (T, N, 3), without materialising the skin.
 
@@ -374,7 +399,13 @@ def skin_errors(weight_indices: np.ndarray, weights: np.ndarray, rest: np.ndarra
                         blended[x, y] += w * m[x, y]
             d2 = 0.0
             for x in range(3):
-                d = blended[x, 0] * rest[i, 0] + blended[x, 1] * rest[i, 1] + blended[x, 2] * rest[i, 2] + blended[x, 3] - targets[t, i, x]
+                d = (
+                    blended[x, 0] * rest[i, 0]
+                    + blended[x, 1] * rest[i, 1]
+                    + blended[x, 2] * rest[i, 2]
+                    + blended[x, 3]
+                    - targets[t, i, x]
+                )
                 d2 += d * d
             total += d2
             if d2 > worst or d2 != d2:  # a NaN stays the worst

@@ -48,7 +48,9 @@ class GRPOConfig:
     ppo_epochs: int = 1  # optimisation passes per sampled group (>1 only makes sense with clip_eps)
 
 
-def motion_rewards(x: torch.Tensor, parents: np.ndarray | torch.Tensor, config: RewardConfig, joint_mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def motion_rewards(
+    x: torch.Tensor, parents: np.ndarray | torch.Tensor, config: RewardConfig, joint_mask: torch.Tensor | None = None
+) -> dict[str, torch.Tensor]:
     """Sequence rewards of each sample.
 
     x : (K, T, J, 3) global joint positions, T >= 3; parents : (J,) with -1 for roots

@@ -29,7 +29,9 @@ def rigid_matrix(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Ten
     return torch.cat([top, bottom], dim=-2)
 
 
-def forward_kinematics(local: torch.Tensor, parents: np.ndarray, levels: list[np.ndarray] | None = None) -> torch.Tensor:
+def forward_kinematics(
+    local: torch.Tensor, parents: np.ndarray, levels: list[np.ndarray] | None = None
+) -> torch.Tensor:
     """World transforms from local ones.
 
     Parameters
@@ -56,7 +58,9 @@ def pose_to_local(pose: torch.Tensor) -> torch.Tensor:
     return rigid_matrix(axis_angle_to_matrix(pose[..., :3]), pose[..., 3:])
 
 
-def skin(rest: torch.Tensor, skin_matrices: torch.Tensor, weight_indices: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+def skin(
+    rest: torch.Tensor, skin_matrices: torch.Tensor, weight_indices: torch.Tensor, weights: torch.Tensor
+) -> torch.Tensor:
     """Sparse LBS: ``v_i = sum_k w_ik S_{j_ik} r_i``.
 
     Parameters

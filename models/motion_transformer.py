@@ -61,7 +61,9 @@ class Block(nn.Module):
         super().__init__()
         self.ln_1, self.attn = nn.LayerNorm(c.n_embd), CausalSelfAttention(c)
         self.ln_2 = nn.LayerNorm(c.n_embd)
-        self.ffn = nn.Sequential(nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(), nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout))
+        self.ffn = nn.Sequential(
+            nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(), nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout)
+        )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         f = self.attn(self.ln_1(z)) + z
@@ -101,7 +103,7 @@ class MotionTransformer(nn.Module):
         returns z_hat : (B, T, D), z_hat[:, t] predicts z[:, t] from text and z[:, :t]
         """
         B, T, D = z.shape
-        if T > self.config.block_size:
+        if self.config.block_size < T:
             raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
         tokens = torch.cat([self.psi(text).unsqueeze(1), self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
         x = tokens + self.wpe(torch.arange(T, device=z.device))
@@ -142,7 +144,13 @@ class MotionTransformer(nn.Module):
         return z, torch.stack(means, dim=1) if means else context[:, :0]
 
 
-def latent_losses(model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, time_mask: torch.Tensor, z_in: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def latent_losses(
+    model: MotionTransformer,
+    text: torch.Tensor,
+    z: torch.Tensor,
+    time_mask: torch.Tensor,
+    z_in: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """-> (z_hat (B, T, D), L_feat): MSE to the frozen encoder's latents over valid frames (mean over D).
 
     ``z_in`` (default ``z``) is what the model reads as history, e.g. a noised copy: predicting the

@@ -36,10 +36,36 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     cands = np.stack(
         [
-            np.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
-            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
-            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], m[..., 1, 0] - m[..., 0, 1]], -1),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1),
+            np.stack(
+                [
+                    1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 2, 1] - m[..., 1, 2],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    m[..., 0, 2] - m[..., 2, 0],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ],
+                -1,
+            ),
+            np.stack(
+                [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + trace], -1
+            ),
         ],
         axis=-2,
     )
@@ -136,7 +162,9 @@ def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray
     return world
 
 
-def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+def linear_blend_skinning(
+    positions: np.ndarray, joint_matrices: np.ndarray, joints: np.ndarray, weights: np.ndarray, dtype: type = np.float32
+) -> np.ndarray:
     """Linear blend skinning, vectorised over frames and vertices.
 
     The per-vertex blended matrices ``sum_k w_k M_k`` of every frame come from one sparse
@@ -157,11 +185,18 @@ def linear_blend_skinning(positions: np.ndarray, joint_matrices: np.ndarray, joi
     n, k = joints.shape
     used = np.asarray(weights).ravel() != 0  # zero-weight slots may hold padding indices
     rows = np.repeat(np.arange(n), k)[used]
-    weight_matrix = scipy.sparse.csr_matrix((np.asarray(weights, dtype=dtype).ravel()[used], (rows, np.asarray(joints).ravel()[used])), shape=(n, num_joints))
+    weight_matrix = scipy.sparse.csr_matrix(
+        (np.asarray(weights, dtype=dtype).ravel()[used], (rows, np.asarray(joints).ravel()[used])),
+        shape=(n, num_joints),
+    )
     mats = joint_matrices[..., :3, :].astype(dtype).transpose(1, 0, 2, 3).reshape(num_joints, frames * 12)  # (J, T*12)
     blended = np.asarray(weight_matrix @ mats).reshape(n, frames, 3, 4)  # (N, T, 3, 4)
     p = positions.astype(dtype)
-    rotated = np.einsum("ntij,nj->tni", blended[..., :3], p) if p.ndim == 2 else np.einsum("ntij,tnj->tni", blended[..., :3], p)
+    rotated = (
+        np.einsum("ntij,nj->tni", blended[..., :3], p)
+        if p.ndim == 2
+        else np.einsum("ntij,tnj->tni", blended[..., :3], p)
+    )
     return rotated + blended[..., 3].transpose(1, 0, 2)
 
 

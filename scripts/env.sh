@@ -10,7 +10,7 @@ fi
 STAMP=.venv/.skelgen4d-installed
 WANT="$(cat constraints.txt pyproject.toml | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
-  .venv/bin/python -m pip install -q --disable-pip-version-check -c constraints.txt -e ".[test]" 2>&1 \
+  .venv/bin/python -m pip install -q --disable-pip-version-check -c constraints.txt --config-settings editable_mode=compat -e ".[test]" 2>&1 \
     | grep -v "^WARNING: Location" >&2 || true
   .venv/bin/python -c "import skelgen4d.flows.cli, torch, prefect" || { echo "install failed" >&2; exit 1; }
   echo "$WANT" > "$STAMP"

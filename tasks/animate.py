@@ -34,7 +34,10 @@ def find_generator(checkpoints: str | os.PathLike[str]) -> Path:
     for stage in GENERATOR_STAGES:
         if (root / STAGE_CHECKPOINTS[stage]).exists():
             return root / STAGE_CHECKPOINTS[stage]
-    raise InputError(root, "no trained motion generator here (expected grpo/grpo.pt or transformer/transformer.pt; run 'skelgen4d train')")
+    raise InputError(
+        root,
+        "no trained motion generator here (expected grpo/grpo.pt or transformer/transformer.pt; run 'skelgen4d train')",
+    )
 
 
 def animate_mesh(
@@ -75,7 +78,9 @@ def animate_mesh(
     problem = FitProblem.from_sequence(sequence, rest_rig, str(mesh))
     first_pose = world_to_poses(problem.bind[None], problem.parents)[0]  # (J, 6): the rest pose
     generator = MotionGenerator(find_generator(checkpoints), device=device)
-    poses = generator.generate(first_pose, problem.parents, prompt, frames, temperature=temperature, seed=seed)[0]  # (T, J, 6)
+    poses = generator.generate(first_pose, problem.parents, prompt, frames, temperature=temperature, seed=seed)[
+        0
+    ]  # (T, J, 6)
     if not np.isfinite(poses).all():
         raise InputError(mesh, "the generator produced non-finite poses")
     # A skeletal animation keeps the rig's bones: only roots take the generated translations.
@@ -87,13 +92,36 @@ def animate_mesh(
     offset, scale = sequence.normalization()
     motion = track_to_motion(poses, rest_rig.parents, rest_rig.joint_names, offset, scale, fps)
     look = source_appearance(mesh, sequence.num_vertices, len(sequence.faces))
-    outputs = {"glb": str(write_skinned_glb(out_glb, rest_rig, sequence.faces, motion, appearance=look, name=Path(mesh).stem, clip_name=prompt[:60] or "generated"))}
+    outputs = {
+        "glb": str(
+            write_skinned_glb(
+                out_glb,
+                rest_rig,
+                sequence.faces,
+                motion,
+                appearance=look,
+                name=Path(mesh).stem,
+                clip_name=prompt[:60] or "generated",
+            )
+        )
+    }
     if bvh:
         outputs["bvh"] = str(write_bvh(bvh, motion))
     if preview:
         from .preview import write_preview
 
         world = motion.world_transforms()
-        outputs["preview"] = str(write_preview(preview, skin_rig(rest_rig, world), sequence.faces, world[..., :3, 3], rest_rig.parents, fps=fps))
+        outputs["preview"] = str(
+            write_preview(
+                preview, skin_rig(rest_rig, world), sequence.faces, world[..., :3, 3], rest_rig.parents, fps=fps
+            )
+        )
     timings["export"] = time.perf_counter() - start
-    return {"outputs": outputs, "joints": rest_rig.num_joints, "frames": motion.frames, "rig": rig, "prompt": prompt, "seconds": {k: round(v, 3) for k, v in timings.items()}}
+    return {
+        "outputs": outputs,
+        "joints": rest_rig.num_joints,
+        "frames": motion.frames,
+        "rig": rig,
+        "prompt": prompt,
+        "seconds": {k: round(v, 3) for k, v in timings.items()},
+    }

@@ -43,7 +43,9 @@ def _best_of(repeat: int, fn) -> tuple[float, float]:
     return min(times), statistics.median(times)
 
 
-def bench_ingest(vertices: int = 30000, joints: int = 60, frames: int = 24, zoo_count: int = 5, repeat: int = 3) -> dict:
+def bench_ingest(
+    vertices: int = 30000, joints: int = 60, frames: int = 24, zoo_count: int = 5, repeat: int = 3
+) -> dict:
     """Ingest time of a large skinned GLB on one core, and of the whole zoo (files + ingest)."""
     with tempfile.TemporaryDirectory(prefix="skelgen4d-bench-") as tmp:
         tmp_path = Path(tmp)
@@ -59,13 +61,29 @@ def bench_ingest(vertices: int = 30000, joints: int = 60, frames: int = 24, zoo_
         manifest = write_zoo(tmp_path / "zoo", count=zoo_count)
         zoo_write = time.perf_counter() - start
         start = time.perf_counter()
-        report = ingest_sources([str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")], tmp_path / "data", spec=SampleSpec(frames=None))
+        report = ingest_sources(
+            [str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")],
+            tmp_path / "data",
+            spec=SampleSpec(frames=None),
+        )
         zoo_ingest = time.perf_counter() - start
         start = time.perf_counter()
-        ingest_sources([str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")], tmp_path / "data", spec=SampleSpec(frames=None))
+        ingest_sources(
+            [str(tmp_path / "zoo" / "gltf"), str(tmp_path / "zoo" / "truebones")],
+            tmp_path / "data",
+            spec=SampleSpec(frames=None),
+        )
         zoo_rerun = time.perf_counter() - start
     return {
-        "large_glb": {"vertices": creature.num_vertices, "joints": creature.num_joints, "frames": frames, "file_mb": file_mb, "seconds_best": round(best, 4), "seconds_median": round(median, 4), "cores": 1},
+        "large_glb": {
+            "vertices": creature.num_vertices,
+            "joints": creature.num_joints,
+            "frames": frames,
+            "file_mb": file_mb,
+            "seconds_best": round(best, 4),
+            "seconds_median": round(median, 4),
+            "cores": 1,
+        },
         "zoo": {
             "creatures": len(manifest.creatures),
             "sequences": len(report.sequences),
@@ -90,7 +108,9 @@ def default_fit_inputs(tmp: Path, rig: str = "source") -> list[tuple[str, object
     from .rigging import rig_mesh
 
     def problem(result):
-        chosen = rig_mesh(result.sequence.vertices[0], result.sequence.faces, rig, sequence=result.sequence, file_rig=result.rig)
+        chosen = rig_mesh(
+            result.sequence.vertices[0], result.sequence.faces, rig, sequence=result.sequence, file_rig=result.rig
+        )
         return FitProblem.from_sequence(result.sequence, chosen)
 
     inputs = []
@@ -118,7 +138,9 @@ def large_fit_input(vertices: int = 20000, joints: int = 64, frames: int = 100):
     index = np.arange(frames) % motion.frames
     world = motion.world_transforms()[index]
     sequence = MeshSequence(skin_rig(creature.rig, world), creature.faces, np.arange(frames) / motion.fps)
-    return f"zoo:{creature.name} {creature.num_vertices}v {creature.num_joints}j {frames}f", FitProblem.from_sequence(sequence, creature.rig)
+    return f"zoo:{creature.name} {creature.num_vertices}v {creature.num_joints}j {frames}f", FitProblem.from_sequence(
+        sequence, creature.rig
+    )
 
 
 def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 400, repeat: int = 3) -> dict | None:
@@ -140,7 +162,11 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 400, repe
 
     t, n, j = problem.frames, problem.rest.shape[0], problem.joints
     dense = np.zeros((j, n))
-    np.add.at(dense, (problem.weight_indices.T, np.broadcast_to(np.arange(n), problem.weight_indices.T.shape)), problem.weights.T)
+    np.add.at(
+        dense,
+        (problem.weight_indices.T, np.broadcast_to(np.arange(n), problem.weight_indices.T.shape)),
+        problem.weights.T,
+    )
 
     def solver(sweeps: int):
         dem = _py_dem_bones.DemBones()
@@ -173,11 +199,27 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 400, repe
 
 
 def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_vertex_error: float | None) -> dict:
-    return {"input": label, "solver": solver, "frames": problem.frames, "joints": problem.joints, "vertices": int(problem.rest.shape[0]), "seconds": round(seconds, 4),
-            "frames_per_second": round(problem.frames / seconds, 2), "mse": mse, "max_vertex_error": max_vertex_error}
+    return {
+        "input": label,
+        "solver": solver,
+        "frames": problem.frames,
+        "joints": problem.joints,
+        "vertices": int(problem.rest.shape[0]),
+        "seconds": round(seconds, 4),
+        "frames_per_second": round(problem.frames / seconds, 2),
+        "mse": mse,
+        "max_vertex_error": max_vertex_error,
+    }
 
 
-def bench_fit(sources: list[str], solvers: list[str], large: bool = False, device: str = "cpu", rig: str = "source", max_frames: int | None = None) -> dict:
+def bench_fit(
+    sources: list[str],
+    solvers: list[str],
+    large: bool = False,
+    device: str = "cpu",
+    rig: str = "source",
+    max_frames: int | None = None,
+) -> dict:
     """Solvers side by side on the same inputs in one process; speed-ups against adam-paper.
 
     ``max_frames`` keeps only each input's first frames (the per-frame solvers cost ~1 s a frame).
@@ -215,20 +257,37 @@ def bench_fit(sources: list[str], solvers: list[str], large: bool = False, devic
                 per_input.append(_fit_row(label, solver, problem, track.seconds, track.mse, track.max_vertex_error))
             fast = next((r for r in per_input if r["solver"] == "fast"), None)
             target = max(fast["mse"], 1e-10) if fast else 1e-10
-            dem = None if rig != "source" else dem_bones_transforms(problem, target_mse=target) if not (large and label == inputs[-1][0]) else None
+            dem = (
+                None
+                if rig != "source"
+                else dem_bones_transforms(problem, target_mse=target)
+                if not (large and label == inputs[-1][0])
+                else None
+            )
             if dem is not None:
-                per_input.append(_fit_row(label, f"dem-bones({dem['sweeps']} sweeps)", problem, dem["seconds"], dem["mse"], None))
+                per_input.append(
+                    _fit_row(label, f"dem-bones({dem['sweeps']} sweeps)", problem, dem["seconds"], dem["mse"], None)
+                )
                 # The same stopping rule for ours: done once the MSE is below Dem Bones' target.
                 track = timed(problem, FitConfig(solver="fast", device=device, tolerance=target))
-                per_input.append(_fit_row(label, f"fast(to {target:.0e})", problem, track.seconds, track.mse, track.max_vertex_error))
+                per_input.append(
+                    _fit_row(label, f"fast(to {target:.0e})", problem, track.seconds, track.mse, track.max_vertex_error)
+                )
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:
                 row["speedup_vs_adam_paper"] = round(reference["seconds"] / row["seconds"], 1) if reference else None
             rows.extend(per_input)
-    return {"rig": rig, "results": rows, "torch_threads": __import__("torch").get_num_threads(), "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
+    return {
+        "rig": rig,
+        "results": rows,
+        "torch_threads": __import__("torch").get_num_threads(),
+        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+    }
 
 
-def bench_rig(methods: list[str] = ["geometric", "motion", "source"], frames: int | None = None, large_vertices: int = 50000) -> dict:  # noqa: B006
+def bench_rig(
+    methods: list[str] = ["geometric", "motion", "source"], frames: int | None = None, large_vertices: int = 50000
+) -> dict:
     """Rig quality (the stage-1 MSE each rig allows) per method and asset, and rigging time."""
     from ..data_schemas.sequence import MeshSequence
     from ..models.fitting import FitConfig, FitProblem, fit
@@ -239,7 +298,9 @@ def bench_rig(methods: list[str] = ["geometric", "motion", "source"], frames: in
     for kind, action in (("quadruped", "walk"), ("biped", "wave"), ("fish", "swim")):
         creature = make_creature(kind, seed=0, vertices=3000)
         motion = creature.motions[action]
-        sequence = MeshSequence(skin_rig(creature.rig, motion.world_transforms()), creature.faces, np.arange(motion.frames) / motion.fps)
+        sequence = MeshSequence(
+            skin_rig(creature.rig, motion.world_transforms()), creature.faces, np.arange(motion.frames) / motion.fps
+        )
         assets.append((f"zoo:{creature.name}_{action}", sequence, creature.rig))
     fox = _shared_fox()
     if fox is not None:
@@ -252,8 +313,21 @@ def bench_rig(methods: list[str] = ["geometric", "motion", "source"], frames: in
             rig = rig_mesh(sequence.vertices[0], sequence.faces, method, sequence=sequence, file_rig=file_rig)
             rig_seconds = time.perf_counter() - start
             track = fit(FitProblem.from_sequence(sequence, rig), FitConfig())
-            rows.append({"input": label, "method": method, "joints": rig.num_joints, "valid": not validate_rig(rig), "rig_seconds": round(rig_seconds, 3), "fit_seconds": round(track.seconds, 3), "mse": track.mse})
+            rows.append(
+                {
+                    "input": label,
+                    "method": method,
+                    "joints": rig.num_joints,
+                    "valid": not validate_rig(rig),
+                    "rig_seconds": round(rig_seconds, 3),
+                    "fit_seconds": round(track.seconds, 3),
+                    "mse": track.mse,
+                }
+            )
     big = make_creature("biped", seed=3, vertices=large_vertices)
     start = time.perf_counter()
     rig_mesh(big.rig.rest_vertices, big.faces, "geometric")
-    return {"results": rows, "geometric_large": {"vertices": big.num_vertices, "seconds": round(time.perf_counter() - start, 2)}}
+    return {
+        "results": rows,
+        "geometric_large": {"vertices": big.num_vertices, "seconds": round(time.perf_counter() - start, 2)},
+    }

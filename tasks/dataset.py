@@ -101,7 +101,15 @@ def digest(obj: object) -> str:
 
 def outcome_cache_key(item: SourceItem, source_sha256: str, config: StageConfig, data_root: str) -> str:
     """Source content + stage config + code version (+ data root): the flow's task cache key."""
-    return digest({"item": item.model_dump(exclude={"missing_reason"}), "sha": source_sha256, "config": config.model_dump(), "code": CODE_VERSION, "root": data_root})
+    return digest(
+        {
+            "item": item.model_dump(exclude={"missing_reason"}),
+            "sha": source_sha256,
+            "config": config.model_dump(),
+            "code": CODE_VERSION,
+            "root": data_root,
+        }
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,7 +127,9 @@ def data_root_lock(data_root: Path, wait: bool = False) -> Iterator[None]:
         except BlockingIOError as exc:
             handle.seek(0)
             holder = handle.read().strip() or "another process"
-            raise InputError(data_root, f"another dataset run holds the lock ({holder}); wait for it or pass --wait") from exc
+            raise InputError(
+                data_root, f"another dataset run holds the lock ({holder}); wait for it or pass --wait"
+            ) from exc
         handle.seek(0)
         handle.truncate()
         handle.write(f"pid {os.getpid()}")
@@ -227,7 +237,9 @@ def _fit_row(seq_id: str, record_npz: Path, rig: Rig, config: StageConfig) -> di
     }
 
 
-def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: StageConfig, run_id: str = "", attempt: int = 1) -> SequenceOutcome:
+def process_item(
+    item: SourceItem, data_root: str | os.PathLike[str], config: StageConfig, run_id: str = "", attempt: int = 1
+) -> SequenceOutcome:
     """Ingest, rig and fit one sequence; bad input becomes a failed outcome, never an exception.
 
     Each stage reuses its earlier output when the source bytes and that stage's config are
@@ -238,14 +250,30 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
 
     root = Path(data_root)
     seq_id = sequence_id(item)
-    outcome = SequenceOutcome(id=seq_id, source=item.source, dataset=item.dataset, category=item.category, action=item.action, status="failed", run_id=run_id, attempts=attempt, config_key=digest(config.model_dump()))
+    outcome = SequenceOutcome(
+        id=seq_id,
+        source=item.source,
+        dataset=item.dataset,
+        category=item.category,
+        action=item.action,
+        status="failed",
+        run_id=run_id,
+        attempts=attempt,
+        config_key=digest(config.model_dump()),
+    )
     stage = "ingest"
     try:
         start = time.perf_counter()
-        before = (root / "sequences" / f"{seq_id}.json").stat().st_mtime_ns if (root / "sequences" / f"{seq_id}.json").exists() else None
+        before = (
+            (root / "sequences" / f"{seq_id}.json").stat().st_mtime_ns
+            if (root / "sequences" / f"{seq_id}.json").exists()
+            else None
+        )
         record = ingest_item(item, root, SampleSpec(fps=config.fps, frames=config.frames))
         after = Path(record.path).with_suffix(".json").stat().st_mtime_ns if record.kind == "mesh" else None
-        outcome.stages["ingest"] = StageRecord(status="succeeded", seconds=time.perf_counter() - start, cached=before is not None and before == after)
+        outcome.stages["ingest"] = StageRecord(
+            status="succeeded", seconds=time.perf_counter() - start, cached=before is not None and before == after
+        )
         if record.kind != "mesh":
             raise InputError(item.source, "skeleton-only sequence (no mesh to fit); kept as ground-truth motion")
         stage = "rig"
@@ -255,7 +283,12 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
         outcome.rig_path = str(rig_path)
         problems = validate_rig(rig)
         outcome.rig_valid, outcome.rig_problems = not problems, problems
-        outcome.stages["rig"] = StageRecord(status="succeeded" if not problems else "failed", reason=", ".join(problems), seconds=time.perf_counter() - start, cached=rig_cached)
+        outcome.stages["rig"] = StageRecord(
+            status="succeeded" if not problems else "failed",
+            reason=", ".join(problems),
+            seconds=time.perf_counter() - start,
+            cached=rig_cached,
+        )
         if problems:  # criterion i fails: fitting cannot make it a success, so spend nothing on it
             raise InputError(record.path, "invalid rig: " + ", ".join(problems))
         stage = "fit"
@@ -271,9 +304,21 @@ def process_item(item: SourceItem, data_root: str | os.PathLike[str], config: St
         # The success criterion is cheap: recompute it so a changed threshold needs no re-fit.
         success = bool(row["mse"] < config.success_mse)
         reason = "" if success else f"reconstruction MSE {row['mse']:.3g} >= {config.success_mse:g}"
-        outcome.stages["fit"] = StageRecord(status="succeeded" if success else "failed", reason=reason, seconds=time.perf_counter() - start, cached=cached)
-        outcome.mse, outcome.max_error, outcome.frames, outcome.fit_row = row["mse"], row["max_error"], row["frames"], str(fit_path)
-        outcome.status, outcome.failed_stage, outcome.reason = ("succeeded", None, "") if success else ("failed", "fit", reason)
+        outcome.stages["fit"] = StageRecord(
+            status="succeeded" if success else "failed",
+            reason=reason,
+            seconds=time.perf_counter() - start,
+            cached=cached,
+        )
+        outcome.mse, outcome.max_error, outcome.frames, outcome.fit_row = (
+            row["mse"],
+            row["max_error"],
+            row["frames"],
+            str(fit_path),
+        )
+        outcome.status, outcome.failed_stage, outcome.reason = (
+            ("succeeded", None, "") if success else ("failed", "fit", reason)
+        )
     except InputError as exc:
         if stage not in outcome.stages:
             outcome.stages[stage] = StageRecord(status="failed", reason=exc.problem)
@@ -298,7 +343,9 @@ class BatchError(RuntimeError):
     """Some sequences of a batch raised something other than bad input (retried by the flow)."""
 
 
-def process_batch(items: list[SourceItem], data_root: str | os.PathLike[str], config: StageConfig, run_id: str = "", attempt: int = 1) -> list[SequenceOutcome]:
+def process_batch(
+    items: list[SourceItem], data_root: str | os.PathLike[str], config: StageConfig, run_id: str = "", attempt: int = 1
+) -> list[SequenceOutcome]:
     """:func:`process_item` for each item. An unexpected error in one item does not stop the
     others: they finish (and keep their records), then :class:`BatchError` names the failures so a
     retry redoes the batch, where the finished items come back from their stage caches."""
@@ -306,14 +353,16 @@ def process_batch(items: list[SourceItem], data_root: str | os.PathLike[str], co
     for item in items:
         try:
             outcomes.append(process_item(item, data_root, config, run_id=run_id, attempt=attempt))
-        except Exception as exc:  # noqa: BLE001 (re-raised below, after the other items ran)
+        except Exception as exc:
             errors.append(f"{item.source}: {type(exc).__name__}: {exc}")
     if errors:
         raise BatchError(f"{len(errors)} of {len(items)} sequences raised: " + "; ".join(errors[:3]))
     return outcomes
 
 
-def outcomes_after_crash(items: list[SourceItem], data_root: str | os.PathLike[str], run_id: str, reason: str, attempts: int) -> list[SequenceOutcome]:
+def outcomes_after_crash(
+    items: list[SourceItem], data_root: str | os.PathLike[str], run_id: str, reason: str, attempts: int
+) -> list[SequenceOutcome]:
     """The outcomes of a batch whose task failed for good: each item's record from this run if it
     finished, else a crash record with ``reason``."""
     out = []
@@ -326,9 +375,22 @@ def outcomes_after_crash(items: list[SourceItem], data_root: str | os.PathLike[s
     return out
 
 
-def crashed_outcome(item: SourceItem, data_root: str | os.PathLike[str], reason: str, attempts: int, run_id: str) -> SequenceOutcome:
+def crashed_outcome(
+    item: SourceItem, data_root: str | os.PathLike[str], reason: str, attempts: int, run_id: str
+) -> SequenceOutcome:
     """Record a sequence whose task failed after its retries (a bug or a persistent I/O error)."""
-    outcome = SequenceOutcome(id=sequence_id(item), source=item.source, dataset=item.dataset, category=item.category, action=item.action, status="failed", failed_stage="crash", reason=reason, attempts=attempts, run_id=run_id)
+    outcome = SequenceOutcome(
+        id=sequence_id(item),
+        source=item.source,
+        dataset=item.dataset,
+        category=item.category,
+        action=item.action,
+        status="failed",
+        failed_stage="crash",
+        reason=reason,
+        attempts=attempts,
+        run_id=run_id,
+    )
     write_text_atomic(Path(data_root) / "records" / f"{outcome.id}.json", outcome.model_dump_json(indent=1))
     return outcome
 
@@ -350,7 +412,9 @@ def failed_ids(data_root: str | os.PathLike[str]) -> set[str]:
 # Shards and manifest
 
 
-def write_shards(data_root: str | os.PathLike[str], outcomes: list[SequenceOutcome], run_id: str, target_bytes: int = 64 << 20) -> list[str]:
+def write_shards(
+    data_root: str | os.PathLike[str], outcomes: list[SequenceOutcome], run_id: str, target_bytes: int = 64 << 20
+) -> list[str]:
     """Gather the fit rows of ``outcomes`` (sorted by id) into zstd shards of about ``target_bytes``.
 
     New shard files get run-unique names; ``shards/_index.json`` (written last, atomically) names the
@@ -364,7 +428,9 @@ def write_shards(data_root: str | os.PathLike[str], outcomes: list[SequenceOutco
     paths = [Path(o.fit_row) for o in sorted(outcomes, key=lambda o: o.id) if o.fit_row and Path(o.fit_row).exists()]
     # The same fit rows as the current set: keep it (a cached re-run rewrites nothing, so what
     # reads the shards, e.g. training's fingerprint, sees them unchanged).
-    inputs = digest([(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in paths] + [target_bytes, SHARD_SCHEMA_VERSION])
+    inputs = digest(
+        [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in paths] + [target_bytes, SHARD_SCHEMA_VERSION]
+    )
     index_path = shard_dir / "_index.json"
     if index_path.exists():
         index = json.loads(index_path.read_text())
@@ -391,7 +457,12 @@ def write_shards(data_root: str | os.PathLike[str], outcomes: list[SequenceOutco
         if size >= target_bytes:
             flush()
     flush()
-    write_text_atomic(index_path, json.dumps({"run_id": run_id, "schema_version": SHARD_SCHEMA_VERSION, "files": written, "inputs": inputs}, indent=1))
+    write_text_atomic(
+        index_path,
+        json.dumps(
+            {"run_id": run_id, "schema_version": SHARD_SCHEMA_VERSION, "files": written, "inputs": inputs}, indent=1
+        ),
+    )
     for stale in shard_dir.glob("*.parquet"):
         if stale.name not in written:
             stale.unlink()
@@ -437,7 +508,22 @@ def write_manifest(data_root: str | os.PathLike[str], shards: list[str]) -> Path
             if rec is None:
                 status = "failed" if outcome.failed_stage in (stage, "crash") else "not_run"
                 rec = StageRecord(status=status, reason=outcome.reason if status == "failed" else "")
-            rows.append({"id": outcome.id, "source": outcome.source, "dataset": outcome.dataset, "category": outcome.category, "stage": stage, "status": rec.status, "reason": rec.reason, "attempts": outcome.attempts, "seconds": rec.seconds, "cached": rec.cached, "shard": shard_of.get(outcome.id, "") if stage == "fit" else "", "run_id": outcome.run_id})
+            rows.append(
+                {
+                    "id": outcome.id,
+                    "source": outcome.source,
+                    "dataset": outcome.dataset,
+                    "category": outcome.category,
+                    "stage": stage,
+                    "status": rec.status,
+                    "reason": rec.reason,
+                    "attempts": outcome.attempts,
+                    "seconds": rec.seconds,
+                    "cached": rec.cached,
+                    "shard": shard_of.get(outcome.id, "") if stage == "fit" else "",
+                    "run_id": outcome.run_id,
+                }
+            )
     path = root / "manifest.parquet"
     with atomic_path(path) as tmp:
         pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA), tmp)
@@ -450,7 +536,11 @@ def write_manifest(data_root: str | os.PathLike[str], shards: list[str]) -> Path
 
 def _reason_kind(outcome: SequenceOutcome) -> str:
     """A failure reason without the file name, so equal problems count together."""
-    text = outcome.reason.split(": ", 1)[1] if ": " in outcome.reason and outcome.reason.startswith(("/", ".")) else outcome.reason
+    text = (
+        outcome.reason.split(": ", 1)[1]
+        if ": " in outcome.reason and outcome.reason.startswith(("/", "."))
+        else outcome.reason
+    )
     if outcome.failed_stage == "fit" and text.startswith("reconstruction MSE"):
         return "fit: reconstruction error above threshold"
     if text.startswith("invalid rig"):
@@ -462,8 +552,16 @@ def _rate(items: list[SequenceOutcome]) -> dict:
     n = len(items)
     ok = sum(o.status == "succeeded" for o in items)
     rig_ok = sum(o.rig_valid is True for o in items)
-    err_ok = sum(o.mse is not None and o.stages.get("fit") is not None and o.stages["fit"].status == "succeeded" for o in items)
-    return {"total": n, "succeeded": ok, "success_rate": ok / n if n else 0.0, "valid_rig_rate": rig_ok / n if n else 0.0, "error_below_threshold_rate": err_ok / n if n else 0.0}
+    err_ok = sum(
+        o.mse is not None and o.stages.get("fit") is not None and o.stages["fit"].status == "succeeded" for o in items
+    )
+    return {
+        "total": n,
+        "succeeded": ok,
+        "success_rate": ok / n if n else 0.0,
+        "valid_rig_rate": rig_ok / n if n else 0.0,
+        "error_below_threshold_rate": err_ok / n if n else 0.0,
+    }
 
 
 def build_report(outcomes: list[SequenceOutcome], config: StageConfig, seconds: float, run_id: str) -> dict:
@@ -472,7 +570,11 @@ def build_report(outcomes: list[SequenceOutcome], config: StageConfig, seconds: 
         groups["dataset"][o.dataset or "-"].append(o)
         groups["category"][f"{o.dataset}/{o.category}" if o.category else o.dataset or "-"].append(o)
     mses = np.array([o.mse for o in outcomes if o.mse is not None], dtype=np.float64)
-    quantiles = {f"p{q}": float(np.quantile(mses, q / 100)) for q in (50, 90, 99)} | {"max": float(mses.max())} if len(mses) else {}
+    quantiles = (
+        {f"p{q}": float(np.quantile(mses, q / 100)) for q in (50, 90, 99)} | {"max": float(mses.max())}
+        if len(mses)
+        else {}
+    )
     cached = sum(bool(o.stages) and all(s.cached for s in o.stages.values()) for o in outcomes)
     return {
         "run_id": run_id,
@@ -482,7 +584,11 @@ def build_report(outcomes: list[SequenceOutcome], config: StageConfig, seconds: 
         "per_category": {k: _rate(v) for k, v in sorted(groups["category"].items())},
         "failure_reasons": dict(Counter(_reason_kind(o) for o in outcomes if o.status == "failed").most_common()),
         "mse_quantiles": quantiles,
-        "throughput": {"seconds": seconds, "sequences_per_second": len(outcomes) / seconds if seconds > 0 else None, "fully_cached": int(cached)},
+        "throughput": {
+            "seconds": seconds,
+            "sequences_per_second": len(outcomes) / seconds if seconds > 0 else None,
+            "fully_cached": int(cached),
+        },
     }
 
 
@@ -506,9 +612,19 @@ def report_markdown(report: dict) -> str:
     lines += [f"| {reason} | {count} |" for reason, count in report["failure_reasons"].items()] or ["| (none) | 0 |"]
     if report["mse_quantiles"]:
         q = report["mse_quantiles"]
-        lines += ["", "## Reconstruction MSE (frame-0 unit cube)", "", "| p50 | p90 | p99 | max |", "|---:|---:|---:|---:|", f"| {q['p50']:.3g} | {q['p90']:.3g} | {q['p99']:.3g} | {q['max']:.3g} |"]
+        lines += [
+            "",
+            "## Reconstruction MSE (frame-0 unit cube)",
+            "",
+            "| p50 | p90 | p99 | max |",
+            "|---:|---:|---:|---:|",
+            f"| {q['p50']:.3g} | {q['p90']:.3g} | {q['p99']:.3g} | {q['max']:.3g} |",
+        ]
     t = report["throughput"]
-    lines += ["", f"Throughput: {t['sequences_per_second'] or 0:.2f} sequences/s over {t['seconds']:.1f} s ({t['fully_cached']} served from earlier runs)."]
+    lines += [
+        "",
+        f"Throughput: {t['sequences_per_second'] or 0:.2f} sequences/s over {t['seconds']:.1f} s ({t['fully_cached']} served from earlier runs).",
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -22,7 +22,9 @@ class DemoData(BaseModel):
     prompt: str
 
 
-def prepare_demo_data(out_dir: str | os.PathLike[str], creatures: int = 5, vertices: int = 1500, seed: int = 0, action: str = "walk") -> DemoData:
+def prepare_demo_data(
+    out_dir: str | os.PathLike[str], creatures: int = 5, vertices: int = 1500, seed: int = 0, action: str = "walk"
+) -> DemoData:
     """Write a ``creatures``-strong zoo under ``out_dir/zoo`` and the rest mesh of the next zoo
     creature (which no training sequence shows) as ``out_dir/held_out/<Name>.glb``.
 
@@ -36,4 +38,10 @@ def prepare_demo_data(out_dir: str | os.PathLike[str], creatures: int = 5, verti
     data = build_skinned_glb(held_out.rig, held_out.faces, None, name=held_out.name)
     if not (mesh.is_file() and mesh.read_bytes() == data):
         write_bytes_atomic(mesh, data)
-    return DemoData(zoo=str(out / "zoo"), truebones=str(out / "zoo" / "truebones"), held_out_mesh=str(mesh), held_out_name=held_out.name, prompt=held_out.prompt(action))
+    return DemoData(
+        zoo=str(out / "zoo"),
+        truebones=str(out / "zoo" / "truebones"),
+        held_out_mesh=str(mesh),
+        held_out_name=held_out.name,
+        prompt=held_out.prompt(action),
+    )

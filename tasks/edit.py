@@ -25,7 +25,9 @@ def subtree_joints(motion: SkeletonMotion, roots: list[str]) -> np.ndarray:
     index = {n: i for i, n in enumerate(motion.joint_names)}
     missing = [r for r in roots if r not in index]
     if missing:
-        raise InputError("edit", f"no joint named {', '.join(missing)} (joints: {', '.join(motion.joint_names[:12])}...)")
+        raise InputError(
+            "edit", f"no joint named {', '.join(missing)} (joints: {', '.join(motion.joint_names[:12])}...)"
+        )
     mask = np.zeros(motion.num_joints, dtype=bool)
     mask[[index[r] for r in roots]] = True
     for j, p in enumerate(motion.parents):  # parents precede children
@@ -42,7 +44,9 @@ def _check_same_skeleton(a: SkeletonMotion, b: SkeletonMotion) -> None:
 def _frames(motion: SkeletonMotion, count: int) -> SkeletonMotion:
     """The first ``count`` frames, looping a shorter motion."""
     index = np.arange(count) % motion.frames
-    return replace(motion, local_rotations=motion.local_rotations[index], local_translations=motion.local_translations[index])
+    return replace(
+        motion, local_rotations=motion.local_rotations[index], local_translations=motion.local_translations[index]
+    )
 
 
 def compose(base: SkeletonMotion, other: SkeletonMotion, roots: list[str]) -> SkeletonMotion:
@@ -90,7 +94,9 @@ def rescale(motion: SkeletonMotion, factor: float, around: str = "rest") -> Skel
     return replace(motion, local_rotations=rotations, local_translations=translations)
 
 
-def freeze(motion: SkeletonMotion, roots: list[str], frame: int | None = None, source: SkeletonMotion | None = None) -> SkeletonMotion:
+def freeze(
+    motion: SkeletonMotion, roots: list[str], frame: int | None = None, source: SkeletonMotion | None = None
+) -> SkeletonMotion:
     """Hold the subtrees under ``roots`` still, or drive them from another motion.
 
     With ``source``: their rotations come from ``source`` (replace). Otherwise they hold the pose

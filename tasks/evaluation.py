@@ -80,7 +80,6 @@ costs use numpy where AnyTop uses torch (differences at the 1e-16 level).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -101,13 +100,27 @@ log = logging.getLogger(__name__)
 # SMPL's joint offsets from AnyTop's param_utils.py; their mean length is AnyTop's target bone length.
 SMPL_OFFSETS = np.array(
     [
-        [0.0000, 0.0000, 0.0000], [0.1031, 0.0000, 0.0000], [-0.1099, 0.0000, 0.0000],
-        [0.0000, 0.1316, 0.0000], [0.0000, -0.3936, 0.0000], [0.0000, -0.3902, 0.0000],
-        [0.0000, 0.1432, 0.0000], [0.0000, -0.4324, 0.0000], [0.0000, -0.4256, 0.0000],
-        [0.0000, 0.0574, 0.0000], [0.0000, 0.0000, 0.1434], [0.0000, 0.0000, 0.1494],
-        [0.0000, 0.2194, 0.0000], [0.1375, 0.0000, 0.0000], [-0.1434, 0.0000, 0.0000],
-        [0.0000, 0.0000, 0.1030], [0.0000, -0.1316, 0.0000], [0.0000, -0.1230, 0.0000],
-        [0.0000, -0.2568, 0.0000], [0.0000, -0.2631, 0.0000], [0.0000, -0.2660, 0.0000],
+        [0.0000, 0.0000, 0.0000],
+        [0.1031, 0.0000, 0.0000],
+        [-0.1099, 0.0000, 0.0000],
+        [0.0000, 0.1316, 0.0000],
+        [0.0000, -0.3936, 0.0000],
+        [0.0000, -0.3902, 0.0000],
+        [0.0000, 0.1432, 0.0000],
+        [0.0000, -0.4324, 0.0000],
+        [0.0000, -0.4256, 0.0000],
+        [0.0000, 0.0574, 0.0000],
+        [0.0000, 0.0000, 0.1434],
+        [0.0000, 0.0000, 0.1494],
+        [0.0000, 0.2194, 0.0000],
+        [0.1375, 0.0000, 0.0000],
+        [-0.1434, 0.0000, 0.0000],
+        [0.0000, 0.0000, 0.1030],
+        [0.0000, -0.1316, 0.0000],
+        [0.0000, -0.1230, 0.0000],
+        [0.0000, -0.2568, 0.0000],
+        [0.0000, -0.2631, 0.0000],
+        [0.0000, -0.2660, 0.0000],
         [0.0000, -0.2699, 0.0000],
     ]
 )
@@ -395,7 +408,9 @@ def covered_windows(cost: np.ndarray, threshold: float = COVERAGE_THRESHOLD, tmi
     return np.where(nearest_window_costs(cost, tmin) < threshold, 1.0, 0.0)
 
 
-def patched_nn(cost: np.ndarray, bounds: Sequence[tuple[int, int]] | None = None, tmin: int = SEGMENT_MIN) -> np.ndarray:
+def patched_nn(
+    cost: np.ndarray, bounds: Sequence[tuple[int, int]] | None = None, tmin: int = SEGMENT_MIN
+) -> np.ndarray:
     """``patched_nn_main``: segment DP cost per frame of a source against each target motion.
 
     Segments of the source of at least ``tmin`` frames are matched to diagonal runs of one target;
@@ -416,7 +431,7 @@ def patched_nn(cost: np.ndarray, bounds: Sequence[tuple[int, int]] | None = None
     L, nt = cost.shape
     bounds = [(0, nt)] if bounds is None else list(bounds)
     n_seg = len(bounds)
-    if L < tmin:
+    if tmin > L:
         return np.full(n_seg, np.inf)
     # best[l, d - tmin, j]: min over runs in target j of the source segment [l, l + d)
     best = np.full((L, L - tmin + 1, n_seg), np.inf)
@@ -528,8 +543,14 @@ def character_metrics(
     for name in METRICS:
         out[name] = float(np.mean(values[name]))
         out[f"{name}_std"] = float(np.std(values[name]))
-    out.update(n_gt=len(gt), n_gen=len(gen), n_gt_frames=n_gt_frames, n_gen_frames=n_gen_frames,
-               coverage_sample_size=sample_size, warnings=warnings)
+    out.update(
+        n_gt=len(gt),
+        n_gen=len(gen),
+        n_gt_frames=n_gt_frames,
+        n_gen_frames=n_gen_frames,
+        coverage_sample_size=sample_size,
+        warnings=warnings,
+    )
     return out
 
 
@@ -643,10 +664,14 @@ def anytop_metrics(
                 raise InputError(name, "parents are needed for AnyTop's normalisation (or pass raw=True)")
             char_parents = np.asarray(parents[name])
             if char_parents.shape != (n_joints,) or char_parents[0] >= 0:
-                raise InputError(name, f"parents must be (J,) with the root first (parent < 0), got {char_parents.tolist()[:8]}")
+                raise InputError(
+                    name, f"parents must be (J,) with the root first (parent < 0), got {char_parents.tolist()[:8]}"
+                )
         fj = None if face_joints is None else face_joints.get(name)
         if fj is not None and (len(fj) != 4 or not all(0 <= int(i) < n_joints for i in fj)):
-            raise InputError(name, f"face_joints must be 4 joint indices [r_hip, l_hip, r_shoulder, l_shoulder], got {list(fj)}")
+            raise InputError(
+                name, f"face_joints must be 4 joint indices [r_hip, l_hip, r_shoulder, l_shoulder], got {list(fj)}"
+            )
         gt_f, gen_f = prepare_character(gt_kept, gen_kept, char_parents, raw=raw, face_joints=fj)
         result = character_metrics(gt_f, gen_f, np_rng, py_rng, repetitions, threshold)
         result.update(n_gt_dropped=len(gt_all) - len(gt_kept), n_gen_dropped=len(gen_all) - len(gen_kept))
@@ -662,8 +687,16 @@ def anytop_metrics(
         per_character=per_character,
         characters=list(per_character),
         skipped=skipped,
-        protocol={"window": WINDOW, "segment_min": SEGMENT_MIN, "threshold": threshold, "repetitions": repetitions,
-                  "seed": seed, "raw": raw, "min_frames_exclusive": MIN_FRAMES_EXCLUSIVE, "bone_length": HML_AVG_BONELEN},
+        protocol={
+            "window": WINDOW,
+            "segment_min": SEGMENT_MIN,
+            "threshold": threshold,
+            "repetitions": repetitions,
+            "seed": seed,
+            "raw": raw,
+            "min_frames_exclusive": MIN_FRAMES_EXCLUSIVE,
+            "bone_length": HML_AVG_BONELEN,
+        },
     )
     return out
 
@@ -762,7 +795,16 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
         for rec in table.to_pylist():
             pos = np.asarray(rec["global_positions"], dtype=np.float32).reshape(rec["frames"], rec["joints"], 3)
             first = np.asarray(rec["poses"][0], dtype=np.float32).reshape(rec["joints"], 6)
-            rows.append((rec["category"] or "", rec["id"], rec["prompt"] or "", pos, first, tuple(int(p) for p in rec["parents"])))
+            rows.append(
+                (
+                    rec["category"] or "",
+                    rec["id"],
+                    rec["prompt"] or "",
+                    pos,
+                    first,
+                    tuple(int(p) for p in rec["parents"]),
+                )
+            )
     rows.sort(key=lambda r: (r[0], r[1]))
     characters: dict[str, ShardCharacter] = {}
     for category in sorted({r[0] for r in rows}):
@@ -772,7 +814,12 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
         skeleton = next(r[5] for r in mine if counts[r[5]] == top)
         kept = [r for r in mine if r[5] == skeleton]
         if len(kept) < len(mine):
-            log.warning("category %r: %d of %d rows are on other skeletons and are left out", category, len(mine) - len(kept), len(mine))
+            log.warning(
+                "category %r: %d of %d rows are on other skeletons and are left out",
+                category,
+                len(mine) - len(kept),
+                len(mine),
+            )
         characters[category] = ShardCharacter(
             parents=np.asarray(skeleton, dtype=np.int32),
             ids=[r[1] for r in kept],
@@ -783,7 +830,9 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
     return characters
 
 
-def motions_from_shards(shards_dir: str | os.PathLike[str]) -> tuple[dict[str, list[np.ndarray]], dict[str, np.ndarray]]:
+def motions_from_shards(
+    shards_dir: str | os.PathLike[str],
+) -> tuple[dict[str, list[np.ndarray]], dict[str, np.ndarray]]:
     """:func:`characters_from_shards` as AnyTop's inputs.
 
     Returns
@@ -802,13 +851,13 @@ __all__ = [
     "SEGMENT_MIN",
     "WINDOW",
     "NormParams",
+    "ShardCharacter",
     "anytop_features",
     "anytop_metrics",
     "anytop_normalise",
     "avg_per_frame_dist",
     "bone_lengths",
     "character_metrics",
-    "ShardCharacter",
     "character_of",
     "characters_from_shards",
     "covered_windows",

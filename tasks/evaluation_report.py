@@ -22,14 +22,19 @@ from pydantic import BaseModel
 
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
-from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards
 from .animate import find_generator
+from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards
 from .training import STAGE_CHECKPOINTS, MotionGenerator, finished_result, positions_from_poses
 
 # Motion-GRPO reward terms (DESIGN.md: smoothness, dynamics, bone-length consistency, their sum) and
 # the KL to the reference policy, each before and after fine-tuning where the stage records both.
 GRPO_TERMS = ("reward", "greedy_reward", "smooth", "dyn", "bone")
-GRPO_GROUND_TRUTH = {"reward": "gt_reward", "smooth": "gt_reward_smooth", "dyn": "gt_reward_dyn", "bone": "gt_reward_bone"}  # the fitted data's own rewards
+GRPO_GROUND_TRUTH = {
+    "reward": "gt_reward",
+    "smooth": "gt_reward_smooth",
+    "dyn": "gt_reward_dyn",
+    "bone": "gt_reward_bone",
+}  # the fitted data's own rewards
 
 
 class EvaluationConfig(BaseModel, frozen=True):
@@ -43,7 +48,9 @@ class EvaluationConfig(BaseModel, frozen=True):
     raw: bool = False
 
 
-def generate_for_characters(generator: MotionGenerator, characters: dict[str, ShardCharacter], config: EvaluationConfig) -> dict[str, list[np.ndarray]]:
+def generate_for_characters(
+    generator: MotionGenerator, characters: dict[str, ShardCharacter], config: EvaluationConfig
+) -> dict[str, list[np.ndarray]]:
     """``config.samples`` generated motions per character, conditioned on its sequences in turn.
 
     Returns
@@ -58,8 +65,15 @@ def generate_for_characters(generator: MotionGenerator, characters: dict[str, Sh
         for i, count in enumerate(per_condition):
             if count == 0:
                 continue
-            poses = generator.generate(character.first_poses[i], character.parents, character.prompts[i], config.frames,
-                                       temperature=config.temperature, seed=config.seed + i, samples=count)  # (count, frames, J, 6)
+            poses = generator.generate(
+                character.first_poses[i],
+                character.parents,
+                character.prompts[i],
+                config.frames,
+                temperature=config.temperature,
+                seed=config.seed + i,
+                samples=count,
+            )  # (count, frames, J, 6)
             positions = positions_from_poses(torch.as_tensor(poses), character.parents).numpy()  # (count, frames, J, 3)
             motions.extend(np.asarray(p, dtype=np.float32) for p in positions)
         out[name] = motions
@@ -72,7 +86,10 @@ def stage1_figures(data_root: str | os.PathLike[str]) -> dict:
     if not path.exists():
         raise InputError(data_root, "no dataset report (reports/report.json): run 'skelgen4d dataset run' first")
     report = json.loads(path.read_text())
-    return {k: report[k] for k in ("run_id", "config", "overall", "per_dataset", "per_category", "failure_reasons", "mse_quantiles")}
+    return {
+        k: report[k]
+        for k in ("run_id", "config", "overall", "per_dataset", "per_category", "failure_reasons", "mse_quantiles")
+    }
 
 
 def stage2_figures(checkpoints: str | os.PathLike[str]) -> dict:
@@ -85,14 +102,25 @@ def stage2_figures(checkpoints: str | os.PathLike[str]) -> dict:
     figures: dict = {"stages": stages}
     grpo = stages.get("grpo")
     if grpo is not None:
-        terms = {t: {"before": grpo.get(f"{t}_before"), "after": grpo.get(f"{t}_after"), "ground_truth": grpo.get(GRPO_GROUND_TRUTH[t]) if t in GRPO_GROUND_TRUTH else None}
-                 for t in GRPO_TERMS}
+        terms = {
+            t: {
+                "before": grpo.get(f"{t}_before"),
+                "after": grpo.get(f"{t}_after"),
+                "ground_truth": grpo.get(GRPO_GROUND_TRUTH[t]) if t in GRPO_GROUND_TRUTH else None,
+            }
+            for t in GRPO_TERMS
+        }
         figures["grpo_rewards"] = terms
         figures["grpo_kl"] = grpo.get("kl")
     return figures
 
 
-def evaluation_report(data_root: str | os.PathLike[str], checkpoints: str | os.PathLike[str], config: EvaluationConfig = EvaluationConfig(), device: str = "auto") -> dict:
+def evaluation_report(
+    data_root: str | os.PathLike[str],
+    checkpoints: str | os.PathLike[str],
+    config: EvaluationConfig = EvaluationConfig(),
+    device: str = "auto",
+) -> dict:
     """Stage-1 figures, stage-2 figures and AnyTop's metrics in one JSON-ready dict."""
     start = time.perf_counter()
     report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": config.model_dump()}
@@ -103,8 +131,14 @@ def evaluation_report(data_root: str | os.PathLike[str], checkpoints: str | os.P
     if not characters:
         raise InputError(data_root, "the shards hold no successful sequence to evaluate against")
     generated = generate_for_characters(MotionGenerator(generator_path, device=device), characters, config)
-    metrics = anytop_metrics({c: ch.positions for c, ch in characters.items()}, generated, {c: ch.parents for c, ch in characters.items()},
-                             raw=config.raw, repetitions=config.repetitions, seed=config.seed)
+    metrics = anytop_metrics(
+        {c: ch.positions for c, ch in characters.items()},
+        generated,
+        {c: ch.parents for c, ch in characters.items()},
+        raw=config.raw,
+        repetitions=config.repetitions,
+        seed=config.seed,
+    )
     for name, values in metrics["per_character"].items():
         values["gt_motions"] = len(characters[name].ids)
         values["generated_motions"] = len(generated[name])
@@ -145,19 +179,37 @@ def report_markdown(report: dict) -> str:
         "|---|---:|---:|---:|---:|---:|",
     ]
     for scope, r in [("overall", o)] + list(s1["per_dataset"].items()) + list(s1["per_category"].items()):
-        lines.append(f"| {scope} | {r['total']} | {r['succeeded']} | {100 * r['success_rate']:.1f}% | {100 * r['valid_rig_rate']:.1f}% | {100 * r['error_below_threshold_rate']:.1f}% |")
+        lines.append(
+            f"| {scope} | {r['total']} | {r['succeeded']} | {100 * r['success_rate']:.1f}% | {100 * r['valid_rig_rate']:.1f}% | {100 * r['error_below_threshold_rate']:.1f}% |"
+        )
     if s1["mse_quantiles"]:
         q = s1["mse_quantiles"]
-        lines += ["", "Reconstruction MSE (frame-0 unit cube): " + ", ".join(f"{k} {v:.3g}" for k, v in q.items()) + "."]
+        lines += [
+            "",
+            "Reconstruction MSE (frame-0 unit cube): " + ", ".join(f"{k} {v:.3g}" for k, v in q.items()) + ".",
+        ]
     if s1["failure_reasons"]:
-        lines += ["", "| failure reason | count |", "|---|---:|"] + [f"| {k} | {v} |" for k, v in s1["failure_reasons"].items()]
+        lines += ["", "| failure reason | count |", "|---|---:|"] + [
+            f"| {k} | {v} |" for k, v in s1["failure_reasons"].items()
+        ]
     lines += ["", "## Stage 2: training (held-out sequences)", ""]
     for stage, metrics in s2["stages"].items():
-        shown = {k: v for k, v in metrics.items() if k.startswith(("val_", "reward_", "kl")) or k in ("steps", "train_loss")}
+        shown = {
+            k: v for k, v in metrics.items() if k.startswith(("val_", "reward_", "kl")) or k in ("steps", "train_loss")
+        }
         lines.append(f"- **{stage}**: " + ", ".join(f"{k} {_fmt(v)}" for k, v in shown.items()))
     if "grpo_rewards" in s2:
-        lines += ["", "### Motion-GRPO reward terms", "", "| term | before | after | ground truth |", "|---|---:|---:|---:|"]
-        lines += [f"| {t} | {_fmt(v['before'])} | {_fmt(v['after'])} | {_fmt(v['ground_truth'])} |" for t, v in s2["grpo_rewards"].items()]
+        lines += [
+            "",
+            "### Motion-GRPO reward terms",
+            "",
+            "| term | before | after | ground truth |",
+            "|---|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {t} | {_fmt(v['before'])} | {_fmt(v['after'])} | {_fmt(v['ground_truth'])} |"
+            for t, v in s2["grpo_rewards"].items()
+        ]
         lines += ["", f"KL to the reference policy after fine-tuning: {_fmt(s2['grpo_kl'])}."]
     c = report["config"]
     lines += [

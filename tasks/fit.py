@@ -15,7 +15,13 @@ from .ingest.pipeline import read_item
 from .ingest.sources import discover
 from .rigging import METHODS, rig_mesh
 
-def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "source", spec: SampleSpec = SampleSpec(), require_animation: bool = True) -> tuple[MeshSequence, Rig]:
+
+def load_sequence_and_rig(
+    source: str | os.PathLike[str],
+    rig_method: str = "source",
+    spec: SampleSpec = SampleSpec(),
+    require_animation: bool = True,
+) -> tuple[MeshSequence, Rig]:
     """A mesh sequence and the rig to fit it with, from a canonical ``.npz`` or anything ingest reads.
 
     ``rig_method``: ``source`` (the file's own skin) or a rigger (``geometric``, ``motion``,
@@ -41,7 +47,13 @@ def load_sequence_and_rig(source: str | os.PathLike[str], rig_method: str = "sou
     return sequence, rig_mesh(sequence.vertices[0], sequence.faces, rig_method, sequence=sequence, file_rig=file_rig)
 
 
-def fit_source(source: str | os.PathLike[str], rig_method: str = "source", config: FitConfig = FitConfig(), spec: SampleSpec = SampleSpec(), out: str | os.PathLike[str] | None = None) -> tuple[PoseTrack, dict]:
+def fit_source(
+    source: str | os.PathLike[str],
+    rig_method: str = "source",
+    config: FitConfig = FitConfig(),
+    spec: SampleSpec = SampleSpec(),
+    out: str | os.PathLike[str] | None = None,
+) -> tuple[PoseTrack, dict]:
     """Fit one source; returns the track and the summary the CLI prints."""
     sequence, rig = load_sequence_and_rig(source, rig_method, spec)
     problem = FitProblem.from_sequence(sequence, rig, str(source))
@@ -61,6 +73,8 @@ def fit_source(source: str | os.PathLike[str], rig_method: str = "source", confi
         "frames_per_second": track.frames / track.seconds if track.seconds > 0 else float("inf"),
     }
     if "temporal_weight" in track.extra:
-        summary.update(temporal_weight=track.extra["temporal_weight"], temporal_energy_per_vertex=track.extra["temporal_energy_per_vertex"])
+        summary.update(
+            temporal_weight=track.extra["temporal_weight"],
+            temporal_energy_per_vertex=track.extra["temporal_energy_per_vertex"],
+        )
     return track, summary
-

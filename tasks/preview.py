@@ -19,7 +19,15 @@ def _view_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (lo + hi) / 2, np.full(3, (hi - lo).max() / 2 * 1.05)
 
 
-def render_frames(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray | None, parents: np.ndarray | None, frames: list[int], size: int = 320, up: int = 1) -> list[np.ndarray]:
+def render_frames(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    joints: np.ndarray | None,
+    parents: np.ndarray | None,
+    frames: list[int],
+    size: int = 320,
+    up: int = 1,
+) -> list[np.ndarray]:
     """Render selected frames to RGB images.
 
     Parameters
@@ -47,7 +55,11 @@ def render_frames(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray | 
         fig.clf()
         ax = fig.add_subplot(projection="3d")
         if len(drawn):
-            ax.add_collection3d(Poly3DCollection(v[t][drawn], facecolor=(0.55, 0.7, 0.9, 0.35), edgecolor=(0.3, 0.4, 0.6, 0.15), linewidth=0.2))
+            ax.add_collection3d(
+                Poly3DCollection(
+                    v[t][drawn], facecolor=(0.55, 0.7, 0.9, 0.35), edgecolor=(0.3, 0.4, 0.6, 0.15), linewidth=0.2
+                )
+            )
         else:
             ax.scatter(*v[t, :: max(1, v.shape[1] // 2000)].T, s=0.5, alpha=0.4)
         if joints is not None and parents is not None:
@@ -66,7 +78,15 @@ def render_frames(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray | 
     return images
 
 
-def write_preview(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray | None = None, parents: np.ndarray | None = None, fps: float = 30.0, max_frames: int = 48) -> Path:
+def write_preview(
+    path: str | os.PathLike[str],
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    joints: np.ndarray | None = None,
+    parents: np.ndarray | None = None,
+    fps: float = 30.0,
+    max_frames: int = 48,
+) -> Path:
     """An animated GIF (``.gif``) or a strip of frames (``.png``), written atomically."""
     from PIL import Image
 
@@ -77,7 +97,9 @@ def write_preview(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.
         frames = list(range(0, count, step))
         images = [Image.fromarray(im) for im in render_frames(vertices, faces, joints, parents, frames)]
         with atomic_path(path) as tmp:
-            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 * step / fps), loop=0)
+            images[0].save(
+                tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 * step / fps), loop=0
+            )
     elif path.suffix.lower() == ".png":
         frames = sorted(set(np.linspace(0, count - 1, min(6, count)).round().astype(int).tolist()))
         strip = np.concatenate(render_frames(vertices, faces, joints, parents, frames), axis=1)

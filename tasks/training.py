@@ -42,7 +42,15 @@ from .. import __version__
 from ..data_schemas.errors import InputError
 from ..data_schemas.shards import SHARD_SCHEMA_VERSION
 from ..data_schemas.shards import shard_files as current_shard_files
-from ..models.grpo import GRPOConfig, RewardConfig, gaussian_kl, gaussian_log_prob, group_advantages, grpo_loss, motion_rewards
+from ..models.grpo import (
+    GRPOConfig,
+    RewardConfig,
+    gaussian_kl,
+    gaussian_log_prob,
+    group_advantages,
+    grpo_loss,
+    motion_rewards,
+)
 from ..models.kinematics import depth_levels, forward_kinematics, pose_to_local
 from ..models.motion_transformer import MotionTransformer, MotionTransformerConfig, generate_motion, latent_losses
 from ..models.skeleton_ae import MAX_JOINTS, SkeletonAE, SkeletonAEConfig, joint_depths, masked_pose_mse
@@ -112,7 +120,15 @@ def zoo_rows(seed: int = 0, count: int = 10, vertices: int = 300, normalize: boo
     return rows
 
 
-def write_zoo_shards(out_dir: str | os.PathLike[str], seed: int = 0, count: int = 10, vertices: int = 300, rows_per_file: int = 16, normalize: bool = True, failed: int = 0) -> list[Path]:
+def write_zoo_shards(
+    out_dir: str | os.PathLike[str],
+    seed: int = 0,
+    count: int = 10,
+    vertices: int = 300,
+    rows_per_file: int = 16,
+    normalize: bool = True,
+    failed: int = 0,
+) -> list[Path]:
     """Write zoo rows as zstd Parquet shards ``part-XXXXX.parquet`` (``failed`` extra rows marked
     ``success=False`` with garbage poses, which the loader must skip)."""
     import pyarrow.parquet as pq
@@ -122,7 +138,12 @@ def write_zoo_shards(out_dir: str | os.PathLike[str], seed: int = 0, count: int 
     rows = zoo_rows(seed, count, vertices, normalize)
     for i in range(failed):
         bad = dict(rows[i % len(rows)])
-        bad.update(id=f"{bad['id']}__failed{i}", poses=np.full_like(bad["poses"], 1e6), success=False, failure_reason="synthetic failure")
+        bad.update(
+            id=f"{bad['id']}__failed{i}",
+            poses=np.full_like(bad["poses"], 1e6),
+            success=False,
+            failure_reason="synthetic failure",
+        )
         rows.append(bad)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -143,7 +164,9 @@ def shard_files(path: str | os.PathLike[str]) -> list[Path]:
     """:func:`~skelgen4d.data_schemas.shards.shard_files`, which must find at least one file."""
     files = current_shard_files(path)
     if not files:
-        raise FileNotFoundError(f"{path}: no Parquet shards (expected <data root>/shards/*.parquet or a folder of shards)")
+        raise FileNotFoundError(
+            f"{path}: no Parquet shards (expected <data root>/shards/*.parquet or a folder of shards)"
+        )
     return files
 
 
@@ -198,7 +221,15 @@ class ShardStream:
     ``(seed, epoch)`` only).
     """
 
-    def __init__(self, files: list[Path], split: str = "train", val_fraction: float = 0.2, max_joints: int = MAX_JOINTS, rows_per_read: int = 16, shuffle_buffer: int = 64):
+    def __init__(
+        self,
+        files: list[Path],
+        split: str = "train",
+        val_fraction: float = 0.2,
+        max_joints: int = MAX_JOINTS,
+        rows_per_read: int = 16,
+        shuffle_buffer: int = 64,
+    ):
         if split not in ("train", "val", "all"):
             raise ValueError(f"split must be train, val or all, not {split!r}")
         self.files = [Path(f) for f in files]
@@ -237,7 +268,7 @@ class ShardStream:
             prompts = batch.column("prompt").to_pylist()
             for k in keep:
                 T, J = int(frames[k]), int(joints[k])
-                if J > self.max_joints:
+                if self.max_joints < J:
                     raise ValueError(f"{ids[k]}: {J} joints exceed the cap of {self.max_joints}")
                 yield SeqRecord(
                     id=ids[k],
@@ -275,7 +306,9 @@ class ShardStream:
             yield batch
 
 
-def split_streams(files: list[Path], val_fraction: float, need_validation: bool = False) -> tuple[ShardStream, ShardStream]:
+def split_streams(
+    files: list[Path], val_fraction: float, need_validation: bool = False
+) -> tuple[ShardStream, ShardStream]:
     """The training and validation streams. An empty split is an error naming the shards (figures
     "on held-out sequences" over no sequence would be zeros that look like results), except an empty
     validation split asked for with ``val_fraction=0`` where the stage can do without one."""
@@ -283,8 +316,11 @@ def split_streams(files: list[Path], val_fraction: float, need_validation: bool 
     for name, stream in (("training", train), ("validation", val)):
         if len(stream) == 0 and (name == "training" or val_fraction > 0 or need_validation):
             where = files[0].parent if files else "the shards"
-            raise InputError(where, f"no successful sequence falls in the {name} split ({len(train) + len(val)} in all, val_fraction {val_fraction}): "
-                                    "add sequences or change val_fraction")
+            raise InputError(
+                where,
+                f"no successful sequence falls in the {name} split ({len(train) + len(val)} in all, val_fraction {val_fraction}): "
+                "add sequences or change val_fraction",
+            )
     return train, val
 
 
@@ -303,16 +339,36 @@ class Batch:
     records: list[SeqRecord] = field(default_factory=list, repr=False)
 
     def to(self, device: torch.device) -> Batch:
-        moved = {f.name: getattr(self, f.name).to(device) if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name) for f in fields(self)}
+        moved = {
+            f.name: getattr(self, f.name).to(device)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+            else getattr(self, f.name)
+            for f in fields(self)
+        }
         return Batch(**moved)
 
     def trimmed(self) -> Batch:
         """The same batch with joint slots cut to the largest valid count (exact: padding never matters)."""
         J = int(self.joint_mask.sum(-1).max())
-        return Batch(self.poses[:, :, :J], self.positions[:, :, :J], self.joint_mask[:, :J], self.time_mask, self.parents[:, :J], self.depth[:, :J], self.prompts, self.ids, self.records)
+        return Batch(
+            self.poses[:, :, :J],
+            self.positions[:, :, :J],
+            self.joint_mask[:, :J],
+            self.time_mask,
+            self.parents[:, :J],
+            self.depth[:, :J],
+            self.prompts,
+            self.ids,
+            self.records,
+        )
 
 
-def collate(records: list[SeqRecord], max_joints: int = MAX_JOINTS, crop: int | None = None, rng: np.random.Generator | None = None) -> Batch:
+def collate(
+    records: list[SeqRecord],
+    max_joints: int = MAX_JOINTS,
+    crop: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> Batch:
     """Pad ``records`` to (B, T, max_joints); with ``crop`` take a window of at most ``crop`` frames
     (random start from ``rng``, else the first frames)."""
     windows = []
@@ -335,10 +391,22 @@ def collate(records: list[SeqRecord], max_joints: int = MAX_JOINTS, crop: int | 
         joint_mask[b, :J], time_mask[b, :t] = True, True
         parents[b, :J], depth[b, :J] = r.parents, joint_depths(r.parents)
     t = torch.from_numpy
-    return Batch(t(poses), t(positions), t(joint_mask), t(time_mask), t(parents), t(depth), [r.prompt for r in records], [r.id for r in records], list(records))
+    return Batch(
+        t(poses),
+        t(positions),
+        t(joint_mask),
+        t(time_mask),
+        t(parents),
+        t(depth),
+        [r.prompt for r in records],
+        [r.id for r in records],
+        list(records),
+    )
 
 
-def batch_stream(stream: ShardStream, batch_size: int, seed: int, start_step: int = 0, crop: int | None = None) -> Iterator[tuple[int, Batch]]:
+def batch_stream(
+    stream: ShardStream, batch_size: int, seed: int, start_step: int = 0, crop: int | None = None
+) -> Iterator[tuple[int, Batch]]:
     """Endless (step, batch) pairs over epochs, step numbers from ``start_step + 1``.
 
     Batch ``s`` depends only on ``(seed, s)``: resuming replays the row order without collating
@@ -373,7 +441,12 @@ class PoseStats:
     frames: int
 
     def to_state(self) -> dict:
-        return {"mean": torch.from_numpy(self.mean.astype(np.float32)), "std": torch.from_numpy(self.std.astype(np.float32)), "slot_mean": torch.from_numpy(self.slot_mean.astype(np.float32)), "frames": int(self.frames)}
+        return {
+            "mean": torch.from_numpy(self.mean.astype(np.float32)),
+            "std": torch.from_numpy(self.std.astype(np.float32)),
+            "slot_mean": torch.from_numpy(self.slot_mean.astype(np.float32)),
+            "frames": int(self.frames),
+        }
 
     @staticmethod
     def from_state(state: dict) -> PoseStats:
@@ -464,7 +537,10 @@ def _plain(obj):
 
 def stage_key(stage: str, fingerprint: str, config: dict, upstream: str = "") -> str:
     """Identity of a stage's result: shards fingerprint + config + code version + upstream stage key."""
-    blob = json.dumps({"stage": stage, "shards": fingerprint, "config": _plain(config), "code": CODE_VERSION, "upstream": upstream}, sort_keys=True)
+    blob = json.dumps(
+        {"stage": stage, "shards": fingerprint, "config": _plain(config), "code": CODE_VERSION, "upstream": upstream},
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -519,7 +595,11 @@ class _Optim:
         self.params = [p for p in params if p.requires_grad]
         decay = [p for p in self.params if p.dim() >= 2]
         no_decay = [p for p in self.params if p.dim() < 2]
-        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(0.9, 0.99))
+        self.opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=lr,
+            betas=(0.9, 0.99),
+        )
         self.grad_clip = grad_clip
         self.scaler = torch.amp.GradScaler("cuda") if autocast_dtype(device) == torch.float16 else None
 
@@ -553,7 +633,9 @@ class _Optim:
 
 
 def _norm_tensors(stats: PoseStats, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.as_tensor(stats.mean, dtype=torch.float32, device=device), torch.as_tensor(stats.std, dtype=torch.float32, device=device)
+    return torch.as_tensor(stats.mean, dtype=torch.float32, device=device), torch.as_tensor(
+        stats.std, dtype=torch.float32, device=device
+    )
 
 
 def _seed_all(seed: int) -> None:
@@ -636,7 +718,9 @@ def _shift_roots(batch: Batch, amount: float, rng: np.random.Generator) -> torch
     if amount <= 0:
         return batch.poses
     shift = torch.zeros(batch.poses.shape[0], 1, 1, 6, dtype=batch.poses.dtype)
-    shift[:, 0, 0, [3, 5]] = torch.from_numpy(rng.uniform(-amount, amount, (batch.poses.shape[0], 2)).astype(np.float32))
+    shift[:, 0, 0, [3, 5]] = torch.from_numpy(
+        rng.uniform(-amount, amount, (batch.poses.shape[0], 2)).astype(np.float32)
+    )
     roots = ((batch.parents < 0) & batch.joint_mask)[:, None, :, None].to(batch.poses.dtype)  # (B, 1, J, 1)
     return batch.poses + shift.to(batch.poses.device) * roots
 
@@ -647,7 +731,9 @@ def positions_from_poses(poses: torch.Tensor, parents: np.ndarray) -> torch.Tens
 
 
 @torch.no_grad()
-def evaluate_ae(ae: SkeletonAE, stream: ShardStream, stats: PoseStats, device: torch.device, batch_size: int = 8) -> dict:
+def evaluate_ae(
+    ae: SkeletonAE, stream: ShardStream, stats: PoseStats, device: torch.device, batch_size: int = 8
+) -> dict:
     """Masked pose MSE (normalised units) of the AE and of baselines on every frame of ``stream``,
     plus the mean joint-position error (unit-cube units) after FK of the un-normalised poses.
 
@@ -671,7 +757,12 @@ def evaluate_ae(ae: SkeletonAE, stream: ShardStream, stats: PoseStats, device: t
         w = m.unsqueeze(-1).float()
         n = float(m.sum()) * 6
         seq_mean = (pn * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp(min=1)
-        for name, pred in (("ae", recon), ("mean_pose", slot[:J].expand_as(pn)), ("channel_mean", torch.zeros_like(pn)), ("seq_mean_pose", seq_mean.expand_as(pn))):
+        for name, pred in (
+            ("ae", recon),
+            ("mean_pose", slot[:J].expand_as(pn)),
+            ("channel_mean", torch.zeros_like(pn)),
+            ("seq_mean_pose", seq_mean.expand_as(pn)),
+        ):
             sums[name] += float(((pred - pn).pow(2) * w).sum())
         count += n
         for b, rec in enumerate(recs):
@@ -695,7 +786,15 @@ def _finish(ckpt: Path, payload: dict, result: dict) -> dict:
     return result
 
 
-def train_ae(shards, out_dir: str | os.PathLike[str], config: AETrainConfig = AETrainConfig(), device: str = "auto", resume: bool = True, stop_after: int | None = None, log: Log = print) -> dict:
+def train_ae(
+    shards,
+    out_dir: str | os.PathLike[str],
+    config: AETrainConfig = AETrainConfig(),
+    device: str = "auto",
+    resume: bool = True,
+    stop_after: int | None = None,
+    log: Log = print,
+) -> dict:
     """Train the skeleton AE on the training split; returns the result dict (also stored in the checkpoint).
 
     ``out_dir/ae/ae.pt`` holds the latest state; a finished checkpoint with the same key (shards
@@ -724,7 +823,18 @@ def train_ae(shards, out_dir: str | os.PathLike[str], config: AETrainConfig = AE
         start, history = int(prior.state["step"]), list(prior.state["history"])
 
     def payload(step: int) -> dict:
-        return {"model": ae.state_dict(), "optimizer": optim.state_dict(), "config": _plain(config), "step": step, "stats": stats.to_state(), "history": history, "key": key, "fingerprint": fingerprint, "code_version": CODE_VERSION, "done": False}
+        return {
+            "model": ae.state_dict(),
+            "optimizer": optim.state_dict(),
+            "config": _plain(config),
+            "step": step,
+            "stats": stats.to_state(),
+            "history": history,
+            "key": key,
+            "fingerprint": fingerprint,
+            "code_version": CODE_VERSION,
+            "done": False,
+        }
 
     mean, std = _norm_tensors(stats, dev)
     t0, n_steps = time.perf_counter(), 0
@@ -755,7 +865,14 @@ def train_ae(shards, out_dir: str | os.PathLike[str], config: AETrainConfig = AE
     seconds = time.perf_counter() - t0
     figures = evaluate_ae(ae, val, stats, dev)
     history.append({"step": config.steps, "val_loss": figures["val_loss"]})
-    figures.update(steps=config.steps, train_loss=next((r["loss"] for r in reversed(history) if "loss" in r), None), steps_per_second=n_steps / seconds if seconds > 0 else None, train_sequences=len(train), val_sequences=len(val), device=str(dev))
+    figures.update(
+        steps=config.steps,
+        train_loss=next((r["loss"] for r in reversed(history) if "loss" in r), None),
+        steps_per_second=n_steps / seconds if seconds > 0 else None,
+        train_sequences=len(train),
+        val_sequences=len(val),
+        device=str(dev),
+    )
     files_out = write_metrics(folder, history, figures, "skeleton AE", ("loss", "val_loss"))
     log(f"ae done: val {figures['val_loss']:.5f} vs mean pose {figures['mean_pose_val_loss']:.5f}")
     result = {"checkpoint": str(ckpt), "key": key, "metrics": figures, "files": files_out, "trained": True}
@@ -793,7 +910,14 @@ class TransformerTrainConfig:
 class _Frozen:
     """The frozen AE with its normalisation, and the latent standardisation (all on one device)."""
 
-    def __init__(self, ae: SkeletonAE, stats: PoseStats, device: torch.device, latent_mean: torch.Tensor | None = None, latent_std: torch.Tensor | None = None):
+    def __init__(
+        self,
+        ae: SkeletonAE,
+        stats: PoseStats,
+        device: torch.device,
+        latent_mean: torch.Tensor | None = None,
+        latent_std: torch.Tensor | None = None,
+    ):
         self.ae = ae.to(device).eval()
         for p in self.ae.parameters():
             p.requires_grad_(False)
@@ -845,7 +969,9 @@ def _pose_sq_err(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) ->
 
 
 @torch.no_grad()
-def evaluate_transformer(tf: MotionTransformer, frozen: _Frozen, stream: ShardStream, text_encoder, context: int = 2) -> dict:
+def evaluate_transformer(
+    tf: MotionTransformer, frozen: _Frozen, stream: ShardStream, text_encoder, context: int = 2
+) -> dict:
     """Validation errors on every held-out sequence (its first ``block_size`` frames): masked pose
     MSE (normalised pose units, like the AE loss) and mean joint-position error (FK, unit-cube units).
 
@@ -864,7 +990,9 @@ def evaluate_transformer(tf: MotionTransformer, frozen: _Frozen, stream: ShardSt
     sums: dict[str, list[float]] = {}
 
     def add(name: str, pred_n: torch.Tensor, truth_n: torch.Tensor, rec: SeqRecord, t0: int) -> None:
-        se, n = _pose_sq_err(pred_n[t0:], truth_n[t0:], torch.ones(pred_n[t0:].shape[:-1], dtype=torch.bool, device=pred_n.device))
+        se, n = _pose_sq_err(
+            pred_n[t0:], truth_n[t0:], torch.ones(pred_n[t0:].shape[:-1], dtype=torch.bool, device=pred_n.device)
+        )
         x = positions_from_poses(frozen.raw(pred_n[t0:]), rec.parents)
         truth = torch.as_tensor(rec.positions[t0 : pred_n.shape[0]], device=x.device)
         acc = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
@@ -879,15 +1007,21 @@ def evaluate_transformer(tf: MotionTransformer, frozen: _Frozen, stream: ShardSt
 
     def extrapolated(seq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Hold frame ``context`` / extrapolate its velocity over all later frames."""
-        k = (torch.arange(seq.shape[0], device=seq.device, dtype=seq.dtype).clamp(min=context - 1) - (context - 1)).view(-1, *[1] * (seq.dim() - 1))
+        k = (
+            torch.arange(seq.shape[0], device=seq.device, dtype=seq.dtype).clamp(min=context - 1) - (context - 1)
+        ).view(-1, *[1] * (seq.dim() - 1))
         last, vel = seq[context - 1], seq[context - 1] - seq[context - 2]
         return last.expand_as(seq), last + k * vel
 
     for rec in stream.sequences():
         T = min(rec.frames, tf.config.block_size)
-        if T < max(context + 1, 3):
+        if max(context + 1, 3) > T:
             continue
-        batch = collate([SeqRecord(rec.id, rec.prompt, rec.poses[:T], rec.positions[:T], rec.parents)]).trimmed().to(frozen.device)
+        batch = (
+            collate([SeqRecord(rec.id, rec.prompt, rec.poses[:T], rec.positions[:T], rec.parents)])
+            .trimmed()
+            .to(frozen.device)
+        )
         pn, code, m = frozen.inputs(batch)
         z = frozen.latents(pn, code, m)  # (1, T, D)
         text = text_encoder.encode([rec.prompt]).to(frozen.device)
@@ -915,10 +1049,17 @@ def evaluate_transformer(tf: MotionTransformer, frozen: _Frozen, stream: ShardSt
         add("raw_rollout_const_velocity", p_ext, truth, rec, context)
 
     names = {
-        "model": "val_pose_error", "repeat_last": "repeat_last_val_pose_error", "const_velocity": "const_velocity_val_pose_error",
-        "ae_floor": "ae_floor_val_pose_error", "raw_repeat_last": "raw_repeat_last_val_pose_error", "raw_const_velocity": "raw_const_velocity_val_pose_error",
-        "rollout_model": "rollout_val_pose_error", "rollout_hold": "rollout_repeat_last_val_pose_error", "rollout_const_velocity": "rollout_const_velocity_val_pose_error",
-        "raw_rollout_hold": "raw_rollout_repeat_last_val_pose_error", "raw_rollout_const_velocity": "raw_rollout_const_velocity_val_pose_error",
+        "model": "val_pose_error",
+        "repeat_last": "repeat_last_val_pose_error",
+        "const_velocity": "const_velocity_val_pose_error",
+        "ae_floor": "ae_floor_val_pose_error",
+        "raw_repeat_last": "raw_repeat_last_val_pose_error",
+        "raw_const_velocity": "raw_const_velocity_val_pose_error",
+        "rollout_model": "rollout_val_pose_error",
+        "rollout_hold": "rollout_repeat_last_val_pose_error",
+        "rollout_const_velocity": "rollout_const_velocity_val_pose_error",
+        "raw_rollout_hold": "raw_rollout_repeat_last_val_pose_error",
+        "raw_rollout_const_velocity": "raw_rollout_const_velocity_val_pose_error",
     }
     out: dict[str, float] = {}
     for key, name in names.items():
@@ -929,12 +1070,17 @@ def evaluate_transformer(tf: MotionTransformer, frozen: _Frozen, stream: ShardSt
 
 
 @torch.no_grad()
-def policy_sigma(tf: MotionTransformer, frozen: _Frozen, stream: ShardStream, text_encoder, batch_size: int = 16) -> float:
+def policy_sigma(
+    tf: MotionTransformer, frozen: _Frozen, stream: ShardStream, text_encoder, batch_size: int = 16
+) -> float:
     """RMS one-step latent residual on the training split: the MLE of a shared Gaussian std."""
     tf.eval()
     se, n = 0.0, 0
     for recs in stream.batches(batch_size):
-        chunk = [SeqRecord(r.id, r.prompt, r.poses[: tf.config.block_size], r.positions[: tf.config.block_size], r.parents) for r in recs]
+        chunk = [
+            SeqRecord(r.id, r.prompt, r.poses[: tf.config.block_size], r.positions[: tf.config.block_size], r.parents)
+            for r in recs
+        ]
         batch = collate(chunk).trimmed().to(frozen.device)
         pn, code, m = frozen.inputs(batch)
         z = frozen.latents(pn, code, m)
@@ -952,7 +1098,16 @@ def _ae_from_checkpoint(ae_ckpt: str | os.PathLike[str]) -> tuple[dict, Skeleton
     return state, build_ae(state), PoseStats.from_state(state["stats"])
 
 
-def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os.PathLike[str], config: TransformerTrainConfig = TransformerTrainConfig(), device: str = "auto", resume: bool = True, stop_after: int | None = None, log: Log = print) -> dict:
+def train_transformer(
+    shards,
+    ae_ckpt: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: TransformerTrainConfig = TransformerTrainConfig(),
+    device: str = "auto",
+    resume: bool = True,
+    stop_after: int | None = None,
+    log: Log = print,
+) -> dict:
     """Train the latent transformer with l1 L_feat + l2 L_recon against the frozen AE."""
     files = shard_files(shards) if not isinstance(shards, list) else shards
     fingerprint = shards_fingerprint(files)
@@ -988,10 +1143,23 @@ def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os
 
     def payload(step: int, sigma: float | None = None) -> dict:
         return {
-            "model": tf.state_dict(), "optimizer": optim.state_dict(), "config": _plain(config), "step": step, "history": history,
-            "stats": stats.to_state(), "latent_mean": lat_mean, "latent_std": lat_std, "sigma": sigma,
-            "ae_model": ae.state_dict(), "ae_config": _plain(ae.config), "ae_key": ae_state["key"], "text_encoder_id": text_encoder.name,
-            "key": key, "fingerprint": fingerprint, "code_version": CODE_VERSION, "done": False,
+            "model": tf.state_dict(),
+            "optimizer": optim.state_dict(),
+            "config": _plain(config),
+            "step": step,
+            "history": history,
+            "stats": stats.to_state(),
+            "latent_mean": lat_mean,
+            "latent_std": lat_std,
+            "sigma": sigma,
+            "ae_model": ae.state_dict(),
+            "ae_config": _plain(ae.config),
+            "ae_key": ae_state["key"],
+            "text_encoder_id": text_encoder.name,
+            "key": key,
+            "fingerprint": fingerprint,
+            "code_version": CODE_VERSION,
+            "done": False,
         }
 
     crop = min(config.crop, config.model.block_size)
@@ -1018,11 +1186,28 @@ def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os
         gnorm = optim.step(loss, lr)
         n_steps += 1
         if step % config.log_every == 0 or step == config.steps:
-            history.append({"step": step, "loss": float(loss.detach()), "feat": float(l_feat.detach()), "recon": float(l_recon.detach()), "lr": lr, "grad_norm": gnorm})
+            history.append(
+                {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "feat": float(l_feat.detach()),
+                    "recon": float(l_recon.detach()),
+                    "lr": lr,
+                    "grad_norm": gnorm,
+                }
+            )
         if step % config.eval_every == 0 and step != config.steps:
             ev = evaluate_transformer(tf, frozen, val, text_encoder)
-            history.append({"step": step, "val_pose_error": ev["val_pose_error"], "rollout_val_pose_error": ev["rollout_val_pose_error"]})
-            log(f"transformer step {step}: loss {float(loss.detach()):.5f} val {ev['val_pose_error']:.5f} rollout {ev['rollout_val_pose_error']:.5f}")
+            history.append(
+                {
+                    "step": step,
+                    "val_pose_error": ev["val_pose_error"],
+                    "rollout_val_pose_error": ev["rollout_val_pose_error"],
+                }
+            )
+            log(
+                f"transformer step {step}: loss {float(loss.detach()):.5f} val {ev['val_pose_error']:.5f} rollout {ev['rollout_val_pose_error']:.5f}"
+            )
         if stop_after is not None and step >= stop_after:
             return {"stopped_at": step, "checkpoint": str(ckpt)}
         if step % config.ckpt_every == 0:
@@ -1030,10 +1215,31 @@ def train_transformer(shards, ae_ckpt: str | os.PathLike[str], out_dir: str | os
     seconds = time.perf_counter() - t0
     figures = evaluate_transformer(tf, frozen, val, text_encoder)
     sigma = policy_sigma(tf, frozen, train, text_encoder)
-    history.append({"step": config.steps, "val_pose_error": figures["val_pose_error"], "rollout_val_pose_error": figures["rollout_val_pose_error"]})
-    figures.update(steps=config.steps, train_loss=next((r["loss"] for r in reversed(history) if "loss" in r), None), policy_sigma=sigma, steps_per_second=n_steps / seconds if seconds > 0 else None, text_encoder=text_encoder.name, device=str(dev))
-    files_out = write_metrics(folder, history, figures, "motion transformer", ("loss", "feat", "recon", "val_pose_error", "rollout_val_pose_error"))
-    log(f"transformer done: next-frame {figures['val_pose_error']:.5f} vs repeat-last {figures['repeat_last_val_pose_error']:.5f} / const-velocity {figures['const_velocity_val_pose_error']:.5f}")
+    history.append(
+        {
+            "step": config.steps,
+            "val_pose_error": figures["val_pose_error"],
+            "rollout_val_pose_error": figures["rollout_val_pose_error"],
+        }
+    )
+    figures.update(
+        steps=config.steps,
+        train_loss=next((r["loss"] for r in reversed(history) if "loss" in r), None),
+        policy_sigma=sigma,
+        steps_per_second=n_steps / seconds if seconds > 0 else None,
+        text_encoder=text_encoder.name,
+        device=str(dev),
+    )
+    files_out = write_metrics(
+        folder,
+        history,
+        figures,
+        "motion transformer",
+        ("loss", "feat", "recon", "val_pose_error", "rollout_val_pose_error"),
+    )
+    log(
+        f"transformer done: next-frame {figures['val_pose_error']:.5f} vs repeat-last {figures['repeat_last_val_pose_error']:.5f} / const-velocity {figures['const_velocity_val_pose_error']:.5f}"
+    )
     result = {"checkpoint": str(ckpt), "key": key, "metrics": figures, "files": files_out, "trained": True}
     return _finish(ckpt, payload(config.steps, sigma), result)
 
@@ -1079,7 +1285,11 @@ class _Condition:
 
     def __init__(self, rec: SeqRecord, frozen: _Frozen, text: torch.Tensor):
         self.rec = rec
-        batch = collate([SeqRecord(rec.id, rec.prompt, rec.poses[:1], rec.positions[:1], rec.parents)]).trimmed().to(frozen.device)
+        batch = (
+            collate([SeqRecord(rec.id, rec.prompt, rec.poses[:1], rec.positions[:1], rec.parents)])
+            .trimmed()
+            .to(frozen.device)
+        )
         pn, self.code, self.mask = frozen.inputs(batch)  # code (1, 1, J, E), mask (1, 1, J)
         self.z1 = frozen.latents(pn, self.code, self.mask)[0]  # (1, D)
         self.text = text  # (C,)
@@ -1095,7 +1305,9 @@ def _rewards_of(frozen: _Frozen, cond: _Condition, z: torch.Tensor, config: Rewa
     return motion_rewards(x, cond.rec.parents, config)
 
 
-def _sample_groups(policy: MotionTransformer, conds: list[_Condition], k: int, horizon: int, sigma: float, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _sample_groups(
+    policy: MotionTransformer, conds: list[_Condition], k: int, horizon: int, sigma: float, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """-> text (G*K, C), latents (G*K, 1 + horizon, D), sampling means (G*K, horizon, D)."""
     text = torch.stack([c.text for c in conds]).repeat_interleave(k, 0)
     z1 = torch.stack([c.z1 for c in conds]).repeat_interleave(k, 0)  # (G*K, 1, D)
@@ -1104,7 +1316,15 @@ def _sample_groups(policy: MotionTransformer, conds: list[_Condition], k: int, h
 
 
 @torch.no_grad()
-def evaluate_policy(policy: MotionTransformer, ref: MotionTransformer | None, frozen: _Frozen, conds: list[_Condition], config: GRPOTrainConfig, sigma: float, seed: int) -> dict:
+def evaluate_policy(
+    policy: MotionTransformer,
+    ref: MotionTransformer | None,
+    frozen: _Frozen,
+    conds: list[_Condition],
+    config: GRPOTrainConfig,
+    sigma: float,
+    seed: int,
+) -> dict:
     """Mean rewards (total and each term) over ``eval_samples`` samples per condition, with fixed
     seeds (the same noise for every policy evaluated), the greedy rollout's total reward, and the KL
     to ``ref`` along the policy's own samples (per sequence, summed over steps)."""
@@ -1139,7 +1359,16 @@ def _ground_truth_rewards(conds: list[_Condition], config: GRPOTrainConfig) -> d
     return {f"gt_reward_{k}" if k != "total" else "gt_reward": v / max(len(conds), 1) for k, v in acc.items()}
 
 
-def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | os.PathLike[str], config: GRPOTrainConfig = GRPOTrainConfig(), device: str = "auto", resume: bool = True, stop_after: int | None = None, log: Log = print) -> dict:
+def train_grpo(
+    shards,
+    transformer_ckpt: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: GRPOTrainConfig = GRPOTrainConfig(),
+    device: str = "auto",
+    resume: bool = True,
+    stop_after: int | None = None,
+    log: Log = print,
+) -> dict:
     """Fine-tune the transformer with Motion-GRPO against a frozen copy of itself."""
     files = shard_files(shards) if not isinstance(shards, list) else shards
     fingerprint = shards_fingerprint(files)
@@ -1147,7 +1376,9 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
     if not tf_state.get("done"):
         raise RuntimeError(f"{transformer_ckpt}: the transformer stage has not finished")
     if config.horizon + 1 > tf_state["config"]["model"]["block_size"]:
-        raise ValueError("GRPO horizon + 1 must fit the transformer's block_size (log-probs use one teacher-forced pass)")
+        raise ValueError(
+            "GRPO horizon + 1 must fit the transformer's block_size (log-probs use one teacher-forced pass)"
+        )
     if config.grpo.ppo_epochs > 1 and config.grpo.clip_eps is None:
         raise ValueError("ppo_epochs > 1 reuses samples off-policy: set clip_eps")
     ckpt = Path(out_dir) / STAGE_CHECKPOINTS["grpo"]
@@ -1161,7 +1392,9 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
     _seed_all(config.seed)
     text_encoder = make_text_encoder(tf_state["config"]["text_encoder"], Path(out_dir) / "text_embeddings.npz")
     if text_encoder.name != tf_state["text_encoder_id"]:
-        raise RuntimeError(f"text encoder {text_encoder.name} differs from the one the transformer was trained with ({tf_state['text_encoder_id']})")
+        raise RuntimeError(
+            f"text encoder {text_encoder.name} differs from the one the transformer was trained with ({tf_state['text_encoder_id']})"
+        )
     frozen = _frozen_from_state(tf_state, dev)
     ref = _tf_from_state(tf_state).to(dev).eval()
     for p in ref.parameters():
@@ -1188,11 +1421,28 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
 
     def payload(step: int) -> dict:
         return {
-            "model": policy.state_dict(), "optimizer": optim.state_dict(), "config": {**_plain(config), "model": tf_state["config"]["model"], "text_encoder": tf_state["config"]["text_encoder"]},
-            "grpo_config": _plain(config), "step": step, "history": history, "before": before,
-            "stats": tf_state["stats"], "latent_mean": tf_state["latent_mean"], "latent_std": tf_state["latent_std"], "sigma": tf_state["sigma"],
-            "ae_model": tf_state["ae_model"], "ae_config": tf_state["ae_config"], "text_encoder_id": tf_state["text_encoder_id"],
-            "key": key, "fingerprint": fingerprint, "code_version": CODE_VERSION, "done": False,
+            "model": policy.state_dict(),
+            "optimizer": optim.state_dict(),
+            "config": {
+                **_plain(config),
+                "model": tf_state["config"]["model"],
+                "text_encoder": tf_state["config"]["text_encoder"],
+            },
+            "grpo_config": _plain(config),
+            "step": step,
+            "history": history,
+            "before": before,
+            "stats": tf_state["stats"],
+            "latent_mean": tf_state["latent_mean"],
+            "latent_std": tf_state["latent_std"],
+            "sigma": tf_state["sigma"],
+            "ae_model": tf_state["ae_model"],
+            "ae_config": tf_state["ae_config"],
+            "text_encoder_id": tf_state["text_encoder_id"],
+            "key": key,
+            "fingerprint": fingerprint,
+            "code_version": CODE_VERSION,
+            "done": False,
         }
 
     t0, n_steps = time.perf_counter(), 0
@@ -1221,7 +1471,14 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
             gnorm = optim.step(loss, lr)
         n_steps += 1
         if step % config.log_every == 0 or step == config.steps:
-            row = {"step": step, "loss": float(loss.detach()), "reward": float(total.mean()), "kl": float(kl.detach().mean()), "lr": lr, "grad_norm": gnorm}
+            row = {
+                "step": step,
+                "loss": float(loss.detach()),
+                "reward": float(total.mean()),
+                "kl": float(kl.detach().mean()),
+                "lr": lr,
+                "grad_norm": gnorm,
+            }
             for name in ("smooth", "dyn", "bone"):
                 row[f"reward_{name}"] = float(torch.stack([r[name] for r in rewards]).mean())
             history.append(row)
@@ -1232,14 +1489,37 @@ def train_grpo(shards, transformer_ckpt: str | os.PathLike[str], out_dir: str | 
             save_checkpoint(ckpt, payload(step))
     seconds = time.perf_counter() - t0
     after = evaluate_policy(policy, ref, frozen, val_conds, config, sigma, seed=config.seed + 1)
-    figures = {"reward_before": before["reward"], "reward_after": after["reward"], "kl": after["kl"], "kl_per_step": after["kl_per_step"]}
+    figures = {
+        "reward_before": before["reward"],
+        "reward_after": after["reward"],
+        "kl": after["kl"],
+        "kl_per_step": after["kl_per_step"],
+    }
     for name in ("smooth", "dyn", "dyn_raw", "bone", "bone_raw"):
         figures[f"{name}_before"], figures[f"{name}_after"] = before[f"reward_{name}"], after[f"reward_{name}"]
-    figures.update(greedy_reward_before=before["greedy_reward"], greedy_reward_after=after["greedy_reward"], **_ground_truth_rewards(val_conds, config))
-    figures.update(policy_sigma=sigma, steps=config.steps, steps_per_second=n_steps / seconds if seconds > 0 else None, val_conditions=len(val_conds), device=str(dev))
+    figures.update(
+        greedy_reward_before=before["greedy_reward"],
+        greedy_reward_after=after["greedy_reward"],
+        **_ground_truth_rewards(val_conds, config),
+    )
+    figures.update(
+        policy_sigma=sigma,
+        steps=config.steps,
+        steps_per_second=n_steps / seconds if seconds > 0 else None,
+        val_conditions=len(val_conds),
+        device=str(dev),
+    )
     history.append({"step": config.steps, "val_reward": after["reward"], "val_kl": after["kl"]})
-    files_out = write_metrics(folder, history, figures, "Motion-GRPO (reward, kl: training batches; val_*: held-out)", ("reward", "val_reward", "kl", "val_kl"))
-    log(f"grpo done: val reward {figures['reward_before']:.5f} -> {figures['reward_after']:.5f}, kl {figures['kl']:.3f}")
+    files_out = write_metrics(
+        folder,
+        history,
+        figures,
+        "Motion-GRPO (reward, kl: training batches; val_*: held-out)",
+        ("reward", "val_reward", "kl", "val_kl"),
+    )
+    log(
+        f"grpo done: val reward {figures['reward_before']:.5f} -> {figures['reward_after']:.5f}, kl {figures['kl']:.3f}"
+    )
     result = {"checkpoint": str(ckpt), "key": key, "metrics": figures, "files": files_out, "trained": True}
     return _finish(ckpt, payload(config.steps), result)
 
@@ -1269,14 +1549,36 @@ class MotionGenerator:
         self.sigma = float(state["sigma"])
         self.text_encoder = make_text_encoder(state["config"]["text_encoder"])
 
-    def generate(self, first_pose: np.ndarray, parents: np.ndarray, prompt: str, frames: int, temperature: float = 0.0, seed: int = 0, samples: int = 1) -> np.ndarray:
+    def generate(
+        self,
+        first_pose: np.ndarray,
+        parents: np.ndarray,
+        prompt: str,
+        frames: int,
+        temperature: float = 0.0,
+        seed: int = 0,
+        samples: int = 1,
+    ) -> np.ndarray:
         """(J, 6) raw P_1 + prompt -> (samples, frames, J, 6) raw poses (frame 1 = P_1)."""
         parents = np.asarray(parents, dtype=np.int64)
         text = self.text_encoder.encode([prompt])[0]
         f = self.frozen
         poses = generate_motion(
-            self.model, f.ae, text, torch.as_tensor(first_pose, dtype=torch.float32), torch.as_tensor(parents), torch.as_tensor(joint_depths(parents)), frames,
-            f.mean, f.std, f.latent_mean, f.latent_std, temperature=temperature, sigma=self.sigma, seed=seed, samples=samples,
+            self.model,
+            f.ae,
+            text,
+            torch.as_tensor(first_pose, dtype=torch.float32),
+            torch.as_tensor(parents),
+            torch.as_tensor(joint_depths(parents)),
+            frames,
+            f.mean,
+            f.std,
+            f.latent_mean,
+            f.latent_std,
+            temperature=temperature,
+            sigma=self.sigma,
+            seed=seed,
+            samples=samples,
         )
         return poses.cpu().numpy()
 
@@ -1286,7 +1588,14 @@ class MotionGenerator:
 # ==============================================================================================
 
 
-def bench_training(shards=None, steps: dict[str, int] | None = None, threads: int = 2, device: str = "cpu", text_encoder: str = "hash", log: Log = print) -> dict:
+def bench_training(
+    shards=None,
+    steps: dict[str, int] | None = None,
+    threads: int = 2,
+    device: str = "cpu",
+    text_encoder: str = "hash",
+    log: Log = print,
+) -> dict:
     """Training steps per second of each stage with the default model sizes (prints the figures).
 
     Without ``shards`` it builds zoo shards (20 creatures) in a temporary folder. Evaluation is
@@ -1303,8 +1612,17 @@ def bench_training(shards=None, steps: dict[str, int] | None = None, threads: in
             out = Path(tmp) / "bench"
             quiet: Log = lambda _msg: None  # noqa: E731
             ae = train_ae(shards, out, replace_steps(AETrainConfig(), steps["ae"]), device=device, log=quiet)
-            tf = train_transformer(shards, ae["checkpoint"], out, replace_steps(TransformerTrainConfig(text_encoder=text_encoder), steps["transformer"]), device=device, log=quiet)
-            gr = train_grpo(shards, tf["checkpoint"], out, replace_steps(GRPOTrainConfig(), steps["grpo"]), device=device, log=quiet)
+            tf = train_transformer(
+                shards,
+                ae["checkpoint"],
+                out,
+                replace_steps(TransformerTrainConfig(text_encoder=text_encoder), steps["transformer"]),
+                device=device,
+                log=quiet,
+            )
+            gr = train_grpo(
+                shards, tf["checkpoint"], out, replace_steps(GRPOTrainConfig(), steps["grpo"]), device=device, log=quiet
+            )
     finally:
         torch.set_num_threads(previous)
     figures = {

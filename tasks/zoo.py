@@ -37,8 +37,8 @@ from ..data_schemas.motion import SkeletonMotion
 from ..data_schemas.rig import Rig
 from ..models.transforms import axis_rotation, compose_trs
 from .export.bvh_writer import bvh_text, depth_first_order
-from .ingest.sources import truebones_prompt
 from .export.gltf_writer import build_skinned_glb
+from .ingest.sources import truebones_prompt
 
 KINDS = ("quadruped", "biped", "bird", "fish", "snake")
 FPS = 30.0
@@ -116,9 +116,27 @@ class Preset:
 PRESETS: dict[str, tuple[Preset, ...]] = {
     "quadruped": (
         Preset("Dog", "quadruped", 1.0, 34),
-        Preset("Horse", "quadruped", 2.1, 44, {"legs": 1.35, "neck": 1.7, "head": 1.15, "tail": 0.9, "girth": 0.95, "ears": 0.8}),
-        Preset("Cat", "quadruped", 0.55, 40, {"legs": 0.85, "neck": 0.7, "head": 0.8, "tail": 1.5, "girth": 0.85, "ears": 1.3}),
-        Preset("Bear", "quadruped", 1.9, 30, {"legs": 0.8, "neck": 0.7, "head": 1.05, "tail": 0.2, "girth": 1.5, "ears": 0.7}),
+        Preset(
+            "Horse",
+            "quadruped",
+            2.1,
+            44,
+            {"legs": 1.35, "neck": 1.7, "head": 1.15, "tail": 0.9, "girth": 0.95, "ears": 0.8},
+        ),
+        Preset(
+            "Cat",
+            "quadruped",
+            0.55,
+            40,
+            {"legs": 0.85, "neck": 0.7, "head": 0.8, "tail": 1.5, "girth": 0.85, "ears": 1.3},
+        ),
+        Preset(
+            "Bear",
+            "quadruped",
+            1.9,
+            30,
+            {"legs": 0.8, "neck": 0.7, "head": 1.05, "tail": 0.2, "girth": 1.5, "ears": 0.7},
+        ),
     ),
     "biped": (
         Preset("Human", "biped", 1.0, 28),
@@ -273,7 +291,9 @@ def _catmull_rom(points: np.ndarray, s: np.ndarray) -> np.ndarray:
     i = np.clip(np.floor(s).astype(np.int64), 0, len(points) - 2)
     u = (s - i)[:, None]
     p0, p1, p2, p3 = p[i], p[i + 1], p[i + 2], p[i + 3]
-    return 0.5 * ((2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3)
+    return 0.5 * (
+        (2 * p1) + (-p0 + p2) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * u**3
+    )
 
 
 def _sweep(part: _Part, body_rings: int, around: int, cap_rings: int) -> tuple[np.ndarray, np.ndarray]:
@@ -371,7 +391,13 @@ def _segment_distances(points: np.ndarray, starts: np.ndarray, ends: np.ndarray)
     return np.sqrt(np.maximum(sq, 0.0))
 
 
-def skin_weights(vertices: np.ndarray, segments: list[tuple[int, np.ndarray, np.ndarray]], scale: float, k: int = 4, power: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+def skin_weights(
+    vertices: np.ndarray,
+    segments: list[tuple[int, np.ndarray, np.ndarray]],
+    scale: float,
+    k: int = 4,
+    power: float = 6.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Smooth LBS weights from the distance to bone segments.
 
     Parameters
@@ -411,7 +437,9 @@ def skin_weights(vertices: np.ndarray, segments: list[tuple[int, np.ndarray, np.
     return idx.astype(np.int32), w.astype(np.float32)
 
 
-def _build_mesh(parts: list[_Part], vertices: int, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _build_mesh(
+    parts: list[_Part], vertices: int, scale: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Tessellate and skin all parts into one mesh of about ``vertices`` vertices."""
     areas = np.array([p.area() for p in parts])
 
@@ -484,7 +512,12 @@ def _mirror(p: Sequence[float], side: float) -> np.ndarray:
 def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale
     jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731 - per-proportion jitter
-    legs, neck_l, head_l, tail_l = 0.52 * preset.get("legs") * jit(), 0.26 * preset.get("neck") * jit(), 0.24 * preset.get("head") * jit(), 0.45 * preset.get("tail") * jit()
+    legs, neck_l, head_l, tail_l = (
+        0.52 * preset.get("legs") * jit(),
+        0.26 * preset.get("neck") * jit(),
+        0.24 * preset.get("head") * jit(),
+        0.45 * preset.get("tail") * jit(),
+    )
     girth, body_l, ears_l = 0.13 * preset.get("girth") * jit(), 0.62 * jit(), 0.08 * preset.get("ears")
     ears = joints >= 26
     jaw = joints >= 27
@@ -509,13 +542,28 @@ def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> t
     if jaw:
         jaw_j = sk.add("jaw", head_j, head + np.array([0, -0.25, 0.2]) * head_l * s)
         sk.tip(jaw_j, head + np.array([0, -0.42, 0.85]) * head_l * s)
-        parts.append(_Part([sk.pos(jaw_j), sk.tips[jaw_j]], [[0.1 * head_l * s, 0.14 * head_l * s], [0.05 * head_l * s, 0.08 * head_l * s]], _Y, sk.segments([jaw_j])))
+        parts.append(
+            _Part(
+                [sk.pos(jaw_j), sk.tips[jaw_j]],
+                [[0.1 * head_l * s, 0.14 * head_l * s], [0.05 * head_l * s, 0.08 * head_l * s]],
+                _Y,
+                sk.segments([jaw_j]),
+            )
+        )
     if ears:
         for side, label in ((1.0, "left"), (-1.0, "right")):
             base = head + _mirror((0.13 * head_l, 0.22 * head_l, 0.05 * head_l), side) * s
             ear = sk.add(f"ear_{label}", head_j, base)
             tip = sk.tip(ear, base + _mirror((0.25 * ears_l, 1.0 * ears_l, -0.2 * ears_l), side) * s)
-            parts.append(_Part([base, tip], [[0.02 * s, 0.3 * ears_l * s], [0.01 * s, 0.12 * ears_l * s]], _Z, sk.segments([ear]), cap=(0.8, 1.0)))
+            parts.append(
+                _Part(
+                    [base, tip],
+                    [[0.02 * s, 0.3 * ears_l * s], [0.01 * s, 0.12 * ears_l * s]],
+                    _Z,
+                    sk.segments([ear]),
+                    cap=(0.8, 1.0),
+                )
+            )
     # Front legs hang from the chest, hind legs from the hips (zig-zag: elbow back, stifle forward).
     for side, label in ((1.0, "left"), (-1.0, "right")):
         for end, anchor, top in (("front", chest_j, chest), ("back", "hips", hips)):
@@ -533,7 +581,14 @@ def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> t
             radii = [r_top * 1.1, r_top, 0.6 * r_top, 0.38 * r_top, 0.34 * r_top, 0.32 * r_top]
             parts.append(_Part(pts, radii, _Z, sk.segments(leg)))
     tail_root = hips + np.array([0, 0.04, -0.08]) * s
-    tail_pts = _curve([tail_root, tail_root + np.array([0, 0.12, -0.5]) * tail_l * s, tail_root + np.array([0, -0.05, -1.0]) * tail_l * s], n_tail + 1)
+    tail_pts = _curve(
+        [
+            tail_root,
+            tail_root + np.array([0, 0.12, -0.5]) * tail_l * s,
+            tail_root + np.array([0, -0.05, -1.0]) * tail_l * s,
+        ],
+        n_tail + 1,
+    )
     tail = sk.chain("tail", "hips", tail_pts[:-1])
     sk.tip(tail[-1], tail_pts[-1])
 
@@ -551,14 +606,27 @@ def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> t
     head_r = np.array([[0.34, 0.34], [0.27, 0.28], [0.12, 0.14]]) * head_l * s
     parts.append(_Part([skull, head + np.array([0, 0.0, 0.32]) * head_l * s, snout], head_r, _Y, sk.segments([head_j])))
     tail_pts_g = [sk.pos(j) for j in tail] + [sk.tips[tail[-1]]]
-    parts.append(_Part(tail_pts_g, np.linspace(0.28 * girth * s, 0.08 * girth * s, len(tail_pts_g)), _Y, sk.segments(tail), cap=(1.5, 1.5)))
+    parts.append(
+        _Part(
+            tail_pts_g,
+            np.linspace(0.28 * girth * s, 0.08 * girth * s, len(tail_pts_g)),
+            _Y,
+            sk.segments(tail),
+            cap=(1.5, 1.5),
+        )
+    )
     return sk, parts
 
 
 def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale
     jit = lambda: float(rng.uniform(0.95, 1.05))  # noqa: E731
-    legs, arms, girth, head_l = preset.get("legs") * jit(), preset.get("arms") * jit(), preset.get("girth") * jit(), preset.get("head") * jit()
+    legs, arms, girth, head_l = (
+        preset.get("legs") * jit(),
+        preset.get("arms") * jit(),
+        preset.get("girth") * jit(),
+        preset.get("head") * jit(),
+    )
     extra = joints - 22
     jaw = extra >= 1
     fingers = 5 if extra - jaw >= 30 else (2 if extra - jaw >= 12 else 0)
@@ -583,7 +651,11 @@ def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
     if jaw:
         jaw_j = sk.add("jaw", head_j, head + [0, 0.4 * hr, 0.15 * hr])
         sk.tip(jaw_j, head + [0, 0.2 * hr, 0.7 * hr])
-        parts.append(_Part([sk.pos(jaw_j), sk.tips[jaw_j]], [[0.4 * hr, 0.6 * hr], [0.3 * hr, 0.4 * hr]], _Z, sk.segments([jaw_j])))
+        parts.append(
+            _Part(
+                [sk.pos(jaw_j), sk.tips[jaw_j]], [[0.4 * hr, 0.6 * hr], [0.3 * hr, 0.4 * hr]], _Z, sk.segments([jaw_j])
+            )
+        )
     # Arms hang 12 degrees out from vertical: elbows then bend in the sagittal plane about the
     # parent's X axis, and the hands clear the thighs (each tube is skinned only to its own bones).
     down = math.radians(78)
@@ -596,11 +668,20 @@ def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
         arm = sk.chain(f"arm_{label}", chest_j, np.array([clav, shoulder, elbow, wrist]))
         hand_len = 0.19 * arms * s
         ra = 0.048 * girth * s
-        parts.append(_Part([shoulder - d * 0.03 * s, shoulder, elbow, wrist], [1.2 * ra, ra, 0.75 * ra, 0.55 * ra], _Y, sk.segments(arm)))
+        parts.append(
+            _Part(
+                [shoulder - d * 0.03 * s, shoulder, elbow, wrist],
+                [1.2 * ra, ra, 0.75 * ra, 0.55 * ra],
+                _Y,
+                sk.segments(arm),
+            )
+        )
         if fingers:
             knuckles = wrist + d * 0.45 * hand_len
             sk.tip(arm[-1], knuckles)
-            parts.append(_Part([wrist, knuckles], [[0.3 * ra, 0.9 * ra], [0.3 * ra, 0.85 * ra]], _Y, sk.segments([arm[-1]])))
+            parts.append(
+                _Part([wrist, knuckles], [[0.3 * ra, 0.9 * ra], [0.3 * ra, 0.85 * ra]], _Y, sk.segments([arm[-1]]))
+            )
             spread = np.linspace(-0.035, 0.035, 4) * s if fingers == 5 else np.array([0.0])
             for f in range(fingers):
                 if f == 0:  # thumb: from the wrist, forward and along the hand
@@ -614,10 +695,21 @@ def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
                 finger = sk.chain(f"finger_{label}_{f + 1}", arm[-1], pts, group=f"finger_{label}_{f + 1}")
                 sk.tip(finger[-1], base + direction * length)
                 fr = (0.2 if fingers == 5 else 0.45) * ra
-                parts.append(_Part([*pts, base + direction * length], [fr, 0.9 * fr, 0.8 * fr, 0.7 * fr], _Y, sk.segments(finger)))
+                parts.append(
+                    _Part(
+                        [*pts, base + direction * length], [fr, 0.9 * fr, 0.8 * fr, 0.7 * fr], _Y, sk.segments(finger)
+                    )
+                )
         else:
             sk.tip(arm[-1], wrist + d * hand_len)
-            parts.append(_Part([wrist, wrist + d * hand_len], [[0.3 * ra, 0.9 * ra], [0.25 * ra, 0.6 * ra]], _Y, sk.segments([arm[-1]])))
+            parts.append(
+                _Part(
+                    [wrist, wrist + d * hand_len],
+                    [[0.3 * ra, 0.9 * ra], [0.25 * ra, 0.6 * ra]],
+                    _Y,
+                    sk.segments([arm[-1]]),
+                )
+            )
     for side, label in ((1.0, "left"), (-1.0, "right")):
         top = hips + _mirror((0.1 * girth * s, -0.04 * s, 0.0), side)
         knee = np.array([top[0], 0.5 * leg_len + 0.05 * s, 0.015 * s])
@@ -626,22 +718,53 @@ def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
         leg = sk.chain(f"leg_{label}", "hips", np.array([top, knee, ankle, ball]))
         toe = sk.tip(leg[-1], ball + [0, 0, 0.07 * s])
         rl = 0.075 * girth * s
-        parts.append(_Part([top + [0, 0.05 * s, 0], top, knee, ankle], [1.05 * rl, rl, 0.65 * rl, 0.45 * rl], _Z, sk.segments(leg[:3]) + [(leg[2], ankle, ball)]))
-        parts.append(_Part([ankle + [0, -0.02 * s, -0.05 * s], ball, toe], [[0.4 * rl, 0.6 * rl], [0.3 * rl, 0.6 * rl], [0.22 * rl, 0.5 * rl]], _Y, [(leg[2], ankle, ball), (leg[3], ball, toe)]))
+        parts.append(
+            _Part(
+                [top + [0, 0.05 * s, 0], top, knee, ankle],
+                [1.05 * rl, rl, 0.65 * rl, 0.45 * rl],
+                _Z,
+                sk.segments(leg[:3]) + [(leg[2], ankle, ball)],
+            )
+        )
+        parts.append(
+            _Part(
+                [ankle + [0, -0.02 * s, -0.05 * s], ball, toe],
+                [[0.4 * rl, 0.6 * rl], [0.3 * rl, 0.6 * rl], [0.22 * rl, 0.5 * rl]],
+                _Y,
+                [(leg[2], ankle, ball), (leg[3], ball, toe)],
+            )
+        )
     pelvis = hips - [0, 0.1 * s, 0]
     torso_pts = [pelvis, hips, *[sk.pos(j) for j in spine], chest + [0, 0.05 * s, 0]]
     prof = np.interp(np.linspace(0, 1, len(torso_pts)), [0, 0.2, 0.5, 0.85, 1], [0.95, 1.0, 0.85, 1.05, 0.8])
     torso_r = np.stack([0.1 * girth * s * prof, 0.16 * girth * s * prof], 1)
-    parts.append(_Part(torso_pts, torso_r, _Z, sk.segments([sk.index("hips"), *spine], with_parent=False), cap=(0.7, 0.6)))
-    parts.append(_Part([neck_base - [0, 0.03 * s, 0], *[sk.pos(j) for j in neck], head], 0.05 * girth * s, _Z, sk.segments(neck)))
-    parts.append(_Part([head + [0, 0.1 * hr, -0.1 * hr], head + [0, 1.0 * hr, 0.1 * hr], crown], [[0.85 * hr, 0.8 * hr], [1.0 * hr, 0.9 * hr], [0.6 * hr, 0.55 * hr]], _Z, sk.segments([head_j])))
+    parts.append(
+        _Part(torso_pts, torso_r, _Z, sk.segments([sk.index("hips"), *spine], with_parent=False), cap=(0.7, 0.6))
+    )
+    parts.append(
+        _Part([neck_base - [0, 0.03 * s, 0], *[sk.pos(j) for j in neck], head], 0.05 * girth * s, _Z, sk.segments(neck))
+    )
+    parts.append(
+        _Part(
+            [head + [0, 0.1 * hr, -0.1 * hr], head + [0, 1.0 * hr, 0.1 * hr], crown],
+            [[0.85 * hr, 0.8 * hr], [1.0 * hr, 0.9 * hr], [0.6 * hr, 0.55 * hr]],
+            _Z,
+            sk.segments([head_j]),
+        )
+    )
     return sk, parts
 
 
 def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale * 0.35  # the reference crow is ~35 cm long
     jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731
-    wings, neck_l, legs, tail_l, girth = preset.get("wings") * jit(), preset.get("neck") * jit(), preset.get("legs") * jit(), preset.get("tail") * jit(), preset.get("girth") * jit()
+    wings, neck_l, legs, tail_l, girth = (
+        preset.get("wings") * jit(),
+        preset.get("neck") * jit(),
+        preset.get("legs") * jit(),
+        preset.get("tail") * jit(),
+        preset.get("girth") * jit(),
+    )
     n_spine, n_neck, n_tail = _allocate(joints - 19, (1, 1, 1), (0.2, 0.5, 0.3))
 
     sk = _Skeleton()
@@ -654,22 +777,49 @@ def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
     chest_j = spine[-1]
     neck_base = chest + [0, 0.04 * s, 0.05 * s]
     head = neck_base + np.array([0, 0.75, 0.45]) * 0.2 * neck_l * s
-    neck = sk.chain("neck", chest_j, _curve([neck_base, neck_base + np.array([0, 0.8, 0.2]) * 0.1 * neck_l * s, head], n_neck + 1)[:-1])
+    neck = sk.chain(
+        "neck",
+        chest_j,
+        _curve([neck_base, neck_base + np.array([0, 0.8, 0.2]) * 0.1 * neck_l * s, head], n_neck + 1)[:-1],
+    )
     head_j = sk.add("head", neck[-1], head)
     beak = sk.tip(head_j, head + [0, -0.02 * s, 0.2 * s])
     parts: list[_Part] = []
     hr = 0.06 * s * max(1.0, 0.8 + 0.2 * neck_l)
-    parts.append(_Part([head - [0, 0, 0.05 * s], head + [0, 0.005 * s, 0.03 * s]], [[hr, 0.9 * hr], [0.95 * hr, 0.85 * hr]], _Y, sk.segments([head_j])))
-    parts.append(_Part([head + [0, -0.01 * s, 0.05 * s], beak], [[0.35 * hr, 0.3 * hr], [0.05 * hr, 0.05 * hr]], _Y, sk.segments([head_j]), cap=(0.5, 0.5)))
+    parts.append(
+        _Part(
+            [head - [0, 0, 0.05 * s], head + [0, 0.005 * s, 0.03 * s]],
+            [[hr, 0.9 * hr], [0.95 * hr, 0.85 * hr]],
+            _Y,
+            sk.segments([head_j]),
+        )
+    )
+    parts.append(
+        _Part(
+            [head + [0, -0.01 * s, 0.05 * s], beak],
+            [[0.35 * hr, 0.3 * hr], [0.05 * hr, 0.05 * hr]],
+            _Y,
+            sk.segments([head_j]),
+            cap=(0.5, 0.5),
+        )
+    )
     # Wings spread sideways, slightly swept back; flat sections (thin in Y, long chord in Z).
     span = 0.55 * wings * s
     for side, label in ((1.0, "left"), (-1.0, "right")):
         shoulder = chest + _mirror((0.07 * girth * s, 0.03 * s, -0.02 * s), side)
-        pts = shoulder + np.array([_mirror((x, 0.02 * x / span * s, -0.25 * x), side) for x in (0.0, 0.3 * span, 0.6 * span, 0.85 * span)])
+        pts = shoulder + np.array(
+            [_mirror((x, 0.02 * x / span * s, -0.25 * x), side) for x in (0.0, 0.3 * span, 0.6 * span, 0.85 * span)]
+        )
         wing = sk.chain(f"wing_{label}", chest_j, pts)
         tip = sk.tip(wing[-1], shoulder + _mirror((1.15 * span, 0.0, -0.45 * span), side))
         chord = 0.22 * wings * s
-        radii = [[0.03 * s, 0.5 * chord], [0.025 * s, 0.55 * chord], [0.02 * s, 0.5 * chord], [0.012 * s, 0.38 * chord], [0.006 * s, 0.15 * chord]]
+        radii = [
+            [0.03 * s, 0.5 * chord],
+            [0.025 * s, 0.55 * chord],
+            [0.02 * s, 0.5 * chord],
+            [0.012 * s, 0.38 * chord],
+            [0.006 * s, 0.15 * chord],
+        ]
         parts.append(_Part([*pts, tip], radii, _Y, sk.segments(wing), cap=(0.3, 1.0)))
         # Legs: thigh forward-down, shin back-down, tarsus down, toes forward.
         top = hips + _mirror((0.06 * girth * s, -0.05 * s, 0.08 * s), side)
@@ -679,28 +829,54 @@ def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
         leg = sk.chain(f"leg_{label}", "hips", np.array([top, knee, ankle, foot]))
         toe = sk.tip(leg[-1], foot + [0, -0.01 * s, 0.12 * s])
         rl = 0.035 * s
-        parts.append(_Part([top + [0, 0.03 * s, 0], top, knee], [1.6 * rl, 1.4 * rl, 0.8 * rl], _Z, sk.segments(leg[:2])))
-        parts.append(_Part([knee, ankle, foot, toe], [0.45 * rl, 0.35 * rl, 0.3 * rl, 0.2 * rl], _Z, sk.segments(leg[1:])))
+        parts.append(
+            _Part([top + [0, 0.03 * s, 0], top, knee], [1.6 * rl, 1.4 * rl, 0.8 * rl], _Z, sk.segments(leg[:2]))
+        )
+        parts.append(
+            _Part([knee, ankle, foot, toe], [0.45 * rl, 0.35 * rl, 0.3 * rl, 0.2 * rl], _Z, sk.segments(leg[1:]))
+        )
     tail_root = hips + [0, 0.02 * s, -0.08 * s]
     tail_end = tail_root + np.array([0, -0.04, -0.42]) * tail_l * s
     tail_pts = _line(tail_root, tail_end, n_tail + 1, include_end=True)
     tail = sk.chain("tail", "hips", tail_pts[:-1])
     sk.tip(tail[-1], tail_end)
     tw = 0.09 * s * max(1.0, tail_l)
-    parts.append(_Part(tail_pts, np.stack([np.full(n_tail + 1, 0.015 * s), np.linspace(0.5 * tw, tw, n_tail + 1)], 1), _Y, sk.segments(tail), cap=(0.6, 0.6)))
+    parts.append(
+        _Part(
+            tail_pts,
+            np.stack([np.full(n_tail + 1, 0.015 * s), np.linspace(0.5 * tw, tw, n_tail + 1)], 1),
+            _Y,
+            sk.segments(tail),
+            cap=(0.6, 0.6),
+        )
+    )
     body_pts = [hips - [0, 0.01 * s, 0.12 * s], hips, *[sk.pos(j) for j in spine], chest + [0, 0.0, 0.08 * s]]
     prof = np.interp(np.linspace(0, 1, len(body_pts)), [0, 0.3, 0.75, 1], [0.55, 0.85, 1.0, 0.7])
     body_r = np.stack([0.13 * girth * s * prof, 0.12 * girth * s * prof], 1)
     parts.append(_Part(body_pts, body_r, _Y, sk.segments([sk.index("hips"), *spine], with_parent=False)))
-    neck_r = np.linspace(0.07 * girth * s, 0.6 * hr, len(neck) + 2) * (1.0 if neck_l < 1.5 else np.linspace(1.0, 0.6, len(neck) + 2))
-    parts.append(_Part([chest, *[sk.pos(j) for j in neck], head], neck_r, _Y, sk.segments(neck) + [(neck[-1], sk.pos(neck[-1]), head)]))
+    neck_r = np.linspace(0.07 * girth * s, 0.6 * hr, len(neck) + 2) * (
+        1.0 if neck_l < 1.5 else np.linspace(1.0, 0.6, len(neck) + 2)
+    )
+    parts.append(
+        _Part(
+            [chest, *[sk.pos(j) for j in neck], head],
+            neck_r,
+            _Y,
+            sk.segments(neck) + [(neck[-1], sk.pos(neck[-1]), head)],
+        )
+    )
     return sk, parts
 
 
 def _build_fish(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale * 0.5  # the reference trout is ~50 cm long
     jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731
-    height, width, fins, tail_f = 0.2 * preset.get("height") * jit(), 0.12 * preset.get("width") * jit(), preset.get("fins") * jit(), preset.get("tail") * jit()
+    height, width, fins, tail_f = (
+        0.2 * preset.get("height") * jit(),
+        0.12 * preset.get("width") * jit(),
+        preset.get("fins") * jit(),
+        preset.get("tail") * jit(),
+    )
     lobes = joints >= 12
     jaw = joints >= 13
     pelvic = joints >= 15
@@ -724,14 +900,31 @@ def _build_fish(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
         for label, up in (("top", 1.0), ("bottom", -1.0)):
             lobe = sk.add(f"tail_fin_{label}", fin_j, sk.pos(fin_j) + [0, 0.02 * up * s, -0.02 * s])
             tip = sk.tip(lobe, sk.pos(fin_j) + [0, 0.75 * up * fin_len, -fin_len])
-            parts.append(_Part([sk.pos(fin_j), sk.pos(lobe), tip], [[0.02 * s, 0.008 * s], [0.035 * s, 0.007 * s], [0.01 * s, 0.003 * s]], _Z, sk.segments([lobe]), cap=(0.5, 1.0)))
+            parts.append(
+                _Part(
+                    [sk.pos(fin_j), sk.pos(lobe), tip],
+                    [[0.02 * s, 0.008 * s], [0.035 * s, 0.007 * s], [0.01 * s, 0.003 * s]],
+                    _Z,
+                    sk.segments([lobe]),
+                    cap=(0.5, 1.0),
+                )
+            )
     else:
         tip = sk.tip(fin_j, sk.pos(fin_j) - [0, 0, fin_len])
-        parts.append(_Part([sk.pos(fin_j), tip], [[0.04 * s, 0.008 * s], [0.1 * s, 0.004 * s]], _X, sk.segments([fin_j])))
+        parts.append(
+            _Part([sk.pos(fin_j), tip], [[0.04 * s, 0.008 * s], [0.1 * s, 0.004 * s]], _X, sk.segments([fin_j]))
+        )
     if jaw:
         jaw_j = sk.add("jaw", head_j, head + [0, -0.04 * s, 0.03 * s])
         sk.tip(jaw_j, head + [0, -0.045 * s, 0.17 * s])
-        parts.append(_Part([sk.pos(jaw_j), sk.tips[jaw_j]], [[0.025 * s, 0.045 * s], [0.01 * s, 0.02 * s]], _Y, sk.segments([jaw_j])))
+        parts.append(
+            _Part(
+                [sk.pos(jaw_j), sk.tips[jaw_j]],
+                [[0.025 * s, 0.045 * s], [0.01 * s, 0.02 * s]],
+                _Y,
+                sk.segments([jaw_j]),
+            )
+        )
     fin_specs = [("pectoral_fin", head + [0, -0.06 * s, -0.06 * s], (0.5, -0.35, -0.8), 0.11)]
     if pelvic:
         fin_specs.append(("pelvic_fin", hips + [0, -0.08 * s, -0.1 * s], (0.35, -0.5, -0.8), 0.07))
@@ -741,11 +934,26 @@ def _build_fish(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
             fin = sk.add(f"{prefix}_{label}", head_j if prefix == "pectoral_fin" else "hips", base)
             d = _mirror(direction, side)
             tip = sk.tip(fin, base + d / np.linalg.norm(d) * length * fins * s)
-            parts.append(_Part([base, tip], [[0.005 * s, 0.035 * fins * s], [0.002 * s, 0.012 * fins * s]], _Y, sk.segments([fin]), cap=(0.8, 1.0)))
+            parts.append(
+                _Part(
+                    [base, tip],
+                    [[0.005 * s, 0.035 * fins * s], [0.002 * s, 0.012 * fins * s]],
+                    _Y,
+                    sk.segments([fin]),
+                    cap=(0.8, 1.0),
+                )
+            )
     dorsal_base = hips + [0, 0.75 * height * s, 0.02 * s]
     dorsal = sk.add("dorsal_fin", "hips", dorsal_base)
     dtip = sk.tip(dorsal, dorsal_base + np.array([0, 0.1, -0.12]) * fins * s)
-    parts.append(_Part([dorsal_base - [0, 0.04 * s, 0], dorsal_base + [0, 0.0, -0.02 * s], dtip], [[0.004 * s, 0.06 * fins * s], [0.004 * s, 0.05 * fins * s], [0.002 * s, 0.01 * s]], _X, sk.segments([dorsal])))
+    parts.append(
+        _Part(
+            [dorsal_base - [0, 0.04 * s, 0], dorsal_base + [0, 0.0, -0.02 * s], dtip],
+            [[0.004 * s, 0.06 * fins * s], [0.004 * s, 0.05 * fins * s], [0.002 * s, 0.01 * s]],
+            _X,
+            sk.segments([dorsal]),
+        )
+    )
     # Body: one tube from the snout to the caudal peduncle, tall and thin (fish are laterally flat).
     body_pts = [snout, head, *[sk.pos(j) for j in reversed(spine)], hips, *[sk.pos(j) for j in tail], sk.pos(fin_j)]
     u = np.linspace(0.0, 1.0, len(body_pts))
@@ -779,7 +987,11 @@ def _build_snake(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
     if jaw:
         jaw_j = sk.add("jaw", head_j, head + [0, -0.4 * hr, 0.2 * hr])
         sk.tip(jaw_j, head + [0, -0.55 * hr, 2.2 * hr])
-        parts.append(_Part([sk.pos(jaw_j), sk.tips[jaw_j]], [[0.3 * hr, 0.8 * hr], [0.15 * hr, 0.4 * hr]], _Y, sk.segments([jaw_j])))
+        parts.append(
+            _Part(
+                [sk.pos(jaw_j), sk.tips[jaw_j]], [[0.3 * hr, 0.8 * hr], [0.15 * hr, 0.4 * hr]], _Y, sk.segments([jaw_j])
+            )
+        )
     tail_end = hips - [0, 0.5 * r, 0.55 * s]
     tail = sk.chain("tail", "hips", _line(hips, tail_end, n_tail + 2, include_end=True)[1:-1])
     sk.tip(tail[-1], tail_end)
@@ -789,7 +1001,14 @@ def _build_snake(preset: Preset, joints: int, rng: np.random.Generator) -> tuple
     body_r = np.stack([0.85 * r * prof, r * prof], 1)
     segs = sk.segments(tail) + sk.segments(spine) + [(neck_j, sk.pos(neck_j), head)]
     parts.append(_Part(body_pts, body_r, _Y, segs, cap=(1.0, 0.3)))
-    parts.append(_Part([head - [0, 0, 0.3 * hr], head + [0, 0.05 * hr, 1.0 * hr], snout], [[0.65 * hr, 0.9 * hr], [0.6 * hr, 1.0 * hr], [0.3 * hr, 0.5 * hr]], _Y, sk.segments([head_j])))
+    parts.append(
+        _Part(
+            [head - [0, 0, 0.3 * hr], head + [0, 0.05 * hr, 1.0 * hr], snout],
+            [[0.65 * hr, 0.9 * hr], [0.6 * hr, 1.0 * hr], [0.3 * hr, 0.5 * hr]],
+            _Y,
+            sk.segments([head_j]),
+        )
+    )
     return sk, parts
 
 
@@ -834,7 +1053,15 @@ class _Pose:
             joint = self.sk.index(joint)
         self.angles[:, joint, axis] += self.amplitude * np.asarray(values, dtype=np.float64)
 
-    def spread(self, chain: str, axis: int, total: np.ndarray | float, lag: float = 0.0, cycles: float = 1.0, taper: float = 0.0) -> None:
+    def spread(
+        self,
+        chain: str,
+        axis: int,
+        total: np.ndarray | float,
+        lag: float = 0.0,
+        cycles: float = 1.0,
+        taper: float = 0.0,
+    ) -> None:
         """Bend a chain by ``total`` (or a wave of that amplitude with a phase lag along it).
 
         The angle is divided among the chain's joints so the chain's overall bend does not depend
@@ -860,7 +1087,14 @@ class _Pose:
         rotations = axis_rotation(yaw, 1) @ axis_rotation(pitch, 0) @ axis_rotation(roll, 2)
         translations = np.repeat(offsets[None], self.frames, axis=0)
         translations[:, 0] += self.root
-        return SkeletonMotion(joint_names=list(names), parents=parents, offsets=offsets, local_rotations=rotations, local_translations=translations, fps=FPS)
+        return SkeletonMotion(
+            joint_names=list(names),
+            parents=parents,
+            offsets=offsets,
+            local_rotations=rotations,
+            local_translations=translations,
+            fps=FPS,
+        )
 
 
 def _bump(phase: np.ndarray, centre: float, width: float) -> np.ndarray:
@@ -917,7 +1151,12 @@ def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Ske
 
     # Walk: lateral-sequence gait (LH, LF, RH, RF a quarter cycle apart), 1.07 s per stride.
     p = _Pose(sk, 32, amp)
-    for chain, shift, style in (("leg_back_left", 0.0, "hind"), ("leg_front_left", 0.25, "fore"), ("leg_back_right", 0.5, "hind"), ("leg_front_right", 0.75, "fore")):
+    for chain, shift, style in (
+        ("leg_back_left", 0.0, "hind"),
+        ("leg_front_left", 0.25, "fore"),
+        ("leg_back_right", 0.5, "hind"),
+        ("leg_front_right", 0.75, "fore"),
+    ):
         _leg_cycle(p, chain, shift, 0.32, 0.55, style)
     p.spread("spine", 1, 0.08 * p.wave(1, 0.1))
     p.add("hips", 2, 0.04 * p.wave(1))
@@ -932,7 +1171,12 @@ def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Ske
 
     # Run: rotary gallop (hind pair, then fore pair half a cycle later), spine flexes each stride.
     p = _Pose(sk, 24, amp)
-    for chain, shift, style in (("leg_back_left", 0.0, "hind"), ("leg_back_right", 0.1, "hind"), ("leg_front_left", 0.5, "fore"), ("leg_front_right", 0.6, "fore")):
+    for chain, shift, style in (
+        ("leg_back_left", 0.0, "hind"),
+        ("leg_back_right", 0.1, "hind"),
+        ("leg_front_left", 0.5, "fore"),
+        ("leg_front_right", 0.6, "fore"),
+    ):
         _leg_cycle(p, chain, shift, 0.6, 0.9, style)
     p.spread("spine", 0, 0.35 * p.wave(1, 0.3))
     p.add("hips", 0, -0.12 * p.wave(1, 0.3))
@@ -985,7 +1229,11 @@ def _biped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleto
             hip = _human_leg(p, side, shift, run)
             # Arms swing against the same-side leg; elbows bend more when running.
             p.add(f"arm_{side}_2", 0, (0.6 if run else 0.8) * (hip - hip.mean()))
-            p.add(f"arm_{side}_3", 0, -(1.3 if run else 0.25) - (0.3 if run else 0.15) * (1 + np.cos(TAU * (p.phase + shift + 0.5))))
+            p.add(
+                f"arm_{side}_3",
+                0,
+                -(1.3 if run else 0.25) - (0.3 if run else 0.15) * (1 + np.cos(TAU * (p.phase + shift + 0.5))),
+            )
         # The pelvis turns with the forward leg, the chest against it; the body is lowest at
         # double support (twice a cycle).
         p.add("hips", 1, -0.09 * np.cos(TAU * p.phase))
@@ -994,7 +1242,9 @@ def _biped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleto
         p.spread("spine", 0, lean)
         p.spread("neck", 0, -0.6 * lean)
         p.root[:, 2] = stride * leg_len * p.phase
-        p.root[:, 1] = (0.03 if run else -0.02) * leg_len * np.cos(2 * TAU * (p.phase - (0.35 if run else 0.0))) - 0.12 * lean * leg_len
+        p.root[:, 1] = (0.03 if run else -0.02) * leg_len * np.cos(
+            2 * TAU * (p.phase - (0.35 if run else 0.0))
+        ) - 0.12 * lean * leg_len
         out[action] = p.motion()
 
     p = _Pose(sk, 60, amp)
@@ -1103,7 +1353,13 @@ def _bird_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
     return out
 
 
-def _body_wave(p: _Pose, sk: _Skeleton, heading: Callable[[np.ndarray], np.ndarray], joints: Sequence[int], arclength: dict[int, float]) -> None:
+def _body_wave(
+    p: _Pose,
+    sk: _Skeleton,
+    heading: Callable[[np.ndarray], np.ndarray],
+    joints: Sequence[int],
+    arclength: dict[int, float],
+) -> None:
     """Set yaw so each bone follows ``heading(u)`` (T, len(u)) at its arclength ``u`` from the head.
 
     World yaw of a bone = heading at its middle; local yaw = own world yaw minus the parent's.
@@ -1133,7 +1389,11 @@ def _fish_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
     body = [hips, *spine, head, *sk.chains["tail"], sk.index("tail_fin")]
     out: dict[str, SkeletonMotion] = {}
 
-    for action, frames, beats, a_tail, speed in (("swim", 30, 2, 0.5, 1.3), ("dart", 24, 4, 0.8, 4.0), ("idle", 60, 1, 0.12, 0.05)):
+    for action, frames, beats, a_tail, speed in (
+        ("swim", 30, 2, 0.5, 1.3),
+        ("dart", 24, 4, 0.8, 4.0),
+        ("idle", 60, 1, 0.12, 0.05),
+    ):
         p = _Pose(sk, frames, amp)
 
         def heading(u: np.ndarray, p: _Pose = p, beats: int = beats, a_tail: float = a_tail) -> np.ndarray:
@@ -1207,7 +1467,9 @@ def _snake_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleto
     p = _Pose(sk, 45, amp)
     t = p.phase
     lunge = np.exp(-(((t - 0.55) / 0.06) ** 2))  # the fast strike
-    coil = np.clip(np.sin(math.pi * np.clip(t / 0.5, 0, 1)), 0, 1) ** 2 * (t < 0.5) + np.clip(1 - (t - 0.5) / 0.1, 0, 1) * (t >= 0.5) * (1 - lunge)
+    coil = np.clip(np.sin(math.pi * np.clip(t / 0.5, 0, 1)), 0, 1) ** 2 * (t < 0.5) + np.clip(
+        1 - (t - 0.5) / 0.1, 0, 1
+    ) * (t >= 0.5) * (1 - lunge)
     coil = np.convolve(np.pad(coil, 2, mode="wrap"), np.ones(5) / 5, mode="valid")
     n_front = max(2, len(spine) // 2)
     for i, j in enumerate(spine[-n_front:]):
@@ -1216,7 +1478,13 @@ def _snake_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleto
     p.add(head, 0, 0.4 * coil + 0.2)
     p.add("jaw", 0, -0.7 * lunge)
     p.root[:, 2] = 0.08 * length * lunge
-    _body_wave(p, sk, lambda u, p=p: 0.35 * np.sin(TAU * u / (0.5 * length))[None, :] * np.ones((p.frames, 1)), [hips, *tail], arclen)
+    _body_wave(
+        p,
+        sk,
+        lambda u, p=p: 0.35 * np.sin(TAU * u / (0.5 * length))[None, :] * np.ones((p.frames, 1)),
+        [hips, *tail],
+        arclen,
+    )
     out["strike"] = p.motion()
     return out
 
@@ -1298,8 +1566,20 @@ def make_creature(
         extra={"kind": kind, "variant": preset.name, "seed": str(int(seed))},
     )
     motions = _MOTIONS[kind](sk, np.random.default_rng([int(seed), KINDS.index(kind), 7]))
-    end_sites = {sk.names[j]: tip - sk.positions[j] for j, tip in sorted(sk.tips.items()) if not np.any(np.array(sk.parents) == j)}
-    return Creature(kind=kind, name=name or preset.name, category=preset.name.lower(), rig=rig, faces=faces.astype(np.int32), motions=motions, end_sites=end_sites)
+    end_sites = {
+        sk.names[j]: tip - sk.positions[j]
+        for j, tip in sorted(sk.tips.items())
+        if not np.any(np.array(sk.parents) == j)
+    }
+    return Creature(
+        kind=kind,
+        name=name or preset.name,
+        category=preset.name.lower(),
+        rig=rig,
+        faces=faces.astype(np.int32),
+        motions=motions,
+        end_sites=end_sites,
+    )
 
 
 def make_zoo(seed: int = 0, count: int = 5, vertices: int | None = None) -> list[Creature]:
@@ -1318,7 +1598,11 @@ def make_zoo(seed: int = 0, count: int = 5, vertices: int | None = None) -> list
         joints = int(np.clip(preset.joints + rng.integers(-3, 4), lo, hi))
         seen[preset.name] = seen.get(preset.name, 0) + 1
         name = preset.name if seen[preset.name] == 1 else f"{preset.name}_{seen[preset.name]}"
-        creatures.append(make_creature(kind, seed=int(seed) * 1000 + i, vertices=vertices, joints=joints, variant=preset.name, name=name))
+        creatures.append(
+            make_creature(
+                kind, seed=int(seed) * 1000 + i, vertices=vertices, joints=joints, variant=preset.name, name=name
+            )
+        )
     return creatures
 
 
@@ -1374,7 +1658,9 @@ def _write_if_changed(path: Path, data: bytes) -> bool:
     return True
 
 
-def write_zoo(out_dir: str | os.PathLike[str], seed: int = 0, count: int = 5, vertices: int | None = None) -> ZooManifest:
+def write_zoo(
+    out_dir: str | os.PathLike[str], seed: int = 0, count: int = 5, vertices: int | None = None
+) -> ZooManifest:
     """Write the zoo's files under ``out_dir``; files already holding the same bytes are kept.
 
     Layout::
@@ -1404,9 +1690,18 @@ def write_zoo(out_dir: str | os.PathLike[str], seed: int = 0, count: int = 5, ve
         rest = emit(f"truebones/{name}/{name}.glb", build_skinned_glb(rig, creature.faces, None, name=name))
         actions = []
         for action, motion in creature.motions.items():
-            glb = emit(f"gltf/{name}_{action}.glb", build_skinned_glb(rig, creature.faces, motion, name=name, clip_name=action))
-            bvh = emit(f"truebones/{name}/{action}.bvh", bvh_text(motion, order="ZXY", end_sites=creature.end_sites).encode("utf-8"))
-            actions.append(ZooAction(name=action, frames=motion.frames, fps=motion.fps, prompt=creature.prompt(action), gltf=glb, bvh=bvh))
+            glb = emit(
+                f"gltf/{name}_{action}.glb", build_skinned_glb(rig, creature.faces, motion, name=name, clip_name=action)
+            )
+            bvh = emit(
+                f"truebones/{name}/{action}.bvh",
+                bvh_text(motion, order="ZXY", end_sites=creature.end_sites).encode("utf-8"),
+            )
+            actions.append(
+                ZooAction(
+                    name=action, frames=motion.frames, fps=motion.fps, prompt=creature.prompt(action), gltf=glb, bvh=bvh
+                )
+            )
         entries.append(
             ZooCreature(
                 name=name,
@@ -1428,9 +1723,9 @@ def write_zoo(out_dir: str | os.PathLike[str], seed: int = 0, count: int = 5, ve
 
 
 __all__ = [
+    "JOINT_RANGE",
     "KINDS",
     "PRESETS",
-    "JOINT_RANGE",
     "Creature",
     "Preset",
     "ZooAction",

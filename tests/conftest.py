@@ -60,7 +60,13 @@ def validate_glb():
         pytest.skip("glTF validator not installed (run: npm ci --prefix tools)")
 
     def run(path: Path) -> dict:
-        out = subprocess.run(["node", str(tools / "gltf_validate.js"), str(path)], capture_output=True, text=True, timeout=120, check=True)
+        out = subprocess.run(
+            ["node", str(tools / "gltf_validate.js"), str(path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        )
         return json.loads(out.stdout)
 
     return run

@@ -137,7 +137,12 @@ def bvh_text(
         if not children[j]:
             # No tail is known in general: continue the bone into the leaf by its own offset.
             tip = end_sites.get(motion.joint_names[j], motion.offsets[j] if parents[j] >= 0 else np.zeros(3))
-            lines += [f"{pad}\tEnd Site", f"{pad}\t{{", f"{pad}\t\tOFFSET {fmt3(np.asarray(tip, dtype=np.float64))}", f"{pad}\t}}"]
+            lines += [
+                f"{pad}\tEnd Site",
+                f"{pad}\t{{",
+                f"{pad}\t\tOFFSET {fmt3(np.asarray(tip, dtype=np.float64))}",
+                f"{pad}\t}}",
+            ]
         stack.append((j, depth))
     while stack:
         _, d = stack.pop()

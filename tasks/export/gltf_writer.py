@@ -114,7 +114,9 @@ class _GlbBuilder:
         return b"".join(self.chunks)
 
 
-def top_influences(weight_indices: np.ndarray, weights: np.ndarray, k: int = MAX_INFLUENCES) -> tuple[np.ndarray, np.ndarray]:
+def top_influences(
+    weight_indices: np.ndarray, weights: np.ndarray, k: int = MAX_INFLUENCES
+) -> tuple[np.ndarray, np.ndarray]:
     """Keep each vertex's ``k`` largest influences and renormalise them.
 
     Parameters
@@ -267,16 +269,29 @@ def build_skinned_glb(
         materials = [dict(m) for m in appearance.materials]
         face_materials = np.asarray(appearance.face_materials, dtype=np.int64)
     if (face_materials < 0).any():  # faces without a material of their own get a plain grey one
-        materials.append({"name": f"{name}_material", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.8, 0.8, 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.8}})
+        materials.append(
+            {
+                "name": f"{name}_material",
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": [0.8, 0.8, 0.8, 1.0],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.8,
+                },
+            }
+        )
         face_materials = np.where(face_materials < 0, len(materials) - 1, face_materials)
     primitives = []
     for material in np.unique(face_materials):  # one primitive per material, sharing the attributes
         group = faces[face_materials == material]
         # 65535 is the primitive-restart value, forbidden as an index, hence "<" and not "<=".
         if n_vertices < 65535:
-            indices = gltf_builder.add(group.astype(np.uint16).reshape(-1), "SCALAR", UNSIGNED_SHORT, ELEMENT_ARRAY_BUFFER)
+            indices = gltf_builder.add(
+                group.astype(np.uint16).reshape(-1), "SCALAR", UNSIGNED_SHORT, ELEMENT_ARRAY_BUFFER
+            )
         else:
-            indices = gltf_builder.add(group.astype(np.uint32).reshape(-1), "SCALAR", UNSIGNED_INT, ELEMENT_ARRAY_BUFFER)
+            indices = gltf_builder.add(
+                group.astype(np.uint32).reshape(-1), "SCALAR", UNSIGNED_INT, ELEMENT_ARRAY_BUFFER
+            )
         primitives.append({"attributes": attributes, "indices": indices, "material": int(material), "mode": TRIANGLES})
 
     inverse_bind = np.linalg.inv(rig.bind_matrices)
@@ -308,7 +323,11 @@ def build_skinned_glb(
         # A skin's joints need a common root; an identity node keeps the world transforms unchanged.
         nodes.append({"name": "armature", "children": roots})
         roots = [len(nodes) - 1]
-    skin: dict = {"name": f"{name}_skin", "inverseBindMatrices": ibm_accessor, "joints": [joint_node0 + j for j in range(n_joints)]}
+    skin: dict = {
+        "name": f"{name}_skin",
+        "inverseBindMatrices": ibm_accessor,
+        "joints": [joint_node0 + j for j in range(n_joints)],
+    }
     skin["skeleton"] = roots[0]
 
     animations = []
@@ -324,7 +343,10 @@ def build_skinned_glb(
         translations = clip_motion.local_translations.astype(np.float32)
         samplers, channels = [], []
         for j in range(n_joints):
-            for path, values, kind in (("rotation", quaternions[:, j], "VEC4"), ("translation", translations[:, j], "VEC3")):
+            for path, values, kind in (
+                ("rotation", quaternions[:, j], "VEC4"),
+                ("translation", translations[:, j], "VEC3"),
+            ):
                 output = gltf_builder.add(values, kind, FLOAT)
                 samplers.append({"input": time_accessor, "output": output, "interpolation": "LINEAR"})
                 channels.append({"sampler": len(samplers) - 1, "target": {"node": joint_node0 + j, "path": path}})
@@ -401,5 +423,8 @@ def write_skinned_glb(
     Path of the written file.
     """
     path = Path(path)
-    write_bytes_atomic(path, build_skinned_glb(rig, faces, motion, appearance=appearance, name=name, clip_name=clip_name, normals=normals))
+    write_bytes_atomic(
+        path,
+        build_skinned_glb(rig, faces, motion, appearance=appearance, name=name, clip_name=clip_name, normals=normals),
+    )
     return path

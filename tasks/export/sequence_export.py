@@ -22,7 +22,9 @@ from .gltf_writer import write_skinned_glb
 log = logging.getLogger(__name__)
 
 
-def track_to_motion(poses: np.ndarray, parents: np.ndarray, names: list[str], offset: np.ndarray, scale: float, fps: float) -> SkeletonMotion:
+def track_to_motion(
+    poses: np.ndarray, parents: np.ndarray, names: list[str], offset: np.ndarray, scale: float, fps: float
+) -> SkeletonMotion:
     """Fitted local poses (T, J, 6) in the frame-0 unit cube -> a motion in the source's units.
 
     World translations are mapped back with ``x / scale - offset``; rotations are unchanged.
@@ -39,12 +41,19 @@ def source_appearance(source: str | os.PathLike[str], n_vertices: int, n_faces: 
     look = read_appearance(source)
     uv_ok = look.texcoords is None or look.texcoords.shape[0] == n_vertices
     if not uv_ok or look.face_materials.shape[0] != n_faces:
-        log.warning("%s: its UVs/materials do not match the mesh (%d vertices, %d faces); exporting without them", source, n_vertices, n_faces)
+        log.warning(
+            "%s: its UVs/materials do not match the mesh (%d vertices, %d faces); exporting without them",
+            source,
+            n_vertices,
+            n_faces,
+        )
         return None
     return look
 
 
-def export_sequence(seq_id: str, data_root: str | os.PathLike[str], glb: str | None = None, bvh: str | None = None) -> dict:
+def export_sequence(
+    seq_id: str, data_root: str | os.PathLike[str], glb: str | None = None, bvh: str | None = None
+) -> dict:
     """Write the fitted skeleton of ``seq_id`` (from the last dataset run) as GLB and/or BVH."""
     from ..dataset import load_outcomes
 
@@ -63,7 +72,11 @@ def export_sequence(seq_id: str, data_root: str | os.PathLike[str], glb: str | N
     written = {}
     if glb:
         look = source_appearance(outcome.source, sequence.num_vertices, len(sequence.faces))
-        written["glb"] = str(write_skinned_glb(glb, rig, sequence.faces, motion, appearance=look, name=seq_id, clip_name=meta.action or seq_id))
+        written["glb"] = str(
+            write_skinned_glb(
+                glb, rig, sequence.faces, motion, appearance=look, name=seq_id, clip_name=meta.action or seq_id
+            )
+        )
     if bvh:
         written["bvh"] = str(write_bvh(bvh, motion))
     return {"id": seq_id, "frames": motion.frames, "joints": motion.num_joints, "mse": row["mse"], **written}

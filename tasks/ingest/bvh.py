@@ -69,7 +69,15 @@ def read_bvh(path: str | os.PathLike[str], max_frames: int | None = None) -> Ske
             translations[:, j, axis] = values[:, c]
     if frame_time <= 0:
         raise InputError(path, f"Frame Time must be positive, got {frame_time}")
-    return SkeletonMotion(names, np.array(parents), np.array(offsets), rotations, translations, fps=1.0 / frame_time, channel_orders=orders)
+    return SkeletonMotion(
+        names,
+        np.array(parents),
+        np.array(offsets),
+        rotations,
+        translations,
+        fps=1.0 / frame_time,
+        channel_orders=orders,
+    )
 
 
 def _parse_hierarchy(path: Path, head: str) -> tuple[list[str], list[int], list[list[float]], list[list[str]]]:
@@ -147,7 +155,10 @@ def _parse_motion(path: Path, body: str, n_channels: int, max_frames: int | None
     if n_channels == 0:
         raise InputError(path, "no CHANNELS in HIERARCHY")
     if values.size < frames * n_channels:
-        raise InputError(path, f"MOTION data holds {values.size} values, {frames} frames x {n_channels} channels need {frames * n_channels} (truncated?)")
+        raise InputError(
+            path,
+            f"MOTION data holds {values.size} values, {frames} frames x {n_channels} channels need {frames * n_channels} (truncated?)",
+        )
     if frames == 0:
         raise InputError(path, "MOTION has 0 frames")
     values = values[: frames * n_channels].reshape(frames, n_channels)

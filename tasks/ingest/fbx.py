@@ -59,7 +59,13 @@ BINARY_MAGIC = b"Kaydara FBX Binary  \x00\x1a\x00"
 MAX_NODE_DEPTH = 64
 
 # Array property type code -> (numpy dtype, bytes per item).
-_ARRAY_TYPES: dict[str, tuple[str, int]] = {"f": ("<f4", 4), "d": ("<f8", 8), "l": ("<i8", 8), "i": ("<i4", 4), "b": ("u1", 1)}
+_ARRAY_TYPES: dict[str, tuple[str, int]] = {
+    "f": ("<f4", 4),
+    "d": ("<f8", 8),
+    "l": ("<i8", 8),
+    "i": ("<i4", 4),
+    "b": ("u1", 1),
+}
 # Scalar property type code -> struct format.
 _SCALAR_TYPES: dict[str, str] = {"Y": "<h", "C": "?", "I": "<i", "F": "<f", "D": "<d", "L": "<q"}
 
@@ -75,16 +81,16 @@ class FbxNode:
 
     name: str
     props: list[Any]
-    children: list["FbxNode"] = field(default_factory=list)
+    children: list[FbxNode] = field(default_factory=list)
 
-    def find(self, name: str) -> "FbxNode | None":
+    def find(self, name: str) -> FbxNode | None:
         """First child called ``name``, or None."""
         for child in self.children:
             if child.name == name:
                 return child
         return None
 
-    def find_all(self, name: str) -> list["FbxNode"]:
+    def find_all(self, name: str) -> list[FbxNode]:
         return [child for child in self.children if child.name == name]
 
     def value(self, name: str, default: Any = None) -> Any:
@@ -313,7 +319,9 @@ class FbxScene:
                 continue
             name, _ = _split_name(node.props[1])
             sub = node.props[2] if len(node.props) > 2 and isinstance(node.props[2], str) else ""
-            obj = FbxObject(node.props[0], node.name, name, sub, node, _properties70(node), templates.get(node.name, {}))
+            obj = FbxObject(
+                node.props[0], node.name, name, sub, node, _properties70(node), templates.get(node.name, {})
+            )
             if obj.id not in self.objects:
                 self.order.append(obj.id)
             self.objects[obj.id] = obj
@@ -356,7 +364,11 @@ class FbxScene:
         out = []
         for cid in self.oo_children.get(obj_id, []):
             obj = self.objects.get(cid)
-            if obj is not None and (kind is None or obj.kind == kind) and (subclass is None or obj.subclass == subclass):
+            if (
+                obj is not None
+                and (kind is None or obj.kind == kind)
+                and (subclass is None or obj.subclass == subclass)
+            ):
                 out.append(obj)
         return out
 
@@ -413,7 +425,7 @@ class AnimCurve:
     weights: np.ndarray
 
     @classmethod
-    def from_object(cls, obj: FbxObject, source: str) -> "AnimCurve | None":
+    def from_object(cls, obj: FbxObject, source: str) -> AnimCurve | None:
         node = obj.node
         key_time = node.value("KeyTime")
         key_value = node.value("KeyValueFloat")
@@ -739,7 +751,9 @@ def triangulate_polygons(polygon_vertex_index: np.ndarray, num_points: int, sour
         return np.zeros((0, 3), dtype=np.int64)
     corners = np.where(pvi < 0, ~pvi, pvi)
     if corners.max() >= num_points:
-        raise InputError(source, f"polygon vertex index {int(corners.max())} out of range (mesh has {num_points} points)")
+        raise InputError(
+            source, f"polygon vertex index {int(corners.max())} out of range (mesh has {num_points} points)"
+        )
     ends = np.flatnonzero(pvi < 0)
     if ends.size == 0 or ends[-1] != pvi.size - 1:
         # A trailing polygon without its end marker still counts as closed.
@@ -870,7 +884,9 @@ def read_skin(scene: FbxScene, skin: FbxObject, n_points: int, geometry_matrix: 
         # ufbx / Blender: the stored Transform is already mesh-to-bone (TransformLink^-1 @ mesh
         # world at bind), although the SDK API reports it in world space.
         transform = _fbx_matrix(node.value("Transform", np.eye(4).ravel()), f"cluster {cluster.name!r} Transform", src)
-        link = _fbx_matrix(node.value("TransformLink", np.eye(4).ravel()), f"cluster {cluster.name!r} TransformLink", src)
+        link = _fbx_matrix(
+            node.value("TransformLink", np.eye(4).ravel()), f"cluster {cluster.name!r} TransformLink", src
+        )
         c = len(bones)
         bones.append(bone.id)
         g2b.append(transform @ geometry_matrix)
@@ -994,7 +1010,9 @@ def skin_points(points: np.ndarray, skin: SkinData, cluster_world: np.ndarray, f
     return out
 
 
-def _blend_dual_quaternion(gathered: np.ndarray, w: np.ndarray, dq_weight: np.ndarray, linear: np.ndarray) -> np.ndarray:
+def _blend_dual_quaternion(
+    gathered: np.ndarray, w: np.ndarray, dq_weight: np.ndarray, linear: np.ndarray
+) -> np.ndarray:
     """Mix dual-quaternion skinning matrices into ``linear`` by the per-vertex ``dq_weight``.
 
     Parameters
@@ -1249,7 +1267,9 @@ def _build_rig(scene: FbxScene, xf: NodeTransforms, parts: list[_MeshPart], fps:
         c0 = int(skin.influence[np.argmax(skin.weight.sum(axis=1) > 0), 0]) if skin.weight.any() else 0
         rest_m = bind[skin.bones[c0]] @ skin.geometry_to_bone[c0]
         for c, bone in enumerate(skin.bones):
-            if not np.allclose(bind[bone] @ skin.geometry_to_bone[c], rest_m, atol=1e-5 * max(1.0, float(np.abs(rest_m).max()))):
+            if not np.allclose(
+                bind[bone] @ skin.geometry_to_bone[c], rest_m, atol=1e-5 * max(1.0, float(np.abs(rest_m).max()))
+            ):
                 inexact.append(f"{p.name}:{scene.objects[bone].name}")
         rest = homo @ rest_m[:3].T
         total = skin.weight.sum(axis=1)
@@ -1272,6 +1292,7 @@ def _build_rig(scene: FbxScene, xf: NodeTransforms, parts: list[_MeshPart], fps:
 
     def name(m: int) -> str:
         return "__static__" if m == _STATIC else scene.objects[m].name
+
     index = {m: i for i, m in enumerate(joints)}
 
     def joint_parent(m: int) -> int:
@@ -1300,7 +1321,9 @@ def _build_rig(scene: FbxScene, xf: NodeTransforms, parts: list[_MeshPart], fps:
     # LBS exact. A joint whose scale changes over time cannot be represented (exact at the first
     # sample only); such joints are listed in ``extra``.
     n_t = len(next(iter(xf.world.values())))
-    world_full = np.stack([np.broadcast_to(np.eye(4), (n_t, 4, 4)) if m == _STATIC else xf.world[m] for m in joints], axis=1)
+    world_full = np.stack(
+        [np.broadcast_to(np.eye(4), (n_t, 4, 4)) if m == _STATIC else xf.world[m] for m in joints], axis=1
+    )
     world = _rigid(world_full)
     residual = np.linalg.solve(world, world_full)
     # Relative tolerance well above float32 noise in the file's matrices.

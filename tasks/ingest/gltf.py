@@ -161,7 +161,9 @@ def read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
         raise InputError(doc.path, f"accessors[{index}] has a bad or missing {exc}") from exc
     guard_allocation(str(doc.path), count, width * 8, f"accessors[{index}] element")
     if "bufferView" in acc:
-        values = _strided_view(doc, acc["bufferView"], int(acc.get("byteOffset", 0)), dtype, width, count, f"accessors[{index}]")
+        values = _strided_view(
+            doc, acc["bufferView"], int(acc.get("byteOffset", 0)), dtype, width, count, f"accessors[{index}]"
+        )
     else:
         values = np.zeros((count, width), dtype=dtype)
     if "sparse" in acc:
@@ -169,8 +171,26 @@ def read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
         sparse = acc["sparse"]
         n = int(sparse["count"])
         idx_dtype = COMPONENT_DTYPES[sparse["indices"]["componentType"]]
-        indices = _strided_view(doc, sparse["indices"]["bufferView"], int(sparse["indices"].get("byteOffset", 0)), idx_dtype, 1, n, f"accessors[{index}].sparse.indices", tight=True)[:, 0]
-        subst = _strided_view(doc, sparse["values"]["bufferView"], int(sparse["values"].get("byteOffset", 0)), dtype, width, n, f"accessors[{index}].sparse.values", tight=True)
+        indices = _strided_view(
+            doc,
+            sparse["indices"]["bufferView"],
+            int(sparse["indices"].get("byteOffset", 0)),
+            idx_dtype,
+            1,
+            n,
+            f"accessors[{index}].sparse.indices",
+            tight=True,
+        )[:, 0]
+        subst = _strided_view(
+            doc,
+            sparse["values"]["bufferView"],
+            int(sparse["values"].get("byteOffset", 0)),
+            dtype,
+            width,
+            n,
+            f"accessors[{index}].sparse.values",
+            tight=True,
+        )
         if n and indices.max() >= count:
             raise InputError(doc.path, f"accessors[{index}] sparse index {int(indices.max())} >= count {count}")
         values[indices.astype(np.int64)] = subst
@@ -181,7 +201,16 @@ def read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
     return np.array(values)
 
 
-def _strided_view(doc: GltfDocument, view_index: int, offset: int, dtype: np.dtype, width: int, count: int, what: str, tight: bool = False) -> np.ndarray:
+def _strided_view(
+    doc: GltfDocument,
+    view_index: int,
+    offset: int,
+    dtype: np.dtype,
+    width: int,
+    count: int,
+    what: str,
+    tight: bool = False,
+) -> np.ndarray:
     view = doc.item("bufferViews", view_index)
     buffer = _buffer_of(doc, view)
     element = dtype.itemsize * width
@@ -190,7 +219,10 @@ def _strided_view(doc: GltfDocument, view_index: int, offset: int, dtype: np.dty
     view_end = int(view.get("byteOffset", 0)) + int(view.get("byteLength", 0))
     need = start + (stride * (count - 1) + element if count else 0)
     if start < 0 or need > view_end or view_end > len(buffer):
-        raise InputError(doc.path, f"{what} reads bytes up to {need}, past bufferViews[{view_index}] (ends at {min(view_end, len(buffer))})")
+        raise InputError(
+            doc.path,
+            f"{what} reads bytes up to {need}, past bufferViews[{view_index}] (ends at {min(view_end, len(buffer))})",
+        )
     if count == 0:
         return np.zeros((0, width), dtype=dtype)
     return np.ndarray((count, width), dtype=dtype, buffer=buffer, offset=start, strides=(stride, dtype.itemsize))
@@ -222,7 +254,9 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
-def sample_sampler(key_times: np.ndarray, values: np.ndarray, interpolation: str, t: np.ndarray, is_rotation: bool) -> np.ndarray:
+def sample_sampler(
+    key_times: np.ndarray, values: np.ndarray, interpolation: str, t: np.ndarray, is_rotation: bool
+) -> np.ndarray:
     """Evaluate one animation sampler at times ``t``.
 
     Parameters
@@ -374,7 +408,10 @@ def _evaluate_scene(doc: GltfDocument, times: np.ndarray, clip_index: int | None
                 n_targets = weights[node_index].shape[1]
                 values = values.reshape(-1, n_targets) if n_targets else values.reshape(len(key_times) * per_key, 0)
             if values.shape[0] != len(key_times) * per_key:
-                raise InputError(doc.path, f"sampler {sampler_index}: {values.shape[0]} outputs for {len(key_times)} keys ({interpolation})")
+                raise InputError(
+                    doc.path,
+                    f"sampler {sampler_index}: {values.shape[0]} outputs for {len(key_times)} keys ({interpolation})",
+                )
             sampled = sample_sampler(key_times, values, interpolation, times, path == "rotation")
             if path == "translation":
                 translation[:, node_index] = sampled
@@ -485,13 +522,17 @@ def _skin_matrices(doc: GltfDocument, skin_index: int, world: np.ndarray) -> tup
     if "inverseBindMatrices" in skin:
         ibm = read_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
         if ibm.shape[0] != len(joint_nodes):
-            raise InputError(doc.path, f"skins[{skin_index}] has {ibm.shape[0]} inverse bind matrices for {len(joint_nodes)} joints")
+            raise InputError(
+                doc.path, f"skins[{skin_index}] has {ibm.shape[0]} inverse bind matrices for {len(joint_nodes)} joints"
+            )
     else:
         ibm = np.broadcast_to(np.eye(4), (len(joint_nodes), 4, 4)).copy()
     return joint_nodes, ibm, world[:, joint_nodes] @ ibm
 
 
-def read_gltf(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), require_animation: bool = True) -> ReadResult:
+def read_gltf(
+    path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), require_animation: bool = True
+) -> ReadResult:
     """Read a glTF 2.0 file and evaluate its animation.
 
     Parameters
@@ -528,12 +569,17 @@ def read_gltf(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), req
                 skin_cache[prim.skin] = _skin_matrices(doc, prim.skin, scene.world)
             joint_nodes, _, joint_mats = skin_cache[prim.skin]
             if prim.joints.size and prim.joints.max() >= len(joint_nodes):
-                raise InputError(doc.path, f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]")
+                raise InputError(
+                    doc.path,
+                    f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]",
+                )
             # The skinned mesh node's own transform is ignored (glTF 2.0, "Skins").
             world_vertices.append(linear_blend_skinning(prim.positions, joint_mats, prim.joints, prim.weights))
         else:
             m = scene.world[:, prim.node].astype(np.float32)
-            world_vertices.append(np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions.astype(np.float32)) + m[:, None, :3, 3])
+            world_vertices.append(
+                np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions.astype(np.float32)) + m[:, None, :3, 3]
+            )
         faces.append(prim.faces + base)
         base += prim.positions.shape[1]
     sequence = MeshSequence(np.concatenate(world_vertices, axis=1), np.concatenate(faces, axis=0), times)
@@ -550,7 +596,9 @@ def read_gltf(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(), req
     )
 
 
-def _file_rig(doc: GltfDocument, scene: _SceneEvaluation, prims: list[_Primitive], skins: dict, fps: float) -> tuple[Rig | None, SkeletonMotion | None]:
+def _file_rig(
+    doc: GltfDocument, scene: _SceneEvaluation, prims: list[_Primitive], skins: dict, fps: float
+) -> tuple[Rig | None, SkeletonMotion | None]:
     """The union of the file's skins as one :class:`Rig`, when every primitive is skinned.
 
     A joint shared by several skins must have the same inverse bind matrix in each (otherwise one

@@ -20,8 +20,13 @@ import numpy as np
 from ...data_schemas.errors import InputError
 from .gltf import GltfDocument, _scene_order, _triangles, load_gltf_document, read_accessor
 
-TEXTURE_SLOTS = (("pbrMetallicRoughness", "baseColorTexture"), ("pbrMetallicRoughness", "metallicRoughnessTexture"),
-                 (None, "normalTexture"), (None, "occlusionTexture"), (None, "emissiveTexture"))
+TEXTURE_SLOTS = (
+    ("pbrMetallicRoughness", "baseColorTexture"),
+    ("pbrMetallicRoughness", "metallicRoughnessTexture"),
+    (None, "normalTexture"),
+    (None, "occlusionTexture"),
+    (None, "emissiveTexture"),
+)
 
 
 @dataclass
@@ -63,7 +68,9 @@ def _image_bytes(doc: GltfDocument, index: int) -> tuple[bytes, str] | None:
     return path.read_bytes(), image.get("mimeType") or mimetypes.guess_type(path.name)[0] or "image/png"
 
 
-def _copy_materials(doc: GltfDocument, used: list[int]) -> tuple[list[dict], list[dict], list[dict], list[tuple[bytes, str]]]:
+def _copy_materials(
+    doc: GltfDocument, used: list[int]
+) -> tuple[list[dict], list[dict], list[dict], list[tuple[bytes, str]]]:
     """The used materials with their TEXCOORD_0 textures, images and samplers, re-indexed."""
     textures, samplers, images = [], [], []
     texture_of: dict[int, int | None] = {}
@@ -86,7 +93,13 @@ def _copy_materials(doc: GltfDocument, used: list[int]) -> tuple[list[dict], lis
                     if isinstance(sampler, int):
                         if sampler not in sampler_of:
                             sampler_of[sampler] = len(samplers)
-                            samplers.append({k: v for k, v in doc.item("samplers", sampler).items() if k in ("magFilter", "minFilter", "wrapS", "wrapT")})
+                            samplers.append(
+                                {
+                                    k: v
+                                    for k, v in doc.item("samplers", sampler).items()
+                                    if k in ("magFilter", "minFilter", "wrapS", "wrapT")
+                                }
+                            )
                         entry["sampler"] = sampler_of[sampler]
                     texture_of[index] = len(textures)
                     textures.append(entry)
@@ -97,7 +110,9 @@ def _copy_materials(doc: GltfDocument, used: list[int]) -> tuple[list[dict], lis
         source = doc.item("materials", index)
         material = {k: v for k, v in source.items() if k not in ("extensions", "extras")}
         if "pbrMetallicRoughness" in material:
-            material["pbrMetallicRoughness"] = {k: v for k, v in material["pbrMetallicRoughness"].items() if k not in ("extensions", "extras")}
+            material["pbrMetallicRoughness"] = {
+                k: v for k, v in material["pbrMetallicRoughness"].items() if k not in ("extensions", "extras")
+            }
         for parent, slot in TEXTURE_SLOTS:
             holder = material.get(parent, {}) if parent else material
             ref = holder.get(slot)
@@ -135,7 +150,9 @@ def read_appearance(path: str | os.PathLike[str]) -> Appearance:
                 uv = np.zeros((n, 2), np.float32)
             uvs.append(uv)
             material = prim.get("material")
-            face_materials.append(np.full(len(_triangles(doc, prim, n)), material if isinstance(material, int) else -1, dtype=np.int64))
+            face_materials.append(
+                np.full(len(_triangles(doc, prim, n)), material if isinstance(material, int) else -1, dtype=np.int64)
+            )
     face_material = np.concatenate(face_materials) if face_materials else np.zeros(0, np.int64)
     used = sorted(int(m) for m in np.unique(face_material) if m >= 0)
     materials, textures, samplers, images = _copy_materials(doc, used)

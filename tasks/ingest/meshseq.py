@@ -89,8 +89,9 @@ def _check_finite(source: str | os.PathLike[str], vertices: np.ndarray, frame: i
         raise InputError(source, f"non-finite vertex position (frame {frame}, vertex {int(np.argmin(finite))})")
 
 
-def _finish(source: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray, times: np.ndarray,
-            reader: str, fps: float) -> ReadResult:
+def _finish(
+    source: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray, times: np.ndarray, reader: str, fps: float
+) -> ReadResult:
     """Build the :class:`MeshSequence`, validate it against ``source`` and wrap it in a result."""
     sequence = MeshSequence(vertices, faces, times)
     sequence.check(source)
@@ -225,7 +226,7 @@ def _parse_ply(path: Path, want_faces: bool) -> tuple[np.ndarray, np.ndarray]:
 
     try:
         loaded = trimesh.load(path, file_type="ply", process=False, maintain_order=True)
-    except Exception as exc:  # noqa: BLE001 - trimesh raises many types on bad files; all mean bad input
+    except Exception as exc:
         raise InputError(path, f"not a readable PLY ({type(exc).__name__}: {exc})") from exc
     vertices = getattr(loaded, "vertices", None)
     if vertices is None:
@@ -278,8 +279,9 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "not a folder")
-    files = [p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file()
-             and not p.name.startswith(".")]
+    files = [
+        p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file() and not p.name.startswith(".")
+    ]
     if not files:
         raise InputError(folder, "no .obj or .ply frames in folder")
     kinds = {p.suffix.lower() for p in files}
@@ -330,12 +332,16 @@ def read_pc2_header(path: str | os.PathLike[str]) -> tuple[int, int, float, floa
         raise InputError(path, f"bad PC2 timing (start frame {start}, sample rate {rate})")
     expected = PC2_HEADER.size + num_points * num_samples * 12  # python ints: no int32 overflow
     if size < expected:
-        raise InputError(path, f"truncated: header declares {num_points} points x {num_samples} samples "
-                               f"({expected} bytes), file has {size}")
+        raise InputError(
+            path,
+            f"truncated: header declares {num_points} points x {num_samples} samples "
+            f"({expected} bytes), file has {size}",
+        )
     if size > expected:
         # extra bytes mean the header does not describe the payload; guessing would misread it
-        raise InputError(path, f"{size - expected} bytes after the {num_points} x {num_samples} samples "
-                               f"the header declares")
+        raise InputError(
+            path, f"{size - expected} bytes after the {num_points} x {num_samples} samples the header declares"
+        )
     return num_points, num_samples, float(start), float(rate)
 
 
@@ -348,8 +354,9 @@ def _find_rest_mesh(path: Path) -> Path | None:
     return None
 
 
-def read_pc2(path: str | os.PathLike[str], rest_mesh: str | os.PathLike[str] | None = None,
-             spec: SampleSpec = SampleSpec()) -> ReadResult:
+def read_pc2(
+    path: str | os.PathLike[str], rest_mesh: str | os.PathLike[str] | None = None, spec: SampleSpec = SampleSpec()
+) -> ReadResult:
     """Read a PC2 point cache.
 
     Sample ``k`` is at frame ``start + k * rate``, i.e. ``(start + k * rate) / spec.fps`` seconds
@@ -377,8 +384,9 @@ def read_pc2(path: str | os.PathLike[str], rest_mesh: str | os.PathLike[str] | N
     if rest is not None:
         rest_vertices, faces = read_mesh_frame(rest, want_faces=True)
         if rest_vertices.shape[0] != num_points:
-            raise InputError(rest, f"rest mesh has {rest_vertices.shape[0]} vertices, cache {path.name} "
-                                   f"has {num_points} points")
+            raise InputError(
+                rest, f"rest mesh has {rest_vertices.shape[0]} vertices, cache {path.name} has {num_points} points"
+            )
     times = (start + np.arange(count, dtype=np.float64) * rate) / spec.fps
     return _finish(path, vertices, faces, times, "pc2", spec.fps / rate)
 

@@ -69,12 +69,19 @@ def sample_motion(motion: SkeletonMotion, spec: SampleSpec) -> SkeletonMotion:
     """Frames of ``motion`` nearest to the times ``spec`` asks for (BVH frames are not resampled)."""
     times = sample_times(0.0, (motion.frames - 1) / motion.fps, spec)
     index = np.clip(np.rint(times * motion.fps).astype(np.int64), 0, motion.frames - 1)
-    return replace(motion, local_rotations=motion.local_rotations[index], local_translations=motion.local_translations[index], fps=spec.fps)
+    return replace(
+        motion,
+        local_rotations=motion.local_rotations[index],
+        local_translations=motion.local_translations[index],
+        fps=spec.fps,
+    )
 
 
 def rest_world_transforms(motion: SkeletonMotion) -> np.ndarray:
     """(J, 4, 4) joint-to-world transforms of the BVH rest pose (OFFSETs, zero rotations)."""
-    return chain_world_transforms(compose_trs(motion.offsets, np.broadcast_to(np.eye(3), (motion.num_joints, 3, 3))), motion.parents)
+    return chain_world_transforms(
+        compose_trs(motion.offsets, np.broadcast_to(np.eye(3), (motion.num_joints, 3, 3))), motion.parents
+    )
 
 
 def _normalize_joint_name(name: str) -> str:
@@ -106,25 +113,34 @@ def skin_with_motion(mesh_path: Path, bvh_path: Path, motion: SkeletonMotion) ->
     used = np.unique(rig.weight_indices[rig.weights > 0])
     missing = [rig.joint_names[j] for j in used if _normalize_joint_name(rig.joint_names[j]) not in bvh_index]
     if missing:
-        raise InputError(bvh_path, f"{len(missing)} skinned joints of {mesh_path.name} are not in the BVH: {', '.join(missing[:5])}")
+        raise InputError(
+            bvh_path, f"{len(missing)} skinned joints of {mesh_path.name} are not in the BVH: {', '.join(missing[:5])}"
+        )
     index = np.array([bvh_index.get(_normalize_joint_name(n), -1) for n in rig.joint_names])
     rest = rest_world_transforms(motion)
     matched = index >= 0
     offset = np.linalg.norm(rest[index[matched], :3, 3] - rig.bind_matrices[matched, :3, 3], axis=1).max()
     diag = float(np.linalg.norm(np.ptp(rig.rest_vertices, axis=0)))
     if offset > REST_POSE_TOLERANCE * diag:
-        raise InputError(bvh_path, f"BVH rest pose does not match the bind pose of {mesh_path.name} (a joint is {offset:.3g} away, diagonal {diag:.3g})")
+        raise InputError(
+            bvh_path,
+            f"BVH rest pose does not match the bind pose of {mesh_path.name} (a joint is {offset:.3g} away, diagonal {diag:.3g})",
+        )
     # Unmatched (unweighted) joints keep their bind transform and do not move.
     world = motion.world_transforms()  # (T, Jb, 4, 4)
     bind = np.where(matched[:, None, None], rest[np.maximum(index, 0)], rig.bind_matrices)
     joint_world = np.where(matched[None, :, None, None], world[:, np.maximum(index, 0)], bind[None])
-    vertices = linear_blend_skinning(rig.rest_vertices, joint_world @ np.linalg.inv(bind), rig.weight_indices, rig.weights)
+    vertices = linear_blend_skinning(
+        rig.rest_vertices, joint_world @ np.linalg.inv(bind), rig.weight_indices, rig.weights
+    )
     sequence = MeshSequence(vertices, rigged.sequence.faces, np.arange(motion.frames) / motion.fps)
     bound = Rig(rig.joint_names, rig.parents, bind, rig.rest_vertices, rig.weight_indices, rig.weights, method="source")
     return sequence, bound
 
 
-def read_item(item: SourceItem, spec: SampleSpec, require_animation: bool = True) -> tuple[ReadResult | None, SkeletonMotion | None, str, int]:
+def read_item(
+    item: SourceItem, spec: SampleSpec, require_animation: bool = True
+) -> tuple[ReadResult | None, SkeletonMotion | None, str, int]:
     """Read one work item: (mesh result or None for skeleton-only, ground-truth motion, reader, version).
 
     ``require_animation=False`` accepts static meshes (a lone OBJ/PLY, a glTF without clips) as one
@@ -164,7 +180,14 @@ def read_item(item: SourceItem, spec: SampleSpec, require_animation: bool = True
             return None, motion, "bvh", BVH_READER_VERSION
         sequence, rig = skin_with_motion(Path(item.mesh), source, motion)
         sequence.check(source)
-        result = ReadResult(sequence=sequence, reader="truebones", reader_version=BVH_READER_VERSION, fps=spec.fps, rig=rig, motion=motion)
+        result = ReadResult(
+            sequence=sequence,
+            reader="truebones",
+            reader_version=BVH_READER_VERSION,
+            fps=spec.fps,
+            rig=rig,
+            motion=motion,
+        )
         return result, motion, result.reader, result.reader_version
     raise InputError(source, f"unknown source kind {item.kind!r}")
 
@@ -221,7 +244,9 @@ def _record(meta: SequenceMeta, npz: Path) -> IngestedSequence:
     )
 
 
-def ingest_item(item: SourceItem, data_root: str | os.PathLike[str], spec: SampleSpec = SampleSpec()) -> IngestedSequence:
+def ingest_item(
+    item: SourceItem, data_root: str | os.PathLike[str], spec: SampleSpec = SampleSpec()
+) -> IngestedSequence:
     """Ingest one work item into ``<data_root>/sequences``; idempotent, atomic, raises InputError."""
     out_dir = Path(data_root) / "sequences"
     seq_id = sequence_id(item)
@@ -289,7 +314,9 @@ def ingest_sources(
     failures: list[IngestFailure] = []
     for source in sources:
         try:
-            items = discover(source, kind, spec.clip if isinstance(spec.clip, str) else None, objaverse_cache, captions, download)
+            items = discover(
+                source, kind, spec.clip if isinstance(spec.clip, str) else None, objaverse_cache, captions, download
+            )
         except (InputError, OSError, ValueError) as exc:
             failures.append(IngestFailure(source=str(source), error=str(exc)))
             continue
@@ -301,5 +328,7 @@ def ingest_sources(
             except (OSError, ValueError, KeyError, IndexError, TypeError, MemoryError) as exc:
                 # Readers name their own problems; anything else is still this file's fault.
                 log.debug("unexpected error reading %s", item.source, exc_info=True)
-                failures.append(IngestFailure(source=item.source, error=f"{item.source}: {exc.__class__.__name__}: {exc}"))
+                failures.append(
+                    IngestFailure(source=item.source, error=f"{item.source}: {exc.__class__.__name__}: {exc}")
+                )
     return IngestReport(sequences=sequences, failures=failures)

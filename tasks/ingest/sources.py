@@ -17,7 +17,15 @@ from pydantic import BaseModel
 
 from ...data_schemas.errors import InputError
 
-MESH_EXTENSIONS = {".glb": "gltf", ".gltf": "gltf", ".fbx": "fbx", ".bvh": "bvh", ".pc2": "meshseq", ".npz": "meshseq", ".npy": "meshseq"}
+MESH_EXTENSIONS = {
+    ".glb": "gltf",
+    ".gltf": "gltf",
+    ".fbx": "fbx",
+    ".bvh": "bvh",
+    ".pc2": "meshseq",
+    ".npz": "meshseq",
+    ".npy": "meshseq",
+}
 # A lone OBJ/PLY is a static mesh (one frame): something to rig or animate, not a dataset sequence.
 STATIC_EXTENSIONS = {".obj": "mesh", ".ply": "mesh"}
 FRAME_EXTENSIONS = {".obj", ".ply"}
@@ -62,7 +70,9 @@ def detect_kind(path: Path) -> str:
             return "truebones"
         if any(e.suffix.lower() in MESH_EXTENSIONS for e in entries):
             return "files"
-        raise InputError(path, "cannot tell what this folder holds (no animated files, BVH, OBJ/PLY frames or creature folders)")
+        raise InputError(
+            path, "cannot tell what this folder holds (no animated files, BVH, OBJ/PLY frames or creature folders)"
+        )
     suffix = path.suffix.lower()
     if suffix in MESH_EXTENSIONS:
         return MESH_EXTENSIONS[suffix]
@@ -73,7 +83,14 @@ def detect_kind(path: Path) -> str:
     raise InputError(path, f"unsupported format {suffix or '(no extension)'!r}")
 
 
-def discover(path: str | os.PathLike[str], kind: str = "auto", clip: str | None = None, objaverse_cache: str | None = None, captions: str | None = None, download: bool = False) -> list[SourceItem]:
+def discover(
+    path: str | os.PathLike[str],
+    kind: str = "auto",
+    clip: str | None = None,
+    objaverse_cache: str | None = None,
+    captions: str | None = None,
+    download: bool = False,
+) -> list[SourceItem]:
     """Expand one CLI source into work items; raises :class:`InputError` if it cannot be expanded."""
     path = Path(path)
     if not path.exists():
@@ -129,7 +146,14 @@ def discover_zoo(root: Path) -> list[SourceItem]:
     except (OSError, ValueError) as exc:
         raise InputError(root / MANIFEST_NAME, f"not a readable zoo manifest ({str(exc).splitlines()[0]})") from exc
     items = [
-        SourceItem(source=str(root / action.gltf), kind="gltf", dataset="zoo", category=creature.name, action=action.name, prompt=action.prompt)
+        SourceItem(
+            source=str(root / action.gltf),
+            kind="gltf",
+            dataset="zoo",
+            category=creature.name,
+            action=action.name,
+            prompt=action.prompt,
+        )
         for creature in manifest.creatures
         for action in creature.actions
     ]
@@ -169,7 +193,7 @@ def index_objaverse_cache(cache: Path) -> dict[str, Path]:
 def download_objaverse(uids: list[str], cache: Path) -> None:
     """Fetch missing objects through the ``objaverse`` package (the explicit ``--download`` option)."""
     try:
-        import objaverse  # noqa: PLC0415  (optional dependency, only for downloads)
+        import objaverse
     except ImportError as exc:
         raise InputError(cache, "downloading needs the 'objaverse' package: pip install 'skelgen4d[download]'") from exc
     objaverse.BASE_PATH = str(cache)
@@ -181,7 +205,9 @@ def discover_diffusion4d(uid_list: Path, cache: str | None, captions: str | None
     """Diffusion4D: uids from the list, GLBs from the local Objaverse cache; missing ones are failures."""
     uids = read_uid_list(uid_list)
     if cache is None:
-        raise InputError(uid_list, "a Diffusion4D uid list needs --objaverse-cache DIR (the folder holding glbs/<shard>/<uid>.glb)")
+        raise InputError(
+            uid_list, "a Diffusion4D uid list needs --objaverse-cache DIR (the folder holding glbs/<shard>/<uid>.glb)"
+        )
     cache_dir = Path(cache)
     index = index_objaverse_cache(cache_dir)
     if download:
@@ -201,7 +227,9 @@ def discover_diffusion4d(uid_list: Path, cache: str | None, captions: str | None
                 uid=uid,
                 action=uid,
                 prompt=caption_of.get(uid, ""),
-                missing_reason=None if glb else f"uid {uid} is not in the Objaverse cache {cache_dir} (use --download to fetch it)",
+                missing_reason=None
+                if glb
+                else f"uid {uid} is not in the Objaverse cache {cache_dir} (use --download to fetch it)",
             )
         )
     return items

@@ -34,7 +34,14 @@ from .unirig import (
 from .validate import PROBLEMS, validate_rig
 
 
-def rig_mesh(vertices0: np.ndarray, faces: np.ndarray, method: str | None = None, sequence: MeshSequence | None = None, config: RigConfig = RigConfig(), file_rig: Rig | None = None) -> Rig:
+def rig_mesh(
+    vertices0: np.ndarray,
+    faces: np.ndarray,
+    method: str | None = None,
+    sequence: MeshSequence | None = None,
+    config: RigConfig = RigConfig(),
+    file_rig: Rig | None = None,
+) -> Rig:
     """Rig a mesh by ``method`` (default ``config.method``).
 
     Parameters
@@ -59,7 +66,9 @@ def rig_mesh(vertices0: np.ndarray, faces: np.ndarray, method: str | None = None
     if method == "source":
         rig = source_rig(file_rig)
         if rig.rest_vertices.shape[0] != np.asarray(vertices0).reshape(-1, 3).shape[0]:
-            raise InputError("rig", f"the file's rig has {rig.rest_vertices.shape[0]} vertices, the mesh {len(vertices0)}")
+            raise InputError(
+                "rig", f"the file's rig has {rig.rest_vertices.shape[0]} vertices, the mesh {len(vertices0)}"
+            )
         return rig
     if method == "motion":
         if sequence is None:

@@ -67,7 +67,7 @@ class RigConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown rig method {self.method!r} (available: {', '.join(METHODS)})")
-        if not 1 <= self.max_joints:
+        if not self.max_joints >= 1:
             raise ValueError("max_joints must be positive")
         if not 1 <= self.influences <= 16:
             raise ValueError("influences must be in 1..16")
@@ -79,7 +79,16 @@ def joint_names(count: int) -> list[str]:
     return [f"joint_{i:0{width}d}" for i in range(count)]
 
 
-def assemble_rig(positions: np.ndarray, parents: np.ndarray, rest_vertices: np.ndarray, indices: np.ndarray, weights: np.ndarray, method: str, extra: dict[str, str] | None = None, names: list[str] | None = None) -> Rig:
+def assemble_rig(
+    positions: np.ndarray,
+    parents: np.ndarray,
+    rest_vertices: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    method: str,
+    extra: dict[str, str] | None = None,
+    names: list[str] | None = None,
+) -> Rig:
     """A :class:`Rig` with rigid, world-aligned bind matrices at the joint positions.
 
     Parameters

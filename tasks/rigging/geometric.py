@@ -34,7 +34,9 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, source: str = "mesh") ->
     return v, f
 
 
-def geometric_skeleton(vertices: np.ndarray, faces: np.ndarray, config: RigConfig = RigConfig()) -> tuple[Skeleton, VoxelGrid]:
+def geometric_skeleton(
+    vertices: np.ndarray, faces: np.ndarray, config: RigConfig = RigConfig()
+) -> tuple[Skeleton, VoxelGrid]:
     """The simplified level-set skeleton of a mesh, and the voxel grid it came from.
 
     Parameters
@@ -45,11 +47,15 @@ def geometric_skeleton(vertices: np.ndarray, faces: np.ndarray, config: RigConfi
     grid = voxelize(vertices, faces, adaptive_resolution(vertices, faces, config.voxel_resolution, config.max_voxels))
     tree = reeb_tree(grid, config.band)
     target = min(config.target_joints, config.max_joints)
-    skeleton = simplify(tree, config.max_joints, target, config.prune_ratio, config.min_branch * diag, config.merge_distance * diag)
+    skeleton = simplify(
+        tree, config.max_joints, target, config.prune_ratio, config.min_branch * diag, config.merge_distance * diag
+    )
     return skeleton, grid
 
 
-def adaptive_resolution(vertices: np.ndarray, faces: np.ndarray, resolution: int, max_voxels: int, probe: int = 48) -> int:
+def adaptive_resolution(
+    vertices: np.ndarray, faces: np.ndarray, resolution: int, max_voxels: int, probe: int = 48
+) -> int:
     """The voxel resolution, lowered for bulky shapes so the solid has about ``max_voxels`` voxels.
 
     The solid's voxel count grows with the cube of the resolution; a coarse probe voxelisation

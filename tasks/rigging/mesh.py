@@ -90,7 +90,11 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tupl
         v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
         return (v, f) if len(f) and len(v) >= 4 else None
 
-    out = run(lambda ms: ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preservenormal=True, qualitythr=0.3, autoclean=True))
+    out = run(
+        lambda ms: ms.meshing_decimation_quadric_edge_collapse(
+            targetfacenum=int(target_faces), preservenormal=True, qualitythr=0.3, autoclean=True
+        )
+    )
     if out is None:
         cell = pymeshlab.PercentageValue(100.0 * np.sqrt(2.0 / max(target_faces, 1)))
         out = run(lambda ms: ms.meshing_decimation_clustering(threshold=cell))
@@ -129,7 +133,10 @@ def edge_graph(vertices: np.ndarray, faces: np.ndarray, bridge: float | None = N
             if len(pairs):
                 e = np.concatenate([e, pairs[part[pairs[:, 0]] != part[pairs[:, 1]]]])
     length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1) + 1e-12
-    g = scipy.sparse.coo_matrix((np.concatenate([length, length]), (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))), shape=(m, m)).tocsr()
+    g = scipy.sparse.coo_matrix(
+        (np.concatenate([length, length]), (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))),
+        shape=(m, m),
+    ).tocsr()
     # Duplicate edges were summed; keep their length instead.
     g.data = np.linalg.norm(vertices[np.repeat(np.arange(m), np.diff(g.indptr))] - vertices[g.indices], axis=1) + 1e-12
     return g
@@ -180,7 +187,9 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[scipy.
     w = np.concatenate(cots)
     r, c = np.concatenate(rows), np.concatenate(cols)
     w = w + 1e-3 * (np.mean(w) + 1e-12)  # uniform floor: keeps every edge connected
-    a = scipy.sparse.coo_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(m, m)).tocsr()
+    a = scipy.sparse.coo_matrix(
+        (np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(m, m)
+    ).tocsr()
     lap = scipy.sparse.diags(np.asarray(a.sum(axis=1)).ravel()) - a
     _, area = face_normals_areas(v, faces)
     mass = np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=m)
@@ -362,7 +371,14 @@ def voxel_graph(grid: VoxelGrid) -> tuple[np.ndarray, scipy.sparse.csr_matrix]:
     return index, scipy.sparse.csr_matrix((w, (r, c)), shape=(k, k))
 
 
-def transfer_weights(source_points: np.ndarray, target_points: np.ndarray, indices: np.ndarray, weights: np.ndarray, joints: int, neighbours: int = 4) -> np.ndarray:
+def transfer_weights(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    joints: int,
+    neighbours: int = 4,
+) -> np.ndarray:
     """Carry sparse per-vertex weights from ``source_points`` to ``target_points``.
 
     Inverse-distance blend of the ``neighbours`` nearest source points (the nearest one alone

@@ -94,7 +94,9 @@ def rig_motion(sequence: MeshSequence, config: RigConfig = RigConfig(), source: 
         skin = world @ np.linalg.inv(problem.bind)  # (T, J, 4, 4) in the unit-cube frame
         mats = skin.transpose(1, 0, 2, 3)
         errors = cluster_errors(x, mats[:, :, :3, :3], mats[:, :, :3, 3])
-        idx, w = blend_weights(x, mats, errors, _label_adjacency(graph, labels, len(parents)), labels, config.influences)
+        idx, w = blend_weights(
+            x, mats, errors, _label_adjacency(graph, labels, len(parents)), labels, config.influences
+        )
         rig = _to_rig(joints, parents, idx, w, index, sequence, offset, scale, frames)
     return rig
 
@@ -147,7 +149,9 @@ def kabsch_clusters(x: np.ndarray, labels: np.ndarray, clusters: int) -> tuple[n
     r_bar = (s @ rest) / count[:, None]  # (C, 3)
     x_bar = (s @ x.transpose(1, 0, 2).reshape(m, -1)).reshape(clusters, t, 3) / count[:, None, None]
     outer = (x.transpose(1, 0, 2)[:, :, :, None] * rest[:, None, None, :]).reshape(m, -1)  # (M, T*9)
-    cov = (s @ outer).reshape(clusters, t, 3, 3) - count[:, None, None, None] * x_bar[..., :, None] * r_bar[:, None, None, :]
+    cov = (s @ outer).reshape(clusters, t, 3, 3) - count[:, None, None, None] * x_bar[..., :, None] * r_bar[
+        :, None, None, :
+    ]
     # A tiny identity pull keeps degenerate (collinear or single-point) clusters well defined.
     cov = cov + 1e-12 * np.eye(3)
     rot = nearest_rotation(cov)
@@ -294,7 +298,10 @@ def cluster_tree(graph: scipy.sparse.csr_matrix, labels: np.ndarray, rest: np.nd
     if c == 1:
         return np.array([-1]), np.array([0])
     adj = _label_adjacency(graph, labels, c)
-    centroid = np.stack([np.bincount(labels, weights=rest[:, a], minlength=c) for a in range(3)], -1) / np.bincount(labels, minlength=c)[:, None]
+    centroid = (
+        np.stack([np.bincount(labels, weights=rest[:, a], minlength=c) for a in range(3)], -1)
+        / np.bincount(labels, minlength=c)[:, None]
+    )
     gap = np.linalg.norm(centroid[:, None] - centroid[None], axis=-1)
     # Shared-boundary edges always win over centroid links (those cost more than any boundary).
     cost = np.where(adj > 0, 1.0 / (1.0 + adj), 2.0 + gap / (gap.max() + 1e-12))
@@ -309,7 +316,14 @@ def cluster_tree(graph: scipy.sparse.csr_matrix, labels: np.ndarray, rest: np.nd
     return parents, order
 
 
-def rotation_centres(rest: np.ndarray, labels: np.ndarray, parents: np.ndarray, rot: np.ndarray, trans: np.ndarray, graph: scipy.sparse.csr_matrix) -> np.ndarray:
+def rotation_centres(
+    rest: np.ndarray,
+    labels: np.ndarray,
+    parents: np.ndarray,
+    rot: np.ndarray,
+    trans: np.ndarray,
+    graph: scipy.sparse.csr_matrix,
+) -> np.ndarray:
     """Joint positions: the point that moves least between a cluster and its parent cluster.
 
     Solves ``min_q sum_t |(R_pt - R_ct) q + t_pt - t_ct|^2 + lam |q - b|^2`` where ``b`` is the
@@ -323,7 +337,10 @@ def rotation_centres(rest: np.ndarray, labels: np.ndarray, parents: np.ndarray, 
     """
     c = len(parents)
     count = np.bincount(labels, minlength=c)
-    centroid = np.stack([np.bincount(labels, weights=rest[:, a], minlength=c) for a in range(3)], -1) / np.maximum(count, 1)[:, None]
+    centroid = (
+        np.stack([np.bincount(labels, weights=rest[:, a], minlength=c) for a in range(3)], -1)
+        / np.maximum(count, 1)[:, None]
+    )
     coo = graph.tocoo()
     cross = labels[coo.row] != labels[coo.col]
     la, lb = labels[coo.row[cross]], labels[coo.col[cross]]
@@ -334,7 +351,11 @@ def rotation_centres(rest: np.ndarray, labels: np.ndarray, parents: np.ndarray, 
         p = parents[j]
         on = ((la == j) & (lb == p)) | ((la == p) & (lb == j))
         b = mid[on].mean(axis=0) if on.any() else 0.5 * (centroid[j] + centroid[p])
-        radius = np.linalg.norm(mid[on] - b, axis=1).max() if on.sum() > 1 else 0.5 * np.linalg.norm(centroid[j] - centroid[p])
+        radius = (
+            np.linalg.norm(mid[on] - b, axis=1).max()
+            if on.sum() > 1
+            else 0.5 * np.linalg.norm(centroid[j] - centroid[p])
+        )
         d_rot = rot[p] - rot[j]  # (T, 3, 3)
         d_tr = trans[p] - trans[j]
         lam = 1e-3 * frames
@@ -349,7 +370,11 @@ def rotation_centres(rest: np.ndarray, labels: np.ndarray, parents: np.ndarray, 
         gap = joints[j] - joints[parents[j]]
         if np.linalg.norm(gap) < eps:
             towards = centroid[j] - joints[parents[j]]
-            towards = towards / (np.linalg.norm(towards) + 1e-300) if np.linalg.norm(towards) > 0 else np.array([1.0, 0.0, 0.0])
+            towards = (
+                towards / (np.linalg.norm(towards) + 1e-300)
+                if np.linalg.norm(towards) > 0
+                else np.array([1.0, 0.0, 0.0])
+            )
             joints[j] = joints[parents[j]] + eps * towards
     return joints
 
@@ -364,7 +389,15 @@ def _as_matrices(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
 # Weights
 
 
-def blend_weights(x: np.ndarray, mats: np.ndarray, errors: np.ndarray, adjacency: np.ndarray, labels: np.ndarray, influences: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def blend_weights(
+    x: np.ndarray,
+    mats: np.ndarray,
+    errors: np.ndarray,
+    adjacency: np.ndarray,
+    labels: np.ndarray,
+    influences: int,
+    chunk: int = 1024,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-vertex convex blend of cluster motions that best reproduces the trajectory.
 
     Candidates are the vertex's own cluster and the clusters bordering it, the best-fitting few
@@ -436,7 +469,17 @@ def blend_weights(x: np.ndarray, mats: np.ndarray, errors: np.ndarray, adjacency
     return idx.astype(np.int32), w.astype(np.float32)
 
 
-def _to_rig(joints: np.ndarray, parents: np.ndarray, idx: np.ndarray, w: np.ndarray, index: np.ndarray, sequence: MeshSequence, offset: np.ndarray, scale: float, frames: np.ndarray) -> Rig:
+def _to_rig(
+    joints: np.ndarray,
+    parents: np.ndarray,
+    idx: np.ndarray,
+    w: np.ndarray,
+    index: np.ndarray,
+    sequence: MeshSequence,
+    offset: np.ndarray,
+    scale: float,
+    frames: np.ndarray,
+) -> Rig:
     """Back to the sequence's units and to every (unwelded) vertex."""
     positions = joints / scale - offset
     extra = {"frames_used": str(len(frames)), "clusters": str(len(parents))}

@@ -68,7 +68,9 @@ def reeb_tree(grid: VoxelGrid, band: float = 2.0, root_hint: np.ndarray | None =
     intra = scipy.sparse.coo_matrix((coo.data[same], (coo.row[same], coo.col[same])), shape=graph.shape)
     n_nodes, piece = scipy.sparse.csgraph.connected_components(intra, directed=False)
     counts = np.bincount(piece, minlength=n_nodes).astype(np.float64)
-    positions = np.stack([np.bincount(piece, weights=centres[:, a], minlength=n_nodes) for a in range(3)], -1) / counts[:, None]
+    positions = (
+        np.stack([np.bincount(piece, weights=centres[:, a], minlength=n_nodes) for a in range(3)], -1) / counts[:, None]
+    )
     # Thickness of a piece: its deepest voxel, or the radius of a disc with its cross-section
     # (a slab of one band's width); the second is what tells a shell of a ball from a thin tube.
     radii = np.zeros(n_nodes)
@@ -100,7 +102,9 @@ def _bridge_components(graph: scipy.sparse.csr_matrix, centres: np.ndarray) -> s
     # Per component, its voxel closest to the main component.
     order = np.lexsort((d, label[others]))
     first = order[np.r_[0, np.flatnonzero(np.diff(label[others][order])) + 1]]
-    extra = scipy.sparse.coo_matrix((np.maximum(d[first], 1e-12), (others[first], main_idx[j[first]])), shape=graph.shape)
+    extra = scipy.sparse.coo_matrix(
+        (np.maximum(d[first], 1e-12), (others[first], main_idx[j[first]])), shape=graph.shape
+    )
     return (graph + extra).tocsr()
 
 
@@ -230,10 +234,16 @@ def merge_close(tree: Skeleton, distance: float) -> Skeleton:
 
 
 def total_length(tree: Skeleton) -> float:
-    return float(np.linalg.norm(tree.positions[1:] - tree.positions[tree.parents[1:]], axis=1).sum()) if tree.num_joints > 1 else 0.0
+    return (
+        float(np.linalg.norm(tree.positions[1:] - tree.positions[tree.parents[1:]], axis=1).sum())
+        if tree.num_joints > 1
+        else 0.0
+    )
 
 
-def simplify(tree: Skeleton, max_joints: int, target_joints: int, prune_ratio: float, min_branch: float, merge_distance: float) -> Skeleton:
+def simplify(
+    tree: Skeleton, max_joints: int, target_joints: int, prune_ratio: float, min_branch: float, merge_distance: float
+) -> Skeleton:
     """Prune, then resample with the spacing that gives about ``target_joints`` (<= ``max_joints``).
 
     Pruning gets stronger when the forks and leaves alone would exceed ``max_joints``.

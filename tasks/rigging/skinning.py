@@ -35,7 +35,15 @@ def point_segment_distance(points: np.ndarray, start: np.ndarray, end: np.ndarra
     return np.linalg.norm(points[:, None, :] - closest, axis=-1), closest
 
 
-def bone_heat(vertices: np.ndarray, faces: np.ndarray, positions: np.ndarray, parents: np.ndarray, grid: VoxelGrid | None, candidates: int = 4, samples: int = 12) -> np.ndarray:
+def bone_heat(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    positions: np.ndarray,
+    parents: np.ndarray,
+    grid: VoxelGrid | None,
+    candidates: int = 4,
+    samples: int = 12,
+) -> np.ndarray:
     """Bone-heat weights: solve (L + M H) w_j = M H p_j on the surface for every joint j.
 
     ``H_ii = 1 / d_i^2`` with ``d_i`` the distance from vertex i to its nearest *visible* bone

@@ -50,9 +50,7 @@ def drop_redundant_joints(rig: Rig, tolerance: float = 1e-6) -> Rig:
         p = rig.parents[j]
         if weighted[j]:
             continue
-        if p >= 0 and np.linalg.norm(pos[j] - pos[p]) <= tolerance * scale:
-            drop[j] = True
-        elif p < 0 and len(children[j]) == 1 and np.linalg.norm(pos[j] - pos[children[j][0]]) <= tolerance * scale:
+        if (p >= 0 and np.linalg.norm(pos[j] - pos[p]) <= tolerance * scale) or (p < 0 and len(children[j]) == 1 and np.linalg.norm(pos[j] - pos[children[j][0]]) <= tolerance * scale):
             drop[j] = True
     if not drop.any():
         return rig
@@ -68,7 +66,16 @@ def drop_redundant_joints(rig: Rig, tolerance: float = 1e-6) -> Rig:
     remap[keep] = np.arange(len(keep))
     parents = np.where(new_parent[keep] >= 0, remap[np.maximum(new_parent[keep], 0)], -1)
     indices = np.where(rig.weights > 0, remap[rig.weight_indices], 0)
-    return Rig([rig.joint_names[j] for j in keep], parents, rig.bind_matrices[keep], rig.rest_vertices, indices, rig.weights, method=rig.method, extra={**rig.extra, "dropped_joints": ",".join(rig.joint_names[j] for j in np.flatnonzero(drop))})
+    return Rig(
+        [rig.joint_names[j] for j in keep],
+        parents,
+        rig.bind_matrices[keep],
+        rig.rest_vertices,
+        indices,
+        rig.weights,
+        method=rig.method,
+        extra={**rig.extra, "dropped_joints": ",".join(rig.joint_names[j] for j in np.flatnonzero(drop))},
+    )
 
 
 def join_roots(rig: Rig, name: str = "root") -> Rig:

@@ -79,7 +79,14 @@ def write_static_glb(path: str | os.PathLike[str], vertices: np.ndarray, faces: 
             {"buffer": 0, "byteOffset": len(pos_bytes) + pad, "byteLength": len(idx_bytes), "target": 34963},
         ],
         "accessors": [
-            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3", "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()},
+            {
+                "bufferView": 0,
+                "componentType": 5126,
+                "count": len(pos),
+                "type": "VEC3",
+                "min": pos.min(axis=0).tolist(),
+                "max": pos.max(axis=0).tolist(),
+            },
             {"bufferView": 1, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
         ],
     }
@@ -94,11 +101,16 @@ def find_unirig(config: RigConfig = RigConfig()) -> Path:
     """The UniRig checkout from the config or ``$SKELGEN4D_UNIRIG``; InputError when missing."""
     where = config.unirig_path or os.environ.get(ENV_VAR)
     if not where:
-        raise InputError("unirig", f"UniRig is not installed: point ${ENV_VAR} (or RigConfig.unirig_path) at a UniRig checkout")
+        raise InputError(
+            "unirig", f"UniRig is not installed: point ${ENV_VAR} (or RigConfig.unirig_path) at a UniRig checkout"
+        )
     root = Path(where).expanduser()
     if not root.is_dir():
         raise InputError(root, "no UniRig checkout here (not a folder)")
-    if config.unirig_commands == RigConfig().unirig_commands and not (root / "launch" / "inference" / "generate_skeleton.sh").is_file():
+    if (
+        config.unirig_commands == RigConfig().unirig_commands
+        and not (root / "launch" / "inference" / "generate_skeleton.sh").is_file()
+    ):
         raise InputError(root, "not a UniRig checkout (launch/inference/generate_skeleton.sh is missing)")
     return root
 
@@ -112,17 +124,25 @@ def rig_unirig(vertices0: np.ndarray, faces: np.ndarray, config: RigConfig = Rig
         work = Path(tmp)
         mesh_path = write_static_glb(work / "mesh.glb", (v - centre) / scale, np.asarray(faces).reshape(-1, 3))
         started = time.time()
-        fields = {"input": shlex.quote(str(mesh_path)), "work": shlex.quote(str(work)), "unirig": shlex.quote(str(root))}
+        fields = {
+            "input": shlex.quote(str(mesh_path)),
+            "work": shlex.quote(str(work)),
+            "unirig": shlex.quote(str(root)),
+        }
         for command in config.unirig_commands:
             line = command.format(**fields)
             left = config.unirig_timeout - (time.time() - started)
             try:
-                done = subprocess.run(line, shell=True, cwd=root, capture_output=True, text=True, timeout=max(left, 1.0), check=False)
+                done = subprocess.run(
+                    line, shell=True, cwd=root, capture_output=True, text=True, timeout=max(left, 1.0), check=False
+                )
             except subprocess.TimeoutExpired as exc:
                 raise InputError(root, f"UniRig timed out after {config.unirig_timeout:.0f} s ({line})") from exc
             if done.returncode != 0:
                 tail = (done.stderr or done.stdout or "").strip().splitlines()[-3:]
-                raise InputError(root, f"UniRig command failed with exit code {done.returncode}: {line}: {' | '.join(tail)}")
+                raise InputError(
+                    root, f"UniRig command failed with exit code {done.returncode}: {line}: {' | '.join(tail)}"
+                )
         skeleton = _newest(SKELETON_FILE, [work, root], started)
         if skeleton is None:
             raise InputError(root, f"UniRig wrote no {SKELETON_FILE}")
@@ -147,7 +167,14 @@ def _load_npz(path: Path) -> dict:
         raise InputError(path, f"not a UniRig output file ({exc})") from exc
 
 
-def parse_unirig(skeleton_path: str | os.PathLike[str], skin_path: str | os.PathLike[str] | None, vertices0: np.ndarray, faces: np.ndarray, normalization: tuple[np.ndarray, float] | None = None, config: RigConfig = RigConfig()) -> Rig:
+def parse_unirig(
+    skeleton_path: str | os.PathLike[str],
+    skin_path: str | os.PathLike[str] | None,
+    vertices0: np.ndarray,
+    faces: np.ndarray,
+    normalization: tuple[np.ndarray, float] | None = None,
+    config: RigConfig = RigConfig(),
+) -> Rig:
     """A :class:`Rig` from UniRig's output files.
 
     Parameters
@@ -172,28 +199,46 @@ def parse_unirig(skeleton_path: str | os.PathLike[str], skin_path: str | os.Path
     j = len(joints)
     if j == 0:
         raise InputError(skeleton_path, "UniRig predicted no joints")
-    parents = np.array([-1 if p is None or (isinstance(p, (int, np.integer, float)) and p < 0) else int(p) for p in list(sk["parents"])], dtype=np.int64)
+    parents = np.array(
+        [
+            -1 if p is None or (isinstance(p, (int, np.integer, float)) and p < 0) else int(p)
+            for p in list(sk["parents"])
+        ],
+        dtype=np.int64,
+    )
     if parents.shape != (j,):
         raise InputError(skeleton_path, f"{len(parents)} parents for {j} joints")
     if np.any(parents >= j):
         raise InputError(skeleton_path, "parent index out of range")
     names_raw = sk.get("names")
-    names = [str(n) for n in list(names_raw)] if names_raw is not None and np.ndim(names_raw) > 0 and len(names_raw) == j else None
+    names = (
+        [str(n) for n in list(names_raw)]
+        if names_raw is not None and np.ndim(names_raw) > 0 and len(names_raw) == j
+        else None
+    )
     skin = skin_pts = None
     if skin_path is not None:
         sd = _load_npz(Path(skin_path))
         if "skin" not in sd:
             raise InputError(skin_path, "missing 'skin'")
         skin = np.asarray(sd["skin"], dtype=np.float64)
-        skin_pts = np.asarray(sd["vertices"], dtype=np.float64).reshape(-1, 3) if sd.get("vertices") is not None else None
+        skin_pts = (
+            np.asarray(sd["vertices"], dtype=np.float64).reshape(-1, 3) if sd.get("vertices") is not None else None
+        )
         if skin.ndim != 2 or j not in skin.shape:
             raise InputError(skin_path, f"skin has shape {skin.shape}, expected (samples, {j})")
-        if skin.shape[1] != j or (skin_pts is not None and skin.shape[0] != len(skin_pts) and skin.shape[1] == len(skin_pts)):
+        if skin.shape[1] != j or (
+            skin_pts is not None and skin.shape[0] != len(skin_pts) and skin.shape[1] == len(skin_pts)
+        ):
             skin = skin.T  # RawSkin documents (J, N); the writer stores (N, J)
         if skin_pts is not None and len(skin_pts) != skin.shape[0]:
             raise InputError(skin_path, f"{len(skin_pts)} sampled vertices for {skin.shape[0]} skin rows")
     # The axis map from UniRig's frame back to the normalised mesh: checked on points UniRig saw.
-    probe = skin_pts if skin_pts is not None else (np.asarray(sk["vertices"], dtype=np.float64).reshape(-1, 3) if sk.get("vertices") is not None else None)
+    probe = (
+        skin_pts
+        if skin_pts is not None
+        else (np.asarray(sk["vertices"], dtype=np.float64).reshape(-1, 3) if sk.get("vertices") is not None else None)
+    )
     normed = (v - centre) / scale
     axes, label = _register_axes(probe, normed)
     to_world = lambda p: (p @ axes) * scale + centre
@@ -226,7 +271,11 @@ def parse_unirig(skeleton_path: str | os.PathLike[str], skin_path: str | os.Path
             d = np.linalg.norm(v[empty, None] - joints_w[None], axis=-1)
             dense[empty, np.argmin(d, axis=1)] = 1.0
         idx, w = top_k(dense, config.influences)
-    extra = {"axes": label, "normalize_centre": json.dumps(np.round(centre, 9).tolist()), "normalize_scale": f"{scale:.9g}"}
+    extra = {
+        "axes": label,
+        "normalize_centre": json.dumps(np.round(centre, 9).tolist()),
+        "normalize_scale": f"{scale:.9g}",
+    }
     return assemble_rig(joints_w, parents, v.astype(np.float32), idx, w, "unirig", extra, names=names)
 
 

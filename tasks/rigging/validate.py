@@ -27,7 +27,9 @@ PROBLEMS = (
 )
 
 
-def validate_rig(rig: Rig, max_joints: int = 96, weight_tolerance: float = 1e-3, bone_tolerance: float = 1e-6) -> list[str]:
+def validate_rig(
+    rig: Rig, max_joints: int = 96, weight_tolerance: float = 1e-3, bone_tolerance: float = 1e-6
+) -> list[str]:
     """Problems of a rig, by name (see :data:`PROBLEMS`); an empty list means valid.
 
     Parameters
@@ -63,10 +65,16 @@ def validate_rig(rig: Rig, max_joints: int = 96, weight_tolerance: float = 1e-3,
         found.add("parent_out_of_order")
     if j and _has_cycle(safe):
         found.add("cycle")
-    finite = np.isfinite(rig.bind_matrices).all() and np.isfinite(rig.rest_vertices).all() and np.isfinite(rig.weights).all()
+    finite = (
+        np.isfinite(rig.bind_matrices).all() and np.isfinite(rig.rest_vertices).all() and np.isfinite(rig.weights).all()
+    )
     if not finite:
         found.add("nan")
-    if j and np.isfinite(rig.bind_matrices).all() and np.any(np.abs(np.linalg.det(rig.bind_matrices[:, :3, :3])) < 1e-12):
+    if (
+        j
+        and np.isfinite(rig.bind_matrices).all()
+        and np.any(np.abs(np.linalg.det(rig.bind_matrices[:, :3, :3])) < 1e-12)
+    ):
         found.add("degenerate_bind")
     if j and np.isfinite(rig.bind_matrices).all():
         pos = rig.rest_joint_positions

@@ -14,6 +14,7 @@ from skelgen4d.tasks.ingest.gltf import read_gltf
 from skelgen4d.tasks.ingest.sources import discover
 from skelgen4d.tasks.zoo import write_zoo
 
+
 @pytest.fixture(scope="module")
 def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")

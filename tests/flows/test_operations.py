@@ -26,10 +26,20 @@ import yaml
 
 from skelgen4d.tasks.zoo import write_zoo
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 OUTPUT = Path(os.environ.get("SKELGEN4D_TEST_OUTPUT", REPO / "tests" / "output"))
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars", "--window-size=1400,1000"]
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--hide-scrollbars",
+    "--window-size=1400,1000",
+]
 
 
 def _missing(tool: str, hint: str):
@@ -113,9 +123,23 @@ def test_build_deployments_names_schedules_parameters(tmp_path):
         assert isinstance(load_flow_from_entrypoint(deployment.entrypoint, use_placeholder_flow=False), Flow)
 
     # Variants: a work pool, no schedule, a Dask cluster.
-    (pooled,) = build_deployments("/src", "/data", None, name="nightly-dask", work_pool_name="skelgen4d-cpu", runner="dask", dask_address="tcp://sched:8786", include_training=False)
+    (pooled,) = build_deployments(
+        "/src",
+        "/data",
+        None,
+        name="nightly-dask",
+        work_pool_name="skelgen4d-cpu",
+        runner="dask",
+        dask_address="tcp://sched:8786",
+        include_training=False,
+    )
     assert pooled.name == "nightly-dask" and pooled.work_pool_name == "skelgen4d-cpu" and not pooled.schedules
-    assert pooled.parameters["params"] == {"source": "/src", "data_root": "/data", "runner": "dask", "dask_address": "tcp://sched:8786"}
+    assert pooled.parameters["params"] == {
+        "source": "/src",
+        "data_root": "/data",
+        "runner": "dask",
+        "dask_address": "tcp://sched:8786",
+    }
     if training_flow() is None:
         with pytest.raises(LookupError, match="train"):
             build_deployments("/src", "/data", include_training=True)
@@ -132,7 +156,11 @@ def test_prefect_yaml_declares_the_same_deployments(tmp_path):
     raw = yaml.safe_load((REPO / "prefect.yaml").read_text())
     PrefectYamlModel.model_validate(raw)
     assert raw["pull"] == []  # installed package + module entrypoints: nothing to pull
-    env = {"SKELGEN4D_SOURCE": str(tmp_path / "zoo"), "SKELGEN4D_DATA_ROOT": str(tmp_path / "data"), "SKELGEN4D_DASK_ADDRESS": "tcp://dask-scheduler:8786"}
+    env = {
+        "SKELGEN4D_SOURCE": str(tmp_path / "zoo"),
+        "SKELGEN4D_DATA_ROOT": str(tmp_path / "data"),
+        "SKELGEN4D_DASK_ADDRESS": "tcp://dask-scheduler:8786",
+    }
     declared = {d["name"]: apply_values(d, env, remove_notset=False) for d in raw["deployments"]}
     assert set(declared) >= {"nightly", "nightly-dask"}
     for name, spec in declared.items():
@@ -144,7 +172,15 @@ def test_prefect_yaml_declares_the_same_deployments(tmp_path):
         crons = [s["cron"] for s in spec.get("schedules") or []]
         params = spec["parameters"]["params"]
         extra = {k: v for k, v in params.items() if k not in ("source", "data_root")}
-        (built,) = build_deployments(params["source"], params["data_root"], crons[0] if crons else None, name=name, work_pool_name=CPU_POOL, include_training=False, **extra)
+        (built,) = build_deployments(
+            params["source"],
+            params["data_root"],
+            crons[0] if crons else None,
+            name=name,
+            work_pool_name=CPU_POOL,
+            include_training=False,
+            **extra,
+        )
         assert built.entrypoint == spec["entrypoint"] and built.flow_name == flow.name
         assert built.parameters == spec["parameters"], name
         assert [s.schedule.cron for s in built.schedules] == crons
@@ -176,7 +212,12 @@ def dashboard_run(server, tiny_zoo, tmp_path_factory):
     async def read():
         run = await _flow_run_of(data)
         async with get_client() as client:
-            artifacts = await client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["success-rate-report"]), flow_run_id=ArtifactFilterFlowRunId(any_=[run.id])))
+            artifacts = await client.read_artifacts(
+                artifact_filter=ArtifactFilter(
+                    key=ArtifactFilterKey(any_=["success-rate-report"]),
+                    flow_run_id=ArtifactFilterFlowRunId(any_=[run.id]),
+                )
+            )
         return run, artifacts
 
     run, artifacts = _query(server, read)
@@ -199,11 +240,15 @@ def _browse(url: str, needles: list[str], screenshot: Path) -> str:
     for budget in (10_000, 30_000):  # the single-page UI fetches from the API after loading
         with tempfile.TemporaryDirectory(prefix="skelgen4d-chromium-") as profile:
             flags = [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--virtual-time-budget={budget}"]
-            dom = subprocess.run([*flags, "--dump-dom", url], capture_output=True, text=True, timeout=180, check=False).stdout
+            dom = subprocess.run(
+                [*flags, "--dump-dom", url], capture_output=True, text=True, timeout=180, check=False
+            ).stdout
             if all(n in dom for n in needles):
                 screenshot.parent.mkdir(parents=True, exist_ok=True)
                 screenshot.unlink(missing_ok=True)
-                subprocess.run([*flags, f"--screenshot={screenshot}", url], capture_output=True, timeout=180, check=True)
+                subprocess.run(
+                    [*flags, f"--screenshot={screenshot}", url], capture_output=True, timeout=180, check=True
+                )
                 return dom
     missing = [n for n in needles if n not in dom]
     raise AssertionError(f"{url} did not render {missing}; DOM starts: {dom[:2000]}")
@@ -228,7 +273,11 @@ def test_dashboard_shows_the_run_and_its_report(server, dashboard_run):
     assert _is_png(run_png)
 
     artifact_png = OUTPUT / "prefect-success-rate-artifact.png"
-    dom = _browse(f"{ui}/artifacts/artifact/{report.id}", ["sequences succeeded", run.name, "Success rate per category"], artifact_png)
+    dom = _browse(
+        f"{ui}/artifacts/artifact/{report.id}",
+        ["sequences succeeded", run.name, "Success rate per category"],
+        artifact_png,
+    )
     assert f"{summary.succeeded} / {summary.total} sequences succeeded" in dom
     assert _is_png(artifact_png)
 
@@ -240,7 +289,9 @@ def test_deployments_apply_to_the_server(server, tmp_path):
     from skelgen4d.flows.deployments import build_deployments
     from skelgen4d.flows.server import use_server
 
-    deployments = build_deployments(str(tmp_path / "zoo"), str(tmp_path / "data"), name="served-nightly", include_training=False)
+    deployments = build_deployments(
+        str(tmp_path / "zoo"), str(tmp_path / "data"), name="served-nightly", include_training=False
+    )
     with use_server(server):
         ids = [d.apply() for d in deployments]
 
@@ -264,15 +315,32 @@ def test_prefect_deploy_then_a_process_worker_runs_it(server, one_file, tmp_path
     from skelgen4d.flows.server import use_server
 
     data = tmp_path / "data"
-    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])  # the worker's runs call `prefect`
-    env = {**os.environ, "PATH": path, "PREFECT_API_URL": server, "SKELGEN4D_SOURCE": str(one_file), "SKELGEN4D_DATA_ROOT": str(data), "SKELGEN4D_DASK_ADDRESS": "tcp://127.0.0.1:1"}
+    path = os.pathsep.join(
+        [str(Path(sys.executable).parent), os.environ.get("PATH", "")]
+    )  # the worker's runs call `prefect`
+    env = {
+        **os.environ,
+        "PATH": path,
+        "PREFECT_API_URL": server,
+        "SKELGEN4D_SOURCE": str(one_file),
+        "SKELGEN4D_DATA_ROOT": str(data),
+        "SKELGEN4D_DASK_ADDRESS": "tcp://127.0.0.1:1",
+    }
 
     async def make_pool():
         async with get_client() as client:
             await client.create_work_pool(WorkPoolCreate(name="skelgen4d-cpu", type="process"))
 
     _query(server, make_pool)
-    deploy = subprocess.run([sys.executable, "-m", "prefect", "--no-prompt", "deploy", "--all"], cwd=REPO, env=env, capture_output=True, text=True, timeout=180, check=False)
+    deploy = subprocess.run(
+        [sys.executable, "-m", "prefect", "--no-prompt", "deploy", "--all"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
     assert deploy.returncode == 0, deploy.stdout[-3000:] + deploy.stderr[-3000:]
 
     async def read():
@@ -289,8 +357,33 @@ def test_prefect_deploy_then_a_process_worker_runs_it(server, one_file, tmp_path
 
     # A run of the deployment now, picked up by a worker of the pool (polls once, runs, exits).
     with use_server(server):
-        flow_run = run_deployment("process-dataset/nightly", parameters={"params": {"source": str(one_file), "data_root": str(data), "frames": 8}}, timeout=0)
-    worker = subprocess.run([sys.executable, "-m", "prefect", "worker", "start", "--pool", "skelgen4d-cpu", "--type", "process", "--run-once", "--prefetch-seconds", "60"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False)
+        flow_run = run_deployment(
+            "process-dataset/nightly",
+            parameters={"params": {"source": str(one_file), "data_root": str(data), "frames": 8}},
+            timeout=0,
+        )
+    worker = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "prefect",
+            "worker",
+            "start",
+            "--pool",
+            "skelgen4d-cpu",
+            "--type",
+            "process",
+            "--run-once",
+            "--prefetch-seconds",
+            "60",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
 
     async def state():
         async with get_client() as client:
@@ -319,7 +412,12 @@ def test_dask_runner_reports_to_the_server(server, one_file, tmp_path):
 
     run, tasks = _query(server, read)
     assert run.state_type.value == "COMPLETED"
-    assert {t.name.rsplit("-", 1)[0] for t in tasks} >= {"discover", "process-sequences", "write-shards", "manifest-and-report"}
+    assert {t.name.rsplit("-", 1)[0] for t in tasks} >= {
+        "discover",
+        "process-sequences",
+        "write-shards",
+        "manifest-and-report",
+    }
     assert all(t.state_type.value == "COMPLETED" for t in tasks)
 
 
@@ -346,8 +444,12 @@ def test_dask_and_process_runners_give_the_same_shards_as_threads(server, tiny_z
     numeric = ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")
     for seq_id, row in tables["threads"].items():
         for other in (tables["dask"][seq_id], tables["processes"][seq_id]):
-            assert {k: v for k, v in row.items() if k not in numeric} == {k: v for k, v in other.items() if k not in numeric}
-            np.testing.assert_allclose(np.array(row["global_positions"]), np.array(other["global_positions"]), atol=1e-6)
+            assert {k: v for k, v in row.items() if k not in numeric} == {
+                k: v for k, v in other.items() if k not in numeric
+            }
+            np.testing.assert_allclose(
+                np.array(row["global_positions"]), np.array(other["global_positions"]), atol=1e-6
+            )
             np.testing.assert_allclose(np.array(row["poses"]), np.array(other["poses"]), atol=1e-4)
             assert row["mse"] < 1e-12 and other["mse"] < 1e-12
 
@@ -356,7 +458,11 @@ def test_dask_and_process_runners_give_the_same_shards_as_threads(server, tiny_z
 
 
 def _pg_binary(name: str) -> str | None:
-    for path in sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"), key=lambda p: int(Path(p).parts[4]) if Path(p).parts[4].isdigit() else 0, reverse=True):
+    for path in sorted(
+        glob.glob(f"/usr/lib/postgresql/*/bin/{name}"),
+        key=lambda p: int(Path(p).parts[4]) if Path(p).parts[4].isdigit() else 0,
+        reverse=True,
+    ):
         return path
     return shutil.which(name)
 
@@ -377,7 +483,11 @@ def local_postgres():
         except KeyError:
             _missing("the 'postgres' user", "created by the postgresql package")
         os.chown(root, account.pw_uid, account.pw_gid)
-        as_user = ["runuser", "-u", "postgres", "--"] if shutil.which("runuser") else ["su", "postgres", "-s", "/bin/sh", "-c"]
+        as_user = (
+            ["runuser", "-u", "postgres", "--"]
+            if shutil.which("runuser")
+            else ["su", "postgres", "-s", "/bin/sh", "-c"]
+        )
     port = free_port()
     data, log = root / "data", root / "postgres.log"
 
@@ -385,11 +495,25 @@ def local_postgres():
         full = [*as_user, shlex.join(cmd)] if as_user[:1] == ["su"] else [*as_user, *cmd]
         done = subprocess.run(full, capture_output=True, text=True, timeout=120, check=False)
         if done.returncode:
-            raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stdout[-2000:]}{done.stderr[-2000:]}{log.read_text()[-2000:] if log.exists() else ''}")
+            raise RuntimeError(
+                f"{cmd[0]} failed ({done.returncode}): {done.stdout[-2000:]}{done.stderr[-2000:]}{log.read_text()[-2000:] if log.exists() else ''}"
+            )
 
     run(initdb, "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-sync")
     try:
-        run(pg_ctl, "-D", str(data), "-l", str(log), "-w", "-t", "60", "-o", f"-h 127.0.0.1 -p {port} -k {root} -c fsync=off -c full_page_writes=off", "start")
+        run(
+            pg_ctl,
+            "-D",
+            str(data),
+            "-l",
+            str(log),
+            "-w",
+            "-t",
+            "60",
+            "-o",
+            f"-h 127.0.0.1 -p {port} -k {root} -c fsync=off -c full_page_writes=off",
+            "start",
+        )
         yield "127.0.0.1", port, "postgres"
     finally:
         with contextlib.suppress(Exception):
@@ -442,24 +566,51 @@ def _compose() -> list[str]:
 def test_compose_file_is_valid():
     compose = _compose()
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SKELGEN4D_", "POSTGRES_", "COMPOSE_"))}
-    done = subprocess.run([*compose, "-f", str(REPO / "docker" / "compose.yaml"), "--profile", "dask", "--profile", "gpu", "config"], capture_output=True, text=True, env=env, timeout=120, check=False)
+    done = subprocess.run(
+        [*compose, "-f", str(REPO / "docker" / "compose.yaml"), "--profile", "dask", "--profile", "gpu", "config"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr
     config = yaml.safe_load(done.stdout)
     services = config["services"]
-    assert set(services) == {"postgres", "prefect-server", "deploy", "worker", "worker-gpu", "dask-scheduler", "dask-worker"}
+    assert set(services) == {
+        "postgres",
+        "prefect-server",
+        "deploy",
+        "worker",
+        "worker-gpu",
+        "dask-scheduler",
+        "dask-worker",
+    }
     server = services["prefect-server"]
     assert server["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"].startswith("postgresql+asyncpg://prefect:")
     assert server["environment"]["PREFECT_SERVER_ANALYTICS_ENABLED"] == "false"
     assert "0.0.0.0" in server["command"] and server["depends_on"]["postgres"]["condition"] == "service_healthy"
-    assert services["postgres"]["healthcheck"]["test"] and any("postgres-data" in str(v) for v in services["postgres"]["volumes"])
+    assert services["postgres"]["healthcheck"]["test"] and any(
+        "postgres-data" in str(v) for v in services["postgres"]["volumes"]
+    )
     assert services["worker"]["command"][:4] == ["worker", "start", "--pool", "skelgen4d-cpu"]
-    assert services["worker-gpu"]["build"]["args"]["VARIANT"] == "cuda" and services["worker-gpu"]["profiles"] == ["gpu"]
+    assert services["worker-gpu"]["build"]["args"]["VARIANT"] == "cuda" and services["worker-gpu"]["profiles"] == [
+        "gpu"
+    ]
     assert services["dask-scheduler"]["profiles"] == ["dask"] == services["dask-worker"]["profiles"]
     assert "tcp://dask-scheduler:8786" in services["dask-worker"]["command"]
     # The UI/API is published on the host's loopback only (compose v2 prints mappings, v1 strings).
-    assert all(p.get("host_ip") == "127.0.0.1" if isinstance(p, dict) else str(p).startswith("127.0.0.1:") for p in server["ports"])
+    assert all(
+        p.get("host_ip") == "127.0.0.1" if isinstance(p, dict) else str(p).startswith("127.0.0.1:")
+        for p in server["ports"]
+    )
     # Without a profile: server, database, deployments and a CPU worker.
-    assert {name for name, service in services.items() if not service.get("profiles")} == {"postgres", "prefect-server", "deploy", "worker"}
+    assert {name for name, service in services.items() if not service.get("profiles")} == {
+        "postgres",
+        "prefect-server",
+        "deploy",
+        "worker",
+    }
 
 
 def test_dockerfile_variants():

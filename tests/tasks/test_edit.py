@@ -50,7 +50,9 @@ def test_rescale_amplitude(human, around):
     assert 0.3 < speed(half) / speed(walk) < 0.7
     if around == "rest":
         zero = edit.rescale(walk, 0.0, around)
-        np.testing.assert_allclose(zero.local_rotations, np.broadcast_to(np.eye(3), zero.local_rotations.shape), atol=1e-9)
+        np.testing.assert_allclose(
+            zero.local_rotations, np.broadcast_to(np.eye(3), zero.local_rotations.shape), atol=1e-9
+        )
 
 
 def test_freeze_and_replace(human):
@@ -58,10 +60,15 @@ def test_freeze_and_replace(human):
     root = upper_body_root(walk)
     mask = edit.subtree_joints(walk, [root])
     held = edit.freeze(walk, [root], frame=3)
-    np.testing.assert_allclose(held.local_rotations[:, mask], np.broadcast_to(walk.local_rotations[3, mask], held.local_rotations[:, mask].shape))
+    np.testing.assert_allclose(
+        held.local_rotations[:, mask],
+        np.broadcast_to(walk.local_rotations[3, mask], held.local_rotations[:, mask].shape),
+    )
     np.testing.assert_allclose(held.global_positions()[:, ~mask], walk.global_positions()[:, ~mask])
     replaced = edit.freeze(walk, [root], source=wave)
-    np.testing.assert_allclose(replaced.local_rotations[:, mask], wave.local_rotations[np.arange(walk.frames) % wave.frames][:, mask])
+    np.testing.assert_allclose(
+        replaced.local_rotations[:, mask], wave.local_rotations[np.arange(walk.frames) % wave.frames][:, mask]
+    )
     for m in (held, replaced):
         np.testing.assert_allclose(bone_lengths(m), bone_lengths(walk), atol=1e-9)
 

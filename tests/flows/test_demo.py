@@ -28,7 +28,9 @@ def _artifact_keys(flow_run_id) -> set[str]:
         async with get_client() as client:
             runs = await client.read_flow_runs()
             children = [r.id for r in runs if r.parent_task_run_id is not None or r.id == flow_run_id]
-            return await client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=children)))
+            return await client.read_artifacts(
+                artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=children))
+            )
 
     return {a.key for a in asyncio.run(read())}
 
@@ -50,8 +52,26 @@ def demo(tmp_path_factory):
 
         from skelgen4d.flows.cli import main
 
-        cli = CliRunner().invoke(main, ["eval", "report", "--data-root", str(out / "data"), "--checkpoints", str(out / "checkpoints"), "--out", str(out / "cli-report"),
-                                        "--samples", "2", "--repetitions", "2", "--device", "cpu", "--json"])
+        cli = CliRunner().invoke(
+            main,
+            [
+                "eval",
+                "report",
+                "--data-root",
+                str(out / "data"),
+                "--checkpoints",
+                str(out / "checkpoints"),
+                "--out",
+                str(out / "cli-report"),
+                "--samples",
+                "2",
+                "--repetitions",
+                "2",
+                "--device",
+                "cpu",
+                "--json",
+            ],
+        )
     return {"out": out, "first": first, "second": second, "artifacts": keys, "cli": cli}
 
 
@@ -67,7 +87,9 @@ def test_demo_writes_every_output_and_reruns_from_cache(demo):
     assert {"evaluation-report", "success-rate-report", "training-report"} <= demo["artifacts"]
     # The animated creature was held out: no training sequence shows it.
     name = first["held_out"]["name"]
-    assert name not in characters_from_shards(Path(first["outputs"]["shards"])) and first["held_out"]["frames"] == FRAMES
+    assert (
+        name not in characters_from_shards(Path(first["outputs"]["shards"])) and first["held_out"]["frames"] == FRAMES
+    )
     # Nothing changed: every sequence and every training stage comes from the cache.
     assert second["dataset"]["served_from_cache"] == second["dataset"]["total"]
     assert all(second["training_cached"].values()) and not any(first["training_cached"].values())
@@ -79,7 +101,11 @@ def test_animation_exports_validate_round_trip_and_keep_bones(demo, validate_glb
     report = validate_glb(Path(outputs["glb"]))
     assert report["errors"] == 0, report["messages"]
     back = read_gltf(outputs["glb"], SampleSpec(frames=None))
-    assert back.sequence.frames == FRAMES and back.sequence.vertices.shape[1] == read_gltf(outputs["held_out_mesh"], SampleSpec(frames=1), require_animation=False).sequence.vertices.shape[1]
+    assert (
+        back.sequence.frames == FRAMES
+        and back.sequence.vertices.shape[1]
+        == read_gltf(outputs["held_out_mesh"], SampleSpec(frames=1), require_animation=False).sequence.vertices.shape[1]
+    )
     diag = np.linalg.norm(np.ptp(back.sequence.vertices[0], axis=0))
     assert np.abs(skin_rig(back.rig, back.motion.world_transforms()) - back.sequence.vertices).max() < 1e-5 * diag
     # The BVH holds the same skeleton motion, and bones keep their rest lengths in every frame.
@@ -119,7 +145,13 @@ def test_eval_report_cli_prints_json_and_writes_files(demo):
     payload = json.loads(result.output.strip().splitlines()[-1])
     assert Path(payload["json"]).parent == demo["out"] / "cli-report" and Path(payload["markdown"]).is_file()
     assert json.loads(Path(payload["json"]).read_text())["config"]["repetitions"] == 2
-    assert set(payload["anytop"]) >= {"coverage", "local_diversity", "global_diversity", "inter_diversity", "intra_diversity_diff"}
+    assert set(payload["anytop"]) >= {
+        "coverage",
+        "local_diversity",
+        "global_diversity",
+        "inter_diversity",
+        "intra_diversity_diff",
+    }
 
 
 def test_animating_a_textured_gltf_keeps_its_uvs_materials_and_texture(demo, shared_file, validate_glb, tmp_path):
@@ -129,15 +161,26 @@ def test_animating_a_textured_gltf_keeps_its_uvs_materials_and_texture(demo, sha
     from skelgen4d.tasks.ingest.gltf import load_gltf_document, read_accessor
 
     fox = shared_file("gltf/Fox.glb")
-    result = animate_mesh(fox, "This model represents a fox creature or object. This animation shows the fox performing the action walk.",
-                          demo["out"] / "checkpoints", tmp_path / "fox.glb", rig="geometric", frames=12, device="cpu")
+    result = animate_mesh(
+        fox,
+        "This model represents a fox creature or object. This animation shows the fox performing the action walk.",
+        demo["out"] / "checkpoints",
+        tmp_path / "fox.glb",
+        rig="geometric",
+        frames=12,
+        device="cpu",
+    )
     report = validate_glb(Path(result["outputs"]["glb"]))
     assert report["errors"] == 0, report["messages"]
     source, out = load_gltf_document(fox), load_gltf_document(result["outputs"]["glb"])
     prim = out.json["meshes"][0]["primitives"]
     assert len(prim) == 1 and "TEXCOORD_0" in prim[0]["attributes"]
     src_prim = source.json["meshes"][0]["primitives"][0]
-    np.testing.assert_allclose(read_accessor(out, prim[0]["attributes"]["TEXCOORD_0"]), read_accessor(source, src_prim["attributes"]["TEXCOORD_0"]), atol=1e-7)
+    np.testing.assert_allclose(
+        read_accessor(out, prim[0]["attributes"]["TEXCOORD_0"]),
+        read_accessor(source, src_prim["attributes"]["TEXCOORD_0"]),
+        atol=1e-7,
+    )
     material = out.json["materials"][prim[0]["material"]]
     assert material["name"] == source.json["materials"][src_prim["material"]]["name"]
     texture = out.json["textures"][material["pbrMetallicRoughness"]["baseColorTexture"]["index"]]

@@ -46,7 +46,9 @@ def _fbx_polygons(path: Path) -> list[frozenset[int]]:
     """Corner sets of the first geometry's polygons, straight from the file's records."""
     _, nodes = parse_fbx_nodes(path)
     objects = next(n for n in nodes if n.name == "Objects")
-    pvi = next(g for g in objects.find_all("Geometry") if g.find("PolygonVertexIndex") is not None).value("PolygonVertexIndex")
+    pvi = next(g for g in objects.find_all("Geometry") if g.find("PolygonVertexIndex") is not None).value(
+        "PolygonVertexIndex"
+    )
     ends = np.flatnonzero(pvi < 0)
     corners = np.where(pvi < 0, ~pvi, pvi)
     return [frozenset(c.tolist()) for c in np.split(corners, ends[:-1] + 1)]
@@ -57,7 +59,10 @@ def _rig_lbs(result) -> np.ndarray:
     rig = result.rig
     mats = result.motion.world_transforms() @ np.linalg.inv(rig.bind_matrices)[None]
     per_vertex = np.einsum("nk,tnkij->tnij", rig.weights.astype(np.float64), mats[:, rig.weight_indices])
-    return np.einsum("tnij,nj->tni", per_vertex[..., :3, :3], rig.rest_vertices.astype(np.float64)) + per_vertex[..., :3, 3]
+    return (
+        np.einsum("tnij,nj->tni", per_vertex[..., :3, :3], rig.rest_vertices.astype(np.float64))
+        + per_vertex[..., :3, 3]
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -157,7 +162,9 @@ def test_barbarian_blend_shapes_move_vertices(shared_file):
 
 
 def test_point_cache_file_reads_rest_mesh(shared_file):
-    result = read_fbx(shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx"), SampleSpec(fps=30.0, frames=4))
+    result = read_fbx(
+        shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx"), SampleSpec(fps=30.0, frames=4)
+    )
     seq = result.sequence
     assert seq.vertices.shape == (4, 770, 3) and seq.faces.shape == (1536, 3)
     assert np.isfinite(seq.vertices).all()
@@ -249,18 +256,50 @@ def _synthetic_scene() -> list:
     definitions = (
         "Definitions",
         [],
-        [("ObjectType", ["Model"], [("PropertyTemplate", ["FbxNode"], [("Properties70", [], [vec("Lcl Scaling", 2.0, 2.0, 2.0)])])])],
+        [
+            (
+                "ObjectType",
+                ["Model"],
+                [("PropertyTemplate", ["FbxNode"], [("Properties70", [], [vec("Lcl Scaling", 2.0, 2.0, 2.0)])])],
+            )
+        ],
     )
     points = [0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0, 2, 0, 0]
     objects = (
         "Objects",
         [],
         [
-            ("Geometry", [("L", 10), "\x00\x01Geometry", "Mesh"], [("Vertices", [("d", points)], []), ("PolygonVertexIndex", [("i", [0, 1, 2, ~3, 1, 4, ~2])], [])]),
-            ("Model", [("L", 20), "box\x00\x01Model", "Mesh"], [("Properties70", [], [vec("Lcl Rotation", 0.0, 0.0, 90.0), _p("RotationActive", "bool", ("I", 1))])]),
-            ("AnimationStack", [("L", 30), "Take\x00\x01AnimStack", ""], [("Properties70", [], [_p("LocalStop", "KTime", ("L", KTIME_PER_SECOND))])]),
+            (
+                "Geometry",
+                [("L", 10), "\x00\x01Geometry", "Mesh"],
+                [("Vertices", [("d", points)], []), ("PolygonVertexIndex", [("i", [0, 1, 2, ~3, 1, 4, ~2])], [])],
+            ),
+            (
+                "Model",
+                [("L", 20), "box\x00\x01Model", "Mesh"],
+                [("Properties70", [], [vec("Lcl Rotation", 0.0, 0.0, 90.0), _p("RotationActive", "bool", ("I", 1))])],
+            ),
+            (
+                "AnimationStack",
+                [("L", 30), "Take\x00\x01AnimStack", ""],
+                [("Properties70", [], [_p("LocalStop", "KTime", ("L", KTIME_PER_SECOND))])],
+            ),
             ("AnimationLayer", [("L", 31), "Base\x00\x01AnimLayer", ""], []),
-            ("AnimationCurveNode", [("L", 32), "T\x00\x01AnimCurveNode", ""], [("Properties70", [], [_p("d|X", "Number", ("D", 0.0)), _p("d|Y", "Number", ("D", 0.0)), _p("d|Z", "Number", ("D", 3.0))])]),
+            (
+                "AnimationCurveNode",
+                [("L", 32), "T\x00\x01AnimCurveNode", ""],
+                [
+                    (
+                        "Properties70",
+                        [],
+                        [
+                            _p("d|X", "Number", ("D", 0.0)),
+                            _p("d|Y", "Number", ("D", 0.0)),
+                            _p("d|Z", "Number", ("D", 3.0)),
+                        ],
+                    )
+                ],
+            ),
             _curve(33, [0.0, 1.0], [0.0, 10.0], 0x4),  # linear
             _curve(34, [0.0, 0.5], [0.0, 5.0], 0x2),  # constant (step)
         ],
@@ -270,7 +309,8 @@ def _synthetic_scene() -> list:
     connections = (
         "Connections",
         [],
-        [("C", [kind, ("L", a), ("L", b)], []) for kind, a, b in conns] + [("C", [k, ("L", a), ("L", b), p], []) for k, a, b, p in conns_op],
+        [("C", [kind, ("L", a), ("L", b)], []) for kind, a, b in conns]
+        + [("C", [k, ("L", a), ("L", b), p], []) for k, a, b, p in conns_op],
     )
     return [definitions, objects, connections]
 

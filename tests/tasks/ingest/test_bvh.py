@@ -57,7 +57,11 @@ def test_channel_order_sets_rotation_order(tmp_path, channels, expected_child):
 
 def test_six_channel_child_translation(tmp_path):
     path = tmp_path / "t.bvh"
-    body = two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0 0 0 0\n0 0 0 5 6 7 0 0 0", child_channels="6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+    body = two_joint_bvh(
+        "3 Zrotation Xrotation Yrotation",
+        "0 0 0 0 0 0 0 0 0\n0 0 0 5 6 7 0 0 0",
+        child_channels="6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+    )
     path.write_text(body)
     positions = read_bvh(path).global_positions()
     np.testing.assert_allclose(positions[1, 1], [5, 6, 7])  # position channels replace the OFFSET
@@ -85,7 +89,12 @@ def test_cmu_01_01(shared_file):
         (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0"), "truncated"),
         (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 nan 0 0 0"), "non-finite"),
         (two_joint_bvh("3 Zrotation Xrotation Wrotation", "0 0 0 0 0 0\n0 0 0 0 0 0"), "bad CHANNELS"),
-        (two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 0 0 0 0").replace("Frames: 2", "Frames: 99999999999"), "absurd"),
+        (
+            two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 0 0 0 0").replace(
+                "Frames: 2", "Frames: 99999999999"
+            ),
+            "absurd",
+        ),
     ],
 )
 def test_bad_bvh(tmp_path, text, problem):

@@ -11,7 +11,14 @@ from skelgen4d.models import rotations as R
 from skelgen4d.models import transforms as T
 
 RNG = np.random.default_rng(0)
-ROTVECS = np.concatenate([RNG.normal(size=(64, 3)), RNG.normal(size=(8, 3)) * 1e-7, np.zeros((1, 3)), RNG.normal(size=(8, 3)) / np.sqrt(3) * 3.1])
+ROTVECS = np.concatenate(
+    [
+        RNG.normal(size=(64, 3)),
+        RNG.normal(size=(8, 3)) * 1e-7,
+        np.zeros((1, 3)),
+        RNG.normal(size=(8, 3)) / np.sqrt(3) * 3.1,
+    ]
+)
 
 
 def t64(x):
@@ -19,7 +26,9 @@ def t64(x):
 
 
 def test_axis_angle_to_matrix_matches_reference():
-    np.testing.assert_allclose(R.axis_angle_to_matrix(t64(ROTVECS)).numpy(), Rotation.from_rotvec(ROTVECS).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        R.axis_angle_to_matrix(t64(ROTVECS)).numpy(), Rotation.from_rotvec(ROTVECS).as_matrix(), atol=1e-12
+    )
     np.testing.assert_allclose(T.axis_angle_to_matrix(ROTVECS), Rotation.from_rotvec(ROTVECS).as_matrix(), atol=1e-12)
 
 
@@ -33,13 +42,17 @@ def test_quaternion_round_trips_and_batch_shapes():
     np.testing.assert_allclose(T.matrix_to_quaternion(mats), ref, atol=1e-12)
     np.testing.assert_allclose(R.quaternion_to_matrix(q).numpy(), mats, atol=1e-12)
     # Same rotation as scipy's quaternion, up to the sign (angles past pi give w < 0).
-    dots = np.abs(np.sum(R.axis_angle_to_quaternion(t64(ROTVECS)).numpy() * Rotation.from_rotvec(ROTVECS).as_quat(), axis=-1))
+    dots = np.abs(
+        np.sum(R.axis_angle_to_quaternion(t64(ROTVECS)).numpy() * Rotation.from_rotvec(ROTVECS).as_quat(), axis=-1)
+    )
     np.testing.assert_allclose(dots, 1.0, atol=1e-12)
 
 
 def test_axis_angle_round_trip_including_near_zero():
     back = R.matrix_to_axis_angle(R.axis_angle_to_matrix(t64(ROTVECS))).numpy()
-    np.testing.assert_allclose(Rotation.from_rotvec(back).as_matrix(), Rotation.from_rotvec(ROTVECS).as_matrix(), atol=1e-10)
+    np.testing.assert_allclose(
+        Rotation.from_rotvec(back).as_matrix(), Rotation.from_rotvec(ROTVECS).as_matrix(), atol=1e-10
+    )
     small = ROTVECS[64:73]
     np.testing.assert_allclose(back[64:73], small, atol=1e-15)
 

@@ -44,20 +44,41 @@ def write_obj(path: Path, vertices: np.ndarray, face_lines: Sequence[str] = ()) 
 
 
 def write_ply_ascii(path: Path, vertices: np.ndarray, polygons: list[list[int]]) -> Path:
-    head = ["ply", "format ascii 1.0", f"element vertex {len(vertices)}", "property float x",
-            "property float y", "property float z", f"element face {len(polygons)}",
-            "property list uchar int vertex_indices", "end_header"]
+    head = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(vertices)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        f"element face {len(polygons)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     body = [f"{x:.9g} {y:.9g} {z:.9g}" for x, y, z in vertices] + [" ".join(map(str, [len(p), *p])) for p in polygons]
     path.write_text("\n".join(head + body) + "\n")
     return path
 
 
-def write_pc2(path: Path, samples: np.ndarray, start: float = 0.0, rate: float = 1.0,
-              header_samples: int | None = None, header_points: int | None = None) -> Path:
+def write_pc2(
+    path: Path,
+    samples: np.ndarray,
+    start: float = 0.0,
+    rate: float = 1.0,
+    header_samples: int | None = None,
+    header_points: int | None = None,
+) -> Path:
     samples = np.asarray(samples, dtype="<f4")
     t, n, _ = samples.shape
-    head = struct.pack("<12siiffi", b"POINTCACHE2\0", 1, n if header_points is None else header_points,
-                       start, rate, t if header_samples is None else header_samples)
+    head = struct.pack(
+        "<12siiffi",
+        b"POINTCACHE2\0",
+        1,
+        n if header_points is None else header_points,
+        start,
+        rate,
+        t if header_samples is None else header_samples,
+    )
     path.write_bytes(head + samples.tobytes())
     return path
 
@@ -135,8 +156,9 @@ def test_pc2_rest_mesh_faces_on_real_cache(shared_file, tmp_path):
     obj44 = shared_file(f"{BOX}/max_cache_box_44.obj")
     obj_vertices, obj_faces = read_mesh_frame(obj44)
     order, _ = _nearest(seq.vertices[4].astype(np.float64) + BOX_NODE_TRANSLATION, obj_vertices)
-    rest = write_obj(tmp_path / "rest.obj", seq.vertices[0],
-                     [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in order[obj_faces]])
+    rest = write_obj(
+        tmp_path / "rest.obj", seq.vertices[0], [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in order[obj_faces]]
+    )
     result = read_pc2(shared_file(BOX_PC2), rest_mesh=rest, spec=ALL)
     np.testing.assert_array_equal(result.sequence.faces, order[obj_faces])
     with pytest.raises(InputError, match="cannot read"):
@@ -269,8 +291,10 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
         "truncated pc2": (_write(tmp / "truncated.pc2", full[:-7]), "truncated"),
         "header-only pc2": (_write(tmp / "header.pc2", full[:32]), "truncated"),
         "trailing pc2": (_write(tmp / "trailing.pc2", full + b"\0" * 12), "12 bytes after"),
-        "absurd pc2": (write_pc2(tmp / "absurd.pc2", frames, header_points=2**31 - 1, header_samples=2**31 - 1),
-                       "truncated"),
+        "absurd pc2": (
+            write_pc2(tmp / "absurd.pc2", frames, header_points=2**31 - 1, header_samples=2**31 - 1),
+            "truncated",
+        ),
         "negative pc2": (write_pc2(tmp / "negative.pc2", frames, header_samples=-3), "-3 samples"),
         "zero-rate pc2": (write_pc2(tmp / "rate.pc2", frames, rate=0.0), "sample rate"),
         "garbage pc2": (_write(tmp / "garbage.pc2", b"\x89PNG\r\n" + bytes(range(256)) * 4), "not a PC2"),
@@ -296,11 +320,36 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
 
 
 _BAD_CASES = [
-    "empty obj", "empty pc2", "empty npz", "empty npy", "empty ply", "truncated pc2", "header-only pc2",
-    "trailing pc2", "absurd pc2", "negative pc2", "zero-rate pc2", "garbage pc2", "garbage obj",
-    "garbage text obj", "short vertex obj", "bad face obj", "range face obj", "line face obj", "garbage npz",
-    "garbage npy", "object npy", "wrong shape npy", "no vertices npz", "bad faces npz", "bad times npz",
-    "nan pc2", "inf pc2", "nan npy", "unknown suffix", "missing",
+    "empty obj",
+    "empty pc2",
+    "empty npz",
+    "empty npy",
+    "empty ply",
+    "truncated pc2",
+    "header-only pc2",
+    "trailing pc2",
+    "absurd pc2",
+    "negative pc2",
+    "zero-rate pc2",
+    "garbage pc2",
+    "garbage obj",
+    "garbage text obj",
+    "short vertex obj",
+    "bad face obj",
+    "range face obj",
+    "line face obj",
+    "garbage npz",
+    "garbage npy",
+    "object npy",
+    "wrong shape npy",
+    "no vertices npz",
+    "bad faces npz",
+    "bad times npz",
+    "nan pc2",
+    "inf pc2",
+    "nan npy",
+    "unknown suffix",
+    "missing",
 ]
 
 

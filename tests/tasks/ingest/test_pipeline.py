@@ -36,13 +36,28 @@ def test_mixed_sources_with_broken_files(shared_file, tmp_path):
     (broken / "truncated.glb").write_bytes(fox.read_bytes()[:5000])
     (broken / "mesh.xyz").write_text("1 2 3")
     root = tmp_path / "data"
-    report = ingest_sources([str(fox), str(bvh), str(broken / "empty.glb"), str(broken / "truncated.glb"), str(broken / "mesh.xyz"), str(tmp_path / "missing.glb")], root)
+    report = ingest_sources(
+        [
+            str(fox),
+            str(bvh),
+            str(broken / "empty.glb"),
+            str(broken / "truncated.glb"),
+            str(broken / "mesh.xyz"),
+            str(tmp_path / "missing.glb"),
+        ],
+        root,
+    )
     assert [s.id for s in report.sequences] == ["Fox", "01_01"]
     assert len(report.failures) == 4
     for failure in report.failures:
         assert failure.source in failure.error and ": " in failure.error
     messages = " | ".join(f.error for f in report.failures)
-    assert "empty file" in messages and "truncated" in messages and "unsupported format" in messages and "no such file" in messages
+    assert (
+        "empty file" in messages
+        and "truncated" in messages
+        and "unsupported format" in messages
+        and "no such file" in messages
+    )
     _no_partial_files(root)
 
     fox_record, bvh_record = report.sequences
@@ -92,7 +107,11 @@ def test_diffusion4d_uid_list_cache_and_captions(shared_file, tmp_path):
     assert [s.id for s in report.sequences] == [present]
     record = report.sequences[0]
     assert record.dataset == "diffusion4d" and record.prompt == "a fox looks around" and record.frames == 24
-    assert len(report.failures) == 1 and absent in report.failures[0].error and "not in the Objaverse cache" in report.failures[0].error
+    assert (
+        len(report.failures) == 1
+        and absent in report.failures[0].error
+        and "not in the Objaverse cache" in report.failures[0].error
+    )
 
 
 def test_diffusion4d_without_cache_is_a_clear_failure(shared_file, tmp_path):
@@ -101,11 +120,37 @@ def test_diffusion4d_without_cache_is_a_clear_failure(shared_file, tmp_path):
 
 
 def test_cli_ingest_json(shared_file, tmp_path):
-    result = CliRunner().invoke(main, ["ingest", str(shared_file("gltf/Fox.glb")), str(tmp_path / "nope.glb"), "--out", str(tmp_path / "d"), "--clip", "Walk", "--frames", "all", "--json"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "ingest",
+            str(shared_file("gltf/Fox.glb")),
+            str(tmp_path / "nope.glb"),
+            "--out",
+            str(tmp_path / "d"),
+            "--clip",
+            "Walk",
+            "--frames",
+            "all",
+            "--json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     payload = json.loads(result.stdout)
     (seq,) = payload["sequences"]
-    assert set(seq) == {"id", "path", "frames", "vertices", "faces", "fps", "dataset", "category", "action", "prompt", "source_sha256"}
+    assert set(seq) == {
+        "id",
+        "path",
+        "frames",
+        "vertices",
+        "faces",
+        "fps",
+        "dataset",
+        "category",
+        "action",
+        "prompt",
+        "source_sha256",
+    }
     assert seq["id"] == "Fox__Walk" and seq["frames"] == 22 and seq["path"].endswith(".npz")
     assert payload["failures"][0]["source"].endswith("nope.glb")
 
@@ -124,12 +169,17 @@ def test_truebones_folder_matches_the_glb_animation(small_zoo, tmp_path):
     root, manifest = small_zoo
     creature = manifest.creatures[0]
     action = creature.actions[0]
-    report = ingest_sources([str(root / "truebones"), str(root / action.gltf)], tmp_path / "data", spec=SampleSpec(frames=None))
+    report = ingest_sources(
+        [str(root / "truebones"), str(root / action.gltf)], tmp_path / "data", spec=SampleSpec(frames=None)
+    )
     assert not report.failures, report.failures
     by_id = {s.id: s for s in report.sequences}
     tb = by_id[f"{creature.name}__{action.name}"]
     assert tb.dataset == "truebones" and tb.category == creature.name
-    assert tb.prompt == f"This model represents a {creature.name} creature or object. This animation shows the {creature.name} performing the action {action.name.replace('_', ' ')}."
+    assert (
+        tb.prompt
+        == f"This model represents a {creature.name} creature or object. This animation shows the {creature.name} performing the action {action.name.replace('_', ' ')}."
+    )
     glb = by_id[f"{creature.name}_{action.name}"]
     seq_tb, _ = load_sequence(tb.path)
     seq_glb, _ = load_sequence(glb.path)
@@ -160,7 +210,11 @@ def test_truebones_joint_mismatch_and_bvh_only(small_zoo, tmp_path):
     lonely = next(s for s in report.sequences if s.id == "Lonely__hop")
     assert lonely.kind == "skeleton" and lonely.vertices == 0
     (failure,) = report.failures
-    assert "renamed.bvh" in failure.error and "not in the BVH" in failure.error and creature.joint_names[1] in failure.error
+    assert (
+        "renamed.bvh" in failure.error
+        and "not in the BVH" in failure.error
+        and creature.joint_names[1] in failure.error
+    )
     _no_partial_files(tmp_path / "data")
 
 

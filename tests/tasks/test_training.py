@@ -16,7 +16,15 @@ import numpy as np
 import pytest
 import torch
 
-from skelgen4d.models.grpo import GRPOConfig, RewardConfig, gaussian_kl, gaussian_log_prob, group_advantages, grpo_loss, motion_rewards
+from skelgen4d.models.grpo import (
+    GRPOConfig,
+    RewardConfig,
+    gaussian_kl,
+    gaussian_log_prob,
+    group_advantages,
+    grpo_loss,
+    motion_rewards,
+)
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
 from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
 from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
@@ -53,15 +61,47 @@ def shards(tmp_path_factory) -> Path:
 
 
 def tiny_ae_config(steps: int = 8, **kw) -> T.AETrainConfig:
-    return T.AETrainConfig(model=TINY_AE, steps=steps, batch_size=4, frames_per_step=32, warmup=2, eval_every=10**9, ckpt_every=3, log_every=1, **kw)
+    return T.AETrainConfig(
+        model=TINY_AE,
+        steps=steps,
+        batch_size=4,
+        frames_per_step=32,
+        warmup=2,
+        eval_every=10**9,
+        ckpt_every=3,
+        log_every=1,
+        **kw,
+    )
 
 
 def tiny_tf_config(steps: int = 6, **kw) -> T.TransformerTrainConfig:
-    return T.TransformerTrainConfig(model=TINY_TF, text_encoder="hash", steps=steps, batch_size=4, crop=16, recon_frames=32, warmup=2, eval_every=10**9, ckpt_every=3, log_every=1, **kw)
+    return T.TransformerTrainConfig(
+        model=TINY_TF,
+        text_encoder="hash",
+        steps=steps,
+        batch_size=4,
+        crop=16,
+        recon_frames=32,
+        warmup=2,
+        eval_every=10**9,
+        ckpt_every=3,
+        log_every=1,
+        **kw,
+    )
 
 
 def tiny_grpo_config(steps: int = 4, **kw) -> T.GRPOTrainConfig:
-    return T.GRPOTrainConfig(grpo=GRPOConfig(group_size=4), steps=steps, conditions=2, horizon=8, eval_samples=2, warmup=1, ckpt_every=2, log_every=1, **kw)
+    return T.GRPOTrainConfig(
+        grpo=GRPOConfig(group_size=4),
+        steps=steps,
+        conditions=2,
+        horizon=8,
+        eval_samples=2,
+        warmup=1,
+        ckpt_every=2,
+        log_every=1,
+        **kw,
+    )
 
 
 quiet = lambda _msg: None  # noqa: E731
@@ -106,7 +146,9 @@ def test_loader_filters_splits_and_pads(shards: Path) -> None:
 def test_batch_stream_resume_replays_the_same_batches(shards: Path) -> None:
     stream = T.ShardStream(T.shard_files(shards), "train")
     full = [(s, b.ids, b.poses) for _, (s, b) in zip(range(9), T.batch_stream(stream, 5, seed=1, crop=12))]
-    resumed = [(s, b.ids, b.poses) for _, (s, b) in zip(range(5), T.batch_stream(stream, 5, seed=1, start_step=4, crop=12))]
+    resumed = [
+        (s, b.ids, b.poses) for _, (s, b) in zip(range(5), T.batch_stream(stream, 5, seed=1, start_step=4, crop=12))
+    ]
     assert [s for s, _, _ in full] == list(range(1, 10)) and [s for s, _, _ in resumed] == list(range(5, 10))
     for (s, ids, poses), (s2, ids2, poses2) in zip(full[4:], resumed):
         assert ids == ids2 and torch.equal(poses, poses2)  # same rows, same random crops
@@ -132,7 +174,9 @@ def test_padded_joints_and_frames_never_change_outputs(shards: Path) -> None:
     z0, rec0 = run(batch.poses, batch.parents, batch.depth)
     pad = ~batch.joint_mask  # (B, J)
     noisy = torch.where(pad[:, None, :, None], torch.randn_like(batch.poses) * 100, batch.poses)
-    noisy = torch.where(pad[:, None, :, None] & (torch.rand_like(batch.poses) < 0.01), torch.full_like(batch.poses, float("nan")), noisy)
+    noisy = torch.where(
+        pad[:, None, :, None] & (torch.rand_like(batch.poses) < 0.01), torch.full_like(batch.poses, float("nan")), noisy
+    )
     parents = torch.where(pad, torch.randint(0, 5, batch.parents.shape), batch.parents)
     depth = torch.where(pad, torch.randint(0, 9, batch.depth.shape), batch.depth)
     z1, rec1 = run(noisy, parents, depth)
@@ -182,7 +226,10 @@ def test_rewards_rank_hand_made_motions() -> None:
     stretched = smooth.clone()
     grow = 1 + 0.5 * torch.linspace(0, 1, smooth.shape[0], dtype=smooth.dtype)[:, None, None]
     stretched[:, 1:] = smooth[:, :1] + (smooth[:, 1:] - smooth[:, :1]) * grow  # bones lengthen up to 1.5x
-    r = {name: motion_rewards(x[None], parents, config) for name, x in [("smooth", smooth), ("static", static), ("jitter", jitter), ("stretched", stretched)]}
+    r = {
+        name: motion_rewards(x[None], parents, config)
+        for name, x in [("smooth", smooth), ("static", static), ("jitter", jitter), ("stretched", stretched)]
+    }
 
     # Static: no acceleration, no bone change, but below delta so the dynamics penalty applies.
     assert float(r["static"]["smooth"]) == 0.0 and float(r["static"]["bone"]) == 0.0
@@ -197,7 +244,10 @@ def test_rewards_rank_hand_made_motions() -> None:
     assert float(r["static"]["total"]) < float(r["smooth"]["total"])
 
     # The formulas by hand on a 2-joint, 4-frame case.
-    x = torch.tensor([[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1.2, 0]], [[3, 0, 0], [3, 1, 0]], [[3, 0, 0], [3, 1, 0]]], dtype=torch.float64)[None]
+    x = torch.tensor(
+        [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1.2, 0]], [[3, 0, 0], [3, 1, 0]], [[3, 0, 0], [3, 1, 0]]],
+        dtype=torch.float64,
+    )[None]
     c = RewardConfig(delta=10.0, gamma=0.25, tau=0.1, eps=0.0, r_min=-0.5, l_smooth=2.0, l_dyn=3.0, l_bone=5.0)
     got = motion_rewards(x, np.array([-1, 0]), c)
     v = x[0, 1:] - x[0, :-1]
@@ -208,14 +258,20 @@ def test_rewards_rank_hand_made_motions() -> None:
     bone_raw = -((e - 0.1).clamp(min=0) ** 2).mean()
     assert float(got["smooth"]) == pytest.approx(float(smooth_ref))
     assert float(got["dyn"]) == pytest.approx(float(dyn_raw) - 0.25)  # below delta = 10
-    assert float(got["bone_raw"]) == pytest.approx(float(bone_raw)) and float(got["bone"]) == pytest.approx(max(float(bone_raw), -0.5))
-    assert float(got["total"]) == pytest.approx(2 * float(smooth_ref) + 3 * (float(dyn_raw) - 0.25) + 5 * float(got["bone"]))
+    assert float(got["bone_raw"]) == pytest.approx(float(bone_raw)) and float(got["bone"]) == pytest.approx(
+        max(float(bone_raw), -0.5)
+    )
+    assert float(got["total"]) == pytest.approx(
+        2 * float(smooth_ref) + 3 * (float(dyn_raw) - 0.25) + 5 * float(got["bone"])
+    )
 
 
 def test_grpo_advantages_kl_and_loss_direction() -> None:
     r = torch.tensor([[1.0, 2.0, 3.0, 6.0]])
     a = group_advantages(r, eps=1e-4)
-    assert float(a.mean()) == pytest.approx(0.0, abs=1e-6) and float(a.std(unbiased=False)) == pytest.approx(1.0, abs=1e-3)
+    assert float(a.mean()) == pytest.approx(0.0, abs=1e-6) and float(a.std(unbiased=False)) == pytest.approx(
+        1.0, abs=1e-3
+    )
     mu, mu_ref = torch.zeros(1, 3, 4), torch.ones(1, 3, 4)
     assert float(gaussian_kl(mu, mu_ref, 0.5)) == pytest.approx(3 * 4 / (2 * 0.25))
     # Log-probs sum over steps; the best sample's likelihood rises under gradient descent on the loss.
@@ -249,10 +305,31 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
     pq.write_table(rows_to_table(rows), tmp_path / "part-00000.parquet", compression="zstd")
     files = T.shard_files(tmp_path)
     model = replace(TINY_AE, hidden=64, latent_dim=32)
-    ae = T.train_ae(files, tmp_path / "out", replace(tiny_ae_config(150), model=model, batch_size=2, frames_per_step=64, lr=5e-3, root_shift=0.0, val_fraction=0.0), device="cpu", log=quiet)
+    ae = T.train_ae(
+        files,
+        tmp_path / "out",
+        replace(
+            tiny_ae_config(150),
+            model=model,
+            batch_size=2,
+            frames_per_step=64,
+            lr=5e-3,
+            root_shift=0.0,
+            val_fraction=0.0,
+        ),
+        device="cpu",
+        log=quiet,
+    )
     losses = [r["loss"] for r in json.loads(Path(ae["files"]["json"]).read_text())["history"] if "loss" in r]
     assert np.mean(losses[-5:]) < 0.3 * np.mean(losses[:5])
-    tf = T.train_transformer(files, ae["checkpoint"], tmp_path / "out", replace(tiny_tf_config(40), batch_size=2, lr=3e-3, val_fraction=0.0), device="cpu", log=quiet)
+    tf = T.train_transformer(
+        files,
+        ae["checkpoint"],
+        tmp_path / "out",
+        replace(tiny_tf_config(40), batch_size=2, lr=3e-3, val_fraction=0.0),
+        device="cpu",
+        log=quiet,
+    )
     history = json.loads(Path(tf["files"]["json"]).read_text())["history"]
     for key, factor in (("feat", 0.5), ("loss", 0.8)):  # the total includes L_recon, floored by the AE's own error
         values = [r[key] for r in history if key in r]
@@ -284,7 +361,9 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path
     files = T.shard_files(shards)
     whole, crashed = tmp_path / "whole", tmp_path / "crashed"
     a = T.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
-    stopped = T.train_ae(files, crashed, tiny_ae_config(8), device="cpu", stop_after=5, log=quiet)  # last checkpoint: step 3
+    stopped = T.train_ae(
+        files, crashed, tiny_ae_config(8), device="cpu", stop_after=5, log=quiet
+    )  # last checkpoint: step 3
     assert stopped["stopped_at"] == 5 and T.load_checkpoint(crashed / "ae" / "ae.pt")["step"] == 3
     b = T.train_ae(files, crashed, tiny_ae_config(8), device="cpu", log=quiet)
     sa, sb = T.load_checkpoint(a["checkpoint"]), T.load_checkpoint(b["checkpoint"])
@@ -312,11 +391,23 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path
     # Generation: any length (sliding window past block_size), seeded sampling, greedy determinism.
     gen = T.MotionGenerator(g_a["checkpoint"], device="cpu")
     rec = next(T.ShardStream(files, "val").sequences())
-    out = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2)
+    out = gen.generate(
+        rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2
+    )
     assert out.shape == (2, TINY_TF.block_size + 20, rec.joints, 6) and np.isfinite(out).all()
     assert np.array_equal(out[:, 0], np.broadcast_to(rec.poses[0], out[:, 0].shape))
-    assert np.array_equal(out, gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2))
-    assert not np.array_equal(out, gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=8, samples=2))
+    assert np.array_equal(
+        out,
+        gen.generate(
+            rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2
+        ),
+    )
+    assert not np.array_equal(
+        out,
+        gen.generate(
+            rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=8, samples=2
+        ),
+    )
     greedy = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=10, samples=2)
     assert np.array_equal(greedy[0], greedy[1])
 
@@ -368,8 +459,20 @@ def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path
         first = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
         assert set(first) == {"checkpoints", "ae", "transformer", "grpo"}
         assert {"val_loss", "mean_pose_val_loss"} <= set(first["ae"])
-        assert {"val_pose_error", "repeat_last_val_pose_error", "const_velocity_val_pose_error"} <= set(first["transformer"])
-        assert {"reward_before", "reward_after", "kl", "smooth_before", "smooth_after", "dyn_before", "dyn_after", "bone_before", "bone_after"} <= set(first["grpo"])
+        assert {"val_pose_error", "repeat_last_val_pose_error", "const_velocity_val_pose_error"} <= set(
+            first["transformer"]
+        )
+        assert {
+            "reward_before",
+            "reward_after",
+            "kl",
+            "smooth_before",
+            "smooth_after",
+            "dyn_before",
+            "dyn_after",
+            "bone_before",
+            "bone_after",
+        } <= set(first["grpo"])
         assert not any(first[s]["cached"] for s in ("ae", "transformer", "grpo"))
         assert all(Path(p).exists() for p in first["checkpoints"].values())
         json.dumps(first)
@@ -378,7 +481,9 @@ def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path
         second = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
         assert all(second[s]["cached"] for s in ("ae", "transformer", "grpo"))
         for s in ("ae", "transformer", "grpo"):
-            assert {k: v for k, v in second[s].items() if k != "cached"} == {k: v for k, v in first[s].items() if k != "cached"}
+            assert {k: v for k, v in second[s].items() if k != "cached"} == {
+                k: v for k, v in first[s].items() if k != "cached"
+            }
         assert mtimes == {s: Path(p).stat().st_mtime_ns for s, p in second["checkpoints"].items()}
 
         # A deleted checkpoint is recomputed, not served from a stale record; upstream stays cached.

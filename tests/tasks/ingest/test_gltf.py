@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from skelgen4d.data_schemas.errors import InputError
-from skelgen4d.tasks.ingest.base import SampleSpec
 from skelgen4d.models.transforms import linear_blend_skinning
+from skelgen4d.tasks.ingest.base import SampleSpec
 from skelgen4d.tasks.ingest.gltf import list_clips, load_gltf_document, read_accessor, read_gltf
 
 
@@ -90,9 +90,17 @@ def _node_vertices(doc, result, node_index):
         node = doc.json["nodes"][n]
         if "mesh" not in node:
             continue
-        count = sum(doc.json["accessors"][p["attributes"]["POSITION"]]["count"] for p in doc.json["meshes"][node["mesh"]]["primitives"])
+        count = sum(
+            doc.json["accessors"][p["attributes"]["POSITION"]]["count"]
+            for p in doc.json["meshes"][node["mesh"]]["primitives"]
+        )
         if n == node_index:
-            local = np.concatenate([read_accessor(doc, p["attributes"]["POSITION"]) for p in doc.json["meshes"][node["mesh"]]["primitives"]])
+            local = np.concatenate(
+                [
+                    read_accessor(doc, p["attributes"]["POSITION"])
+                    for p in doc.json["meshes"][node["mesh"]]["primitives"]
+                ]
+            )
             return result.sequence.vertices[:, start : start + count], local
         start += count
     raise AssertionError(node_index)
@@ -147,11 +155,18 @@ def test_interpolation_rotation(shared_file):
     np.testing.assert_allclose(verts[1], local @ rot_z(angle).T + doc.json["nodes"][6]["translation"], atol=1e-5)
 
 
-@pytest.mark.parametrize("clip, node, expected_y", [("Step Translation", 8, 10.0), ("Linear Translation", 10, 8.0), ("CubicSpline Translation", 9, 8.0)])
+@pytest.mark.parametrize(
+    "clip, node, expected_y",
+    [("Step Translation", 8, 10.0), ("Linear Translation", 10, 8.0), ("CubicSpline Translation", 9, 8.0)],
+)
 def test_interpolation_translation(shared_file, clip, node, expected_y):
     path = shared_file("gltf/InterpolationTest.glb")
     doc = load_gltf_document(path)
-    keys = {"Step Translation": (0.458333, 0.833333), "Linear Translation": (0.416667, 0.833333), "CubicSpline Translation": (0.416667, 0.833333)}[clip]
+    keys = {
+        "Step Translation": (0.458333, 0.833333),
+        "Linear Translation": (0.416667, 0.833333),
+        "CubicSpline Translation": (0.416667, 0.833333),
+    }[clip]
     t = sum(keys) / 2  # halfway between keys valued 10 and 6 (zero cubic tangents: the mean)
     result = read_gltf(path, SampleSpec(fps=1 / t, frames=2, clip=clip))
     verts, local = _node_vertices(doc, result, node)
@@ -225,7 +240,13 @@ def test_default_sampling_is_24_frames_at_30fps(shared_file):
 # --- Synthetic files: sparse, normalised, external buffers, bad input -------------------------------
 
 
-def tiny_gltf(positions: np.ndarray, extra_accessors: dict | None = None, animate: bool = True, external: str | None = None, sparse: bool = False) -> tuple[dict, bytes]:
+def tiny_gltf(
+    positions: np.ndarray,
+    extra_accessors: dict | None = None,
+    animate: bool = True,
+    external: str | None = None,
+    sparse: bool = False,
+) -> tuple[dict, bytes]:
     """A one-triangle glTF with a translation animation; returns (json, buffer bytes)."""
     positions = np.asarray(positions, dtype=np.float32)
     keys = np.array([0.0, 1.0], dtype=np.float32)
@@ -247,8 +268,22 @@ def tiny_gltf(positions: np.ndarray, extra_accessors: dict | None = None, animat
         val = np.array([0, 0, 5], dtype=np.float32).tobytes()
         start = len(blob)
         blob += idx + val
-        views += [{"buffer": 0, "byteOffset": start, "byteLength": 2}, {"buffer": 0, "byteOffset": start + 4, "byteLength": 12}]
-        accessors.append({"componentType": 5126, "count": len(positions), "type": "VEC3", "sparse": {"count": 1, "indices": {"bufferView": 3, "componentType": 5123}, "values": {"bufferView": 4}}})
+        views += [
+            {"buffer": 0, "byteOffset": start, "byteLength": 2},
+            {"buffer": 0, "byteOffset": start + 4, "byteLength": 12},
+        ]
+        accessors.append(
+            {
+                "componentType": 5126,
+                "count": len(positions),
+                "type": "VEC3",
+                "sparse": {
+                    "count": 1,
+                    "indices": {"bufferView": 3, "componentType": 5123},
+                    "values": {"bufferView": 4},
+                },
+            }
+        )
         wstart = len(blob)
         blob += np.array([0, 255], dtype=np.uint8).tobytes() + b"\0\0"
         views.append({"buffer": 0, "byteOffset": wstart, "byteLength": 2})
@@ -262,7 +297,14 @@ def tiny_gltf(positions: np.ndarray, extra_accessors: dict | None = None, animat
         "meshes": [mesh],
         "accessors": accessors,
         "bufferViews": views,
-        "buffers": [{"byteLength": len(blob)} | ({"uri": external} if external else {"uri": "data:application/octet-stream;base64," + base64.b64encode(blob).decode()})],
+        "buffers": [
+            {"byteLength": len(blob)}
+            | (
+                {"uri": external}
+                if external
+                else {"uri": "data:application/octet-stream;base64," + base64.b64encode(blob).decode()}
+            )
+        ],
     }
     if animate:
         samplers = [{"input": 1, "output": 2}]

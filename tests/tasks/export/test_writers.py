@@ -128,7 +128,12 @@ def tiny_rig_and_motion(frames: int = 6, seed: int = 0) -> tuple[Rig, np.ndarray
     bind = chain_world_transforms(compose_trs(offsets, bind_rot), parents)
     # A triangle strip around the chain: each vertex near one bone, weighted over 1..3 joints.
     along = np.linspace(0.0, 1.0, 12)
-    centres = np.concatenate([bind[j, :3, 3] + along[:, None] * (bind[min(j + 1, 2), :3, 3] - bind[j, :3, 3] + [0, 0.3 * (j == 2), 0]) for j in range(3)])
+    centres = np.concatenate(
+        [
+            bind[j, :3, 3] + along[:, None] * (bind[min(j + 1, 2), :3, 3] - bind[j, :3, 3] + [0, 0.3 * (j == 2), 0])
+            for j in range(3)
+        ]
+    )
     ring = np.array([[0.1, 0, 0], [-0.1, 0, 0.05]])
     vertices = (centres[:, None, :] + ring[None]).reshape(-1, 3)
     n = len(vertices)
@@ -213,7 +218,9 @@ def test_glb_structure(tmp_path: Path, tiny) -> None:
     (anim,) = doc["animations"]
     assert anim["name"] == "wiggle"
     assert len(anim["channels"]) == 2 * rig.num_joints
-    assert {(c["target"]["node"], c["target"]["path"]) for c in anim["channels"]} == {(n, p) for n in joint_nodes for p in ("rotation", "translation")}
+    assert {(c["target"]["node"], c["target"]["path"]) for c in anim["channels"]} == {
+        (n, p) for n in joint_nodes for p in ("rotation", "translation")
+    }
     for sampler in anim["samplers"]:
         assert sampler["interpolation"] == "LINEAR"
         inp = doc["accessors"][sampler["input"]]
@@ -242,22 +249,35 @@ def test_glb_skinning_matches_rig_lbs(tmp_path: Path, tiny) -> None:
 def test_glb_one_primitive_per_material(tiny) -> None:
     rig, faces, motion = tiny
     split = np.arange(len(faces)) % 3 - 1  # -1 (no material), 0, 1
-    look = Appearance(texcoords=None, face_materials=split, materials=[{"name": "a"}, {"name": "b"}], textures=[], samplers=[], images=[])
+    look = Appearance(
+        texcoords=None,
+        face_materials=split,
+        materials=[{"name": "a"}, {"name": "b"}],
+        textures=[],
+        samplers=[],
+        images=[],
+    )
     doc, binary = parse_glb(build_skinned_glb(rig, faces, motion, appearance=look))
     prims = doc["meshes"][0]["primitives"]
     assert [doc["materials"][p["material"]]["name"] for p in prims] == ["a", "b", "skelgen4d_material"]
     back = [accessor(doc, binary, p["indices"]).reshape(-1, 3) for p in prims]
-    np.testing.assert_array_equal(np.concatenate(back), np.concatenate([faces[split == 0], faces[split == 1], faces[split == -1]]))
+    np.testing.assert_array_equal(
+        np.concatenate(back), np.concatenate([faces[split == 0], faces[split == 1], faces[split == -1]])
+    )
 
 
 def test_glb_named_clips_and_rest_only(tmp_path: Path, tiny) -> None:
     rig, faces, motion = tiny
     _, _, other = tiny_rig_and_motion(frames=9, seed=1)
     uvs = np.random.default_rng(0).uniform(size=(len(rig.rest_vertices), 2))
-    look = Appearance(texcoords=uvs, face_materials=np.full(len(faces), -1), materials=[], textures=[], samplers=[], images=[])
+    look = Appearance(
+        texcoords=uvs, face_materials=np.full(len(faces), -1), materials=[], textures=[], samplers=[], images=[]
+    )
     doc, binary = parse_glb(build_skinned_glb(rig, faces, {"a": motion, "b": other}, appearance=look))
     assert [a["name"] for a in doc["animations"]] == ["a", "b"]
-    np.testing.assert_allclose(accessor(doc, binary, doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]), uvs, atol=1e-7)
+    np.testing.assert_allclose(
+        accessor(doc, binary, doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]), uvs, atol=1e-7
+    )
     world_b = other.world_transforms()
     np.testing.assert_allclose(skinned_from_file(doc, binary, 1, 8), rig_lbs(rig, world_b[8]), atol=1e-5)
 
@@ -266,7 +286,14 @@ def test_glb_named_clips_and_rest_only(tmp_path: Path, tiny) -> None:
     np.testing.assert_allclose(skinned_from_file(rest_doc, rest_bin, None, 0), rig.rest_vertices, atol=1e-5)
 
     with pytest.raises(ValueError, match="joints"):
-        bad = SkeletonMotion(["x", "mid", "tip"], motion.parents, motion.offsets, motion.local_rotations, motion.local_translations, fps=24.0)
+        bad = SkeletonMotion(
+            ["x", "mid", "tip"],
+            motion.parents,
+            motion.offsets,
+            motion.local_rotations,
+            motion.local_translations,
+            fps=24.0,
+        )
         build_skinned_glb(rig, faces, bad)
 
 
@@ -275,8 +302,17 @@ def test_glb_deterministic_and_multi_root(tiny) -> None:
     assert build_skinned_glb(rig, faces, motion) == build_skinned_glb(rig, faces, motion)
     # Two roots: an identity "armature" node becomes their common parent (skins need one root).
     parents = np.array([-1, -1, 1])
-    two = Rig(rig.joint_names, parents, chain_world_transforms(compose_trs(motion.offsets, np.eye(3)), parents), rig.rest_vertices, rig.weight_indices, rig.weights)
-    m2 = SkeletonMotion(rig.joint_names, parents, motion.offsets, motion.local_rotations, motion.local_translations, fps=24.0)
+    two = Rig(
+        rig.joint_names,
+        parents,
+        chain_world_transforms(compose_trs(motion.offsets, np.eye(3)), parents),
+        rig.rest_vertices,
+        rig.weight_indices,
+        rig.weights,
+    )
+    m2 = SkeletonMotion(
+        rig.joint_names, parents, motion.offsets, motion.local_rotations, motion.local_translations, fps=24.0
+    )
     doc, binary = parse_glb(build_skinned_glb(two, faces, m2))
     armature = next(i for i, n in enumerate(doc["nodes"]) if n["name"] == "armature")
     assert armature in doc["scenes"][0]["nodes"] and doc["skins"][0]["skeleton"] == armature

@@ -10,10 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skelgen4d.models.transforms import skin_rig
 from skelgen4d.tasks.export.bvh_writer import depth_first_order
 from skelgen4d.tasks.export.gltf_writer import build_skinned_glb
-from skelgen4d.models.transforms import skin_rig
-from skelgen4d.tasks.zoo import JOINT_RANGE, KINDS, MANIFEST_NAME, PRESETS, ZooManifest, make_creature, make_zoo, write_zoo
+from skelgen4d.tasks.zoo import (
+    JOINT_RANGE,
+    KINDS,
+    MANIFEST_NAME,
+    PRESETS,
+    ZooManifest,
+    make_creature,
+    make_zoo,
+    write_zoo,
+)
 
 
 def glb_json(path: Path) -> dict:
@@ -52,7 +61,11 @@ def test_each_kind_builds(creatures, kind: str) -> None:
     assert len(c.motions) >= 3
     for action, m in c.motions.items():
         assert m.joint_names == rig.joint_names and m.fps == 30.0 and 24 <= m.frames <= 60, action
-        np.testing.assert_allclose(m.offsets, rig.rest_joint_positions - np.where(rig.parents[:, None] >= 0, rig.rest_joint_positions[np.maximum(rig.parents, 0)], 0))
+        np.testing.assert_allclose(
+            m.offsets,
+            rig.rest_joint_positions
+            - np.where(rig.parents[:, None] >= 0, rig.rest_joint_positions[np.maximum(rig.parents, 0)], 0),
+        )
         assert np.isfinite(m.local_rotations).all() and np.isfinite(m.local_translations).all()
         steps = np.abs(np.diff(m.local_rotations, axis=0)).max()
         wrap = np.abs(m.local_rotations[0] - m.local_rotations[-1]).max()
@@ -87,7 +100,7 @@ def test_locomotion_is_natural(creatures) -> None:
 def test_joint_counts_follow_the_size_parameter() -> None:
     for kind in KINDS:
         lo, hi = JOINT_RANGE[kind]
-        assert 10 <= lo and hi <= 96
+        assert lo >= 10 and hi <= 96
         counts = [make_creature(kind, joints=n, vertices=300).num_joints for n in (5, lo, 40, 96, 500)]
         assert counts == [lo, lo, max(lo, 40), 96, 96]
     assert make_creature("snake", joints=10, vertices=300).num_joints == 10

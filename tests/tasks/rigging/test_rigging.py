@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
+
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.data_schemas.rig import Rig
 from skelgen4d.data_schemas.sequence import MeshSequence
@@ -122,7 +123,9 @@ def test_geometric_weights_local_and_smooth(zoo_rigs, kind):
 
 def test_geometric_respects_config():
     creature = make_creature("quadruped", seed=1, vertices=1500)
-    rig = rig_geometric(creature.rig.rest_vertices, creature.faces, RigConfig(max_joints=20, target_joints=40, influences=2))
+    rig = rig_geometric(
+        creature.rig.rest_vertices, creature.faces, RigConfig(max_joints=20, target_joints=40, influences=2)
+    )
     assert validate_rig(rig, max_joints=20) == []
     assert rig.num_joints <= 20 and rig.weights.shape == (creature.num_vertices, 2)
 
@@ -264,7 +267,9 @@ def test_rig_mesh_dispatch_errors():
 BLENDER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # row vectors: (x, y, z) -> (x, -z, y)
 
 
-def write_unirig_outputs(folder: Path, creature, samples: int = 600, with_skin: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def write_unirig_outputs(
+    folder: Path, creature, samples: int = 600, with_skin: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Files in UniRig's format for the zoo creature's own skeleton, in UniRig's normalised frame
     as Blender imports a glTF (Z up); returns the sampled vertex indices and the joints (world)."""
     rig = creature.rig
@@ -276,18 +281,33 @@ def write_unirig_outputs(folder: Path, creature, samples: int = 600, with_skin: 
     parents = np.array([None if p < 0 else int(p) for p in rig.parents], dtype=object)
     names = np.array(rig.joint_names, dtype=object)
     folder.mkdir(parents=True, exist_ok=True)
-    np.savez(folder / "predict_skeleton.npz", joints=to_unirig(joints), tails=to_unirig(tails), parents=parents, names=names, vertices=to_unirig(v), no_skin=None)
+    np.savez(
+        folder / "predict_skeleton.npz",
+        joints=to_unirig(joints),
+        tails=to_unirig(tails),
+        parents=parents,
+        names=names,
+        vertices=to_unirig(v),
+        no_skin=None,
+    )
     sampled = np.sort(np.random.default_rng(0).choice(len(v), samples, replace=False))
     if with_skin:
         skin = dense_weights(rig)[sampled]  # (Ns, J)
-        np.savez(folder / "predict_skin.npz", skin=skin.astype(np.float32), vertices=to_unirig(v[sampled]).astype(np.float32), joints=to_unirig(joints))
+        np.savez(
+            folder / "predict_skin.npz",
+            skin=skin.astype(np.float32),
+            vertices=to_unirig(v[sampled]).astype(np.float32),
+            joints=to_unirig(joints),
+        )
     return sampled, joints
 
 
 def test_unirig_parse_undoes_normalisation_and_axes(tmp_path):
     creature = make_creature("quadruped", seed=0, vertices=1500)
     sampled, joints = write_unirig_outputs(tmp_path, creature)
-    rig = parse_unirig(tmp_path / "predict_skeleton.npz", tmp_path / "predict_skin.npz", creature.rig.rest_vertices, creature.faces)
+    rig = parse_unirig(
+        tmp_path / "predict_skeleton.npz", tmp_path / "predict_skin.npz", creature.rig.rest_vertices, creature.faces
+    )
     assert validate_rig(rig) == []
     assert rig.method == "unirig" and rig.extra["axes"] == "x,z,-y"
     assert rig.joint_names == creature.rig.joint_names
@@ -347,7 +367,12 @@ def test_unirig_adapter_runs_the_command(tmp_path):
         )
     )
     command = f"{sys.executable} fake_unirig.py {{input}} {{work}} {truth}"
-    rig = rig_mesh(creature.rig.rest_vertices, creature.faces, "unirig", config=RigConfig(unirig_path=str(checkout), unirig_commands=(command,)))
+    rig = rig_mesh(
+        creature.rig.rest_vertices,
+        creature.faces,
+        "unirig",
+        config=RigConfig(unirig_path=str(checkout), unirig_commands=(command,)),
+    )
     assert validate_rig(rig) == []
     np.testing.assert_allclose(rig.rest_joint_positions, creature.rig.rest_joint_positions, atol=1e-5)
 
@@ -392,10 +417,22 @@ def test_validate_accepts_a_good_rig():
         (broken(parents=np.array([0, 0, 1])), {"no_root", "cycle", "parent_out_of_order"}),
         (broken(parents=np.array([-1, 2, 1])), {"cycle", "parent_out_of_order"}),
         (broken(parents=np.array([-1, 0, 7])), {"parent_out_of_range"}),
-        (broken(weights=np.array([[1.0, 0.0], [0.5, 0.2], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)), {"weights_not_normalized"}),
-        (broken(weights=np.array([[0.0, 0.0], [0.6, 0.4], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)), {"vertex_without_influence", "weights_not_normalized"}),
-        (broken(weights=np.array([[1.2, -0.2], [0.6, 0.4], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)), {"negative_weight"}),
-        (broken(weight_indices=np.array([[0, 1], [0, 5], [1, 2], [1, 2]], dtype=np.int32)), {"weight_index_out_of_range"}),
+        (
+            broken(weights=np.array([[1.0, 0.0], [0.5, 0.2], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)),
+            {"weights_not_normalized"},
+        ),
+        (
+            broken(weights=np.array([[0.0, 0.0], [0.6, 0.4], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)),
+            {"vertex_without_influence", "weights_not_normalized"},
+        ),
+        (
+            broken(weights=np.array([[1.2, -0.2], [0.6, 0.4], [0.5, 0.5], [0.2, 0.8]], dtype=np.float32)),
+            {"negative_weight"},
+        ),
+        (
+            broken(weight_indices=np.array([[0, 1], [0, 5], [1, 2], [1, 2]], dtype=np.int32)),
+            {"weight_index_out_of_range"},
+        ),
     ],
 )
 def test_validate_names_each_problem(rig, expected):

@@ -29,7 +29,9 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     heads = bind[:, :3, 3]
     tails = heads + np.concatenate([offsets[1:], [[0, 0.4, 0]]])[np.arange(joints)]
     u = rng.uniform(size=(joints, per_bone, 1))
-    rest = (heads[:, None] + u * (tails - heads)[:, None] + rng.normal(size=(joints, per_bone, 3)) * 0.05).reshape(-1, 3)
+    rest = (heads[:, None] + u * (tails - heads)[:, None] + rng.normal(size=(joints, per_bone, 3)) * 0.05).reshape(
+        -1, 3
+    )
     own = np.repeat(np.arange(joints), per_bone)
     other = np.where(parents[own] >= 0, parents[own], own)
     w_own = 0.5 + 0.5 * u.reshape(-1)
@@ -77,7 +79,12 @@ def test_fast_poses_reproduce_the_skin_through_torch_fk():
     problem = F.FitProblem.from_sequence(sequence, rig)
     track = F.fit(problem, F.FitConfig(solver="fast"))
     world = forward_kinematics(pose_to_local(torch.tensor(track.poses, dtype=torch.float64)), problem.parents)
-    verts = skin(torch.tensor(problem.rest), world @ torch.tensor(np.linalg.inv(problem.bind)), torch.tensor(problem.weight_indices), torch.tensor(problem.weights))
+    verts = skin(
+        torch.tensor(problem.rest),
+        world @ torch.tensor(np.linalg.inv(problem.bind)),
+        torch.tensor(problem.weight_indices),
+        torch.tensor(problem.weights),
+    )
     assert np.abs(verts.numpy() - problem.targets).max() < 1e-5  # poses are stored as float32
 
 
@@ -85,7 +92,13 @@ def test_fast_poses_reproduce_the_skin_through_torch_fk():
 def test_other_solvers_reach_their_expected_error(solver, bound):
     sequence, rig, _ = synthetic(frames=3, amplitude=0.15)
     problem = F.FitProblem.from_sequence(sequence, rig)
-    start = F.frame_errors(problem, F.poses_to_world(np.repeat(F._TorchProblem(problem, torch.device("cpu")).rest_pose.numpy()[None], 3, 0).astype(np.float64), problem.parents))[0].mean()
+    start = F.frame_errors(
+        problem,
+        F.poses_to_world(
+            np.repeat(F._TorchProblem(problem, torch.device("cpu")).rest_pose.numpy()[None], 3, 0).astype(np.float64),
+            problem.parents,
+        ),
+    )[0].mean()
     config = F.FitConfig(solver=solver, adam_steps=150, anneal_proposals=600)
     track = F.fit(problem, config)
     assert track.mse < bound and track.mse < start / 5, (track.mse, start)
@@ -108,7 +121,11 @@ def test_moment_normal_equations_match_a_dense_jacobian():
             p = np.einsum("nij,nj->ni", rot[t, bone], problem.rest) + trans[t, bone]
             pred += wk[:, None] * p
             skew = F._skew_np(p)
-            np.add.at(jac, (np.arange(n), slice(None), bone), np.concatenate([-skew, np.broadcast_to(np.eye(3), (n, 3, 3))], -1) * wk[:, None, None])
+            np.add.at(
+                jac,
+                (np.arange(n), slice(None), bone),
+                np.concatenate([-skew, np.broadcast_to(np.eye(3), (n, 3, 3))], -1) * wk[:, None, None],
+            )
         jac = jac.reshape(3 * n, 24)
         e = (pred - problem.targets[t]).reshape(-1)
         np.testing.assert_allclose(a[t], jac.T @ jac, atol=1e-10)
@@ -133,7 +150,19 @@ def test_compiled_moments_match_dense_sums():
     rot, trans = random_bone_transforms(3, 4, seed=2)
     pred = np.einsum("na,taij,nj->tni", w, rot, r) + np.einsum("na,tai->tni", w, trans)
     for t in range(3):
-        energy = kernels.frame_energy(moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2, moments.c, moments.c1, moments.target_sq, rot, trans, t)
+        energy = kernels.frame_energy(
+            moments.pair_start,
+            moments.pair_b,
+            moments.m0,
+            moments.m1,
+            moments.m2,
+            moments.c,
+            moments.c1,
+            moments.target_sq,
+            rot,
+            trans,
+            t,
+        )
         assert energy == pytest.approx(np.sum((pred[t] - x[t]) ** 2), rel=1e-9)
     skin = np.zeros((3, 4, 4, 4))
     skin[..., :3, :3], skin[..., :3, 3], skin[..., 3, 3] = rot, trans, 1
@@ -152,7 +181,11 @@ def test_rotation_step_finds_the_kabsch_rotation(spread):
     for trial in range(50):
         cross = rng.normal(size=(3, 3))
         if trial % 10 == 0:  # collinear (rank 1) and planar (rank 2) bones
-            cross = np.outer(rng.normal(size=3), rng.normal(size=3)) if trial % 20 == 0 else cross @ np.diag([1.0, 1.0, 0.0])
+            cross = (
+                np.outer(rng.normal(size=3), rng.normal(size=3))
+                if trial % 20 == 0
+                else cross @ np.diag([1.0, 1.0, 0.0])
+            )
         u, _, vt = np.linalg.svd(cross)
         best = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
         start = F.axis_angle_to_matrix_np(rng.normal(size=3) * spread / np.sqrt(3)) @ best
@@ -171,7 +204,9 @@ def reference_sweep(problem, rot, trans):
     w, r = dense_weights(problem), problem.rest
     for t in range(problem.frames):
         for a in range(problem.joints):
-            q = problem.targets[t] - sum(w[:, [b]] * (r @ rot[t, b].T + trans[t, b]) for b in range(problem.joints) if b != a)
+            q = problem.targets[t] - sum(
+                w[:, [b]] * (r @ rot[t, b].T + trans[t, b]) for b in range(problem.joints) if b != a
+            )
             used = w[:, a] > 0
             if not used.any():
                 continue
@@ -189,7 +224,22 @@ def test_kabsch_sweeps_match_the_per_vertex_twin():
     rot, trans = np.broadcast_to(np.eye(3), (3, 5, 3, 3)).copy(), np.zeros((3, 5, 3))
     twin_rot, twin_trans = rot.copy(), trans.copy()
     for _ in range(2):
-        kernels.kabsch_sweeps(moments.pair_start, moments.pair_b, moments.m0, moments.m1, moments.m2, moments.c, moments.c1, moments.target_sq, rot, trans, 1, 0.0, 0.0, False)
+        kernels.kabsch_sweeps(
+            moments.pair_start,
+            moments.pair_b,
+            moments.m0,
+            moments.m1,
+            moments.m2,
+            moments.c,
+            moments.c1,
+            moments.target_sq,
+            rot,
+            trans,
+            1,
+            0.0,
+            0.0,
+            False,
+        )
         reference_sweep(problem, twin_rot, twin_trans)
         np.testing.assert_allclose(rot, twin_rot, atol=1e-9)
         np.testing.assert_allclose(trans, twin_trans, atol=1e-9)
@@ -224,7 +274,9 @@ def test_temporal_terms_match_a_dense_twin():
         q = np.einsum("jik,nk->jni", rot[neighbour], problem.rest) + trans[neighbour][:, None]
         d = p - q
         e_total += np.einsum("nj,jni,jni->", weight, d, d)
-        g_total += np.concatenate([np.einsum("nj,jni->ji", weight, np.cross(p, d)), np.einsum("nj,jni->ji", weight, d)], -1)
+        g_total += np.concatenate(
+            [np.einsum("nj,jni->ji", weight, np.cross(p, d)), np.einsum("nj,jni->ji", weight, d)], -1
+        )
         jac = np.concatenate([-F._skew_np(p), np.broadcast_to(np.eye(3), p.shape + (3,))], -1)  # (J, N, 3, 6)
         h_total += np.einsum("nj,jnki,jnkl->jil", weight, jac, jac)
     np.testing.assert_allclose(hess[0], h_total, atol=1e-10)
@@ -234,7 +286,11 @@ def test_temporal_terms_match_a_dense_twin():
 
 def test_temporal_weight_trades_error_for_smoothness():
     sequence, rig, _ = synthetic(frames=12, amplitude=0.3, seed=2)
-    noisy = MeshSequence(sequence.vertices + np.random.default_rng(1).normal(size=sequence.vertices.shape) * 0.02, sequence.faces, sequence.times)
+    noisy = MeshSequence(
+        sequence.vertices + np.random.default_rng(1).normal(size=sequence.vertices.shape) * 0.02,
+        sequence.faces,
+        sequence.times,
+    )
     problem = F.FitProblem.from_sequence(noisy, rig)
     plain = F.fit(problem, F.FitConfig(solver="fast"))
     weight = 0.1
@@ -293,10 +349,19 @@ def test_bad_inputs_give_clear_errors():
     bad.vertices[1, 3, 0] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         F.FitProblem.from_sequence(bad, rig, "seq.npz")
-    degenerate = Rig(rig.joint_names, rig.parents, np.zeros_like(rig.bind_matrices), rig.rest_vertices, rig.weight_indices, rig.weights)
+    degenerate = Rig(
+        rig.joint_names,
+        rig.parents,
+        np.zeros_like(rig.bind_matrices),
+        rig.rest_vertices,
+        rig.weight_indices,
+        rig.weights,
+    )
     with pytest.raises(InputError, match="degenerate"):
         F.FitProblem.from_sequence(sequence, degenerate, "seq.npz")
-    short = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices[:5], rig.weight_indices[:5], rig.weights[:5])
+    short = Rig(
+        rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices[:5], rig.weight_indices[:5], rig.weights[:5]
+    )
     with pytest.raises(InputError, match="rig has 5 vertices"):
         F.FitProblem.from_sequence(sequence, short, "seq.npz")
     with pytest.raises(ValueError, match="unknown solver"):
@@ -352,7 +417,14 @@ def test_fast_fits_a_half_turn_and_stops_at_zero_error():
     rest = grid * [1.0, 0.5, 0.25]  # axis-aligned and symmetric: the covariance is diagonal
     half_turn = F.axis_angle_to_matrix_np(np.array([np.pi, 0.0, 0.0]))
     targets = np.stack([rest, rest @ half_turn.T, rest @ F.axis_angle_to_matrix_np(np.array([0.0, np.pi, 0.0])).T])
-    rig = Rig(["root"], np.array([-1]), np.eye(4)[None], rest, np.zeros((len(rest), 1), dtype=np.int64), np.ones((len(rest), 1)))
+    rig = Rig(
+        ["root"],
+        np.array([-1]),
+        np.eye(4)[None],
+        rest,
+        np.zeros((len(rest), 1), dtype=np.int64),
+        np.ones((len(rest), 1)),
+    )
     problem = F.FitProblem.from_sequence(MeshSequence(targets, np.zeros((0, 3)), np.arange(3) / 30), rig)
     track = F.fit(problem, F.FitConfig(tolerance=0.0))
     assert track.mse < 1e-20 and track.extra["sweeps"] < 20 and track.extra["lm_frames"] == 0
@@ -363,7 +435,9 @@ def test_frame_chunks_nest_and_report_nan():
     try:
         torch.set_num_threads(2)
         inner = lambda chunk: (np.arange(40)[chunk],)  # noqa: E731
-        outer = F.over_frame_chunks(lambda chunk: (F.over_frame_chunks(inner, 40)[0][chunk],), 40)  # a nested call runs serially
+        outer = F.over_frame_chunks(
+            lambda chunk: (F.over_frame_chunks(inner, 40)[0][chunk],), 40
+        )  # a nested call runs serially
         np.testing.assert_array_equal(outer[0], np.arange(40))
     finally:
         torch.set_num_threads(previous)
@@ -387,10 +461,23 @@ def test_fit_cli_prints_the_issue_fields(tmp_path):
     source = tmp_path / "dog.glb"
     creature = make_creature("quadruped", seed=1, vertices=400, joints=12)
     write_skinned_glb(source, creature.rig, creature.faces, creature.motions["walk"])
-    result = CliRunner().invoke(main, ["fit", str(source), "--device", "cuda", "--frames", "all", "--out", str(tmp_path / "track.npz"), "--json"])
+    result = CliRunner().invoke(
+        main,
+        ["fit", str(source), "--device", "cuda", "--frames", "all", "--out", str(tmp_path / "track.npz"), "--json"],
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
-    assert {"solver", "rig", "frames", "joints", "vertices", "mse", "max_vertex_error", "seconds", "frames_per_second"} <= set(summary)
+    assert {
+        "solver",
+        "rig",
+        "frames",
+        "joints",
+        "vertices",
+        "mse",
+        "max_vertex_error",
+        "seconds",
+        "frames_per_second",
+    } <= set(summary)
     assert summary["device"] == "cpu" and summary["solver"] == "fast" and summary["mse"] < 1e-10
     assert PoseTrack.load(tmp_path / "track.npz").frames == summary["frames"]
 

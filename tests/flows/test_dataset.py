@@ -61,7 +61,9 @@ def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
     first = _run(source=str(zoo_dir), data_root=str(data))
     n_gltf = len(list((zoo_dir / "gltf").glob("*.glb")))
     n_tb = len(list((zoo_dir / "truebones").glob("*/*.bvh")))
-    assert first.total == n_gltf + n_tb and first.succeeded == first.total, json.loads(Path(first.report).read_text())["failure_reasons"]
+    assert first.total == n_gltf + n_tb and first.succeeded == first.total, json.loads(Path(first.report).read_text())[
+        "failure_reasons"
+    ]
     ids = _shard_ids(data)
     assert len(ids) == len(set(ids)) == first.total
     table = pq.read_table(first.shards[0])
@@ -71,7 +73,9 @@ def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
     assert arrays["poses"].shape == (12, row["joints"], 6) and row["success"] and row["mse"] < 1e-10
     # Readable without our code: DuckDB over the shard files.
     con = duckdb.connect()
-    count, max_mse = con.execute(f"select count(*), max(mse) from read_parquet('{data / 'shards'}/*.parquet')").fetchone()
+    count, max_mse = con.execute(
+        f"select count(*), max(mse) from read_parquet('{data / 'shards'}/*.parquet')"
+    ).fetchone()
     assert count == first.total and max_mse < 1e-10
     manifest = pq.read_table(first.manifest).to_pylist()
     assert len(manifest) == 3 * first.total and {r["stage"] for r in manifest} == {"ingest", "rig", "fit"}
@@ -92,8 +96,12 @@ def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
     third = _run(source=str(zoo_dir), data_root=str(data), solver="lstsq")
     assert third.total == first.total
     records = stage.load_outcomes(data)
-    assert all(r.stages["ingest"].cached and r.stages["rig"].cached and not r.stages["fit"].cached for r in records.values())
-    assert {pq.read_table(s, columns=["solver"]).column("solver").to_pylist()[0] for s in stage.current_shards(data)} == {"lstsq"}
+    assert all(
+        r.stages["ingest"].cached and r.stages["rig"].cached and not r.stages["fit"].cached for r in records.values()
+    )
+    assert {
+        pq.read_table(s, columns=["solver"]).column("solver").to_pylist()[0] for s in stage.current_shards(data)
+    } == {"lstsq"}
     _no_partial_files(data)
 
 
@@ -173,8 +181,12 @@ def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_
     summary = _run(source=str(folder), data_root=str(tmp_path / "data"), batch_size=1)
     assert summary.total == 4 and summary.succeeded == 3
     records = stage.load_outcomes(tmp_path / "data")
-    assert records[good[0].stem].status == "succeeded" and records[good[0].stem].attempts == 2 and calls[good[0].name] == 2
-    assert records["garbage"].failed_stage == "ingest" and records["garbage"].attempts == 1 and calls["garbage.glb"] == 1
+    assert (
+        records[good[0].stem].status == "succeeded" and records[good[0].stem].attempts == 2 and calls[good[0].name] == 2
+    )
+    assert (
+        records["garbage"].failed_stage == "ingest" and records["garbage"].attempts == 1 and calls["garbage.glb"] == 1
+    )
 
 
 def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp_path, monkeypatch):
@@ -185,7 +197,11 @@ def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp
     assert summary.total == 3 and summary.succeeded == 2 and summary.failed == 1
     records = stage.load_outcomes(data)
     crashed = records[good[1].stem]
-    assert crashed.failed_stage == "crash" and "simulated transient read error" in crashed.reason and good[1].name in crashed.reason
+    assert (
+        crashed.failed_stage == "crash"
+        and "simulated transient read error" in crashed.reason
+        and good[1].name in crashed.reason
+    )
     assert sorted(_shard_ids(data)) == sorted([good[0].stem, good[2].stem])
     report = json.loads(Path(summary.report).read_text())
     assert report["overall"]["succeeded"] == 2 and any(r.startswith("crash:") for r in report["failure_reasons"])
@@ -200,24 +216,47 @@ def test_batches_balance_workers_and_cap_their_size():
 
 
 def test_second_run_on_a_locked_root_refuses(tmp_path):
-    with stage.data_root_lock(tmp_path):
-        with pytest.raises(InputError, match="another dataset run holds the lock"):
-            with stage.data_root_lock(tmp_path):
-                pass
+    with stage.data_root_lock(tmp_path), pytest.raises(InputError, match="another dataset run holds the lock"):
+        with stage.data_root_lock(tmp_path):
+            pass
 
 
 def _cli_env(tmp_path: Path) -> dict:
     env = dict(os.environ)
     env.pop("PREFECT_API_URL", None)
-    env.update({"PREFECT_HOME": str(tmp_path / "prefect-home"), "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1", "PYTHONUNBUFFERED": "1"})
+    env.update(
+        {
+            "PREFECT_HOME": str(tmp_path / "prefect-home"),
+            "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+            "DO_NOT_TRACK": "1",
+            "PYTHONUNBUFFERED": "1",
+        }
+    )
     return env
 
 
 @pytest.mark.parametrize("kill_at", ["mid-sequences", "shards"])
 def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     data = tmp_path / "data"
-    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data), "--frames", "12", "--rig", "source", "--json"]
-    proc = subprocess.Popen(cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "skelgen4d",
+        "dataset",
+        "run",
+        "--source",
+        str(zoo_dir),
+        "--data-root",
+        str(data),
+        "--frames",
+        "12",
+        "--rig",
+        "source",
+        "--json",
+    ]
+    proc = subprocess.Popen(
+        cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     # Kill while sequences are being written, or once shard files start to appear.
     deadline = time.time() + 300
     while proc.poll() is None and time.time() < deadline:

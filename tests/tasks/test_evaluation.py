@@ -9,6 +9,7 @@ import random
 
 import numpy as np
 import pytest
+
 from skelgen4d.data_schemas.shards import SHARD_SCHEMA, rows_to_table
 from skelgen4d.tasks.evaluation import (
     COVERAGE_THRESHOLD,
@@ -34,8 +35,7 @@ from skelgen4d.tasks.evaluation import (
 PARENTS = np.array([-1, 0, 0, 0, 1, 1, 2, 6, 3, 8, 4, 10, 5, 12])
 FACE_JOINTS = [2, 3, 4, 5]  # r_hip, l_hip, r_shoulder, l_shoulder; right is -X so forward is +Z
 _REST = np.array(
-    [[0, 1, 0], [0, 0, 1], [-0.3, 0, 0], [0.3, 0, 0], [-0.3, 0, 0], [0.3, 0, 0]]
-    + [[0, -0.5, 0]] * 8,
+    [[0, 1, 0], [0, 0, 1], [-0.3, 0, 0], [0.3, 0, 0], [-0.3, 0, 0], [0.3, 0, 0]] + [[0, -0.5, 0]] * 8,
     dtype=np.float64,
 )  # offsets from the parent (row 0: the root's position)
 
@@ -56,8 +56,16 @@ def _rot_y(a: np.ndarray) -> np.ndarray:
     return m
 
 
-def creature(frames: int = 120, phase: float = 0.0, amp: float = 0.6, period: float = 24.0, speed: float = 0.02,
-             yaw: float = 0.0, offset=(0.0, 0.0, 0.0), scale: float = 1.0) -> np.ndarray:
+def creature(
+    frames: int = 120,
+    phase: float = 0.0,
+    amp: float = 0.6,
+    period: float = 24.0,
+    speed: float = 0.02,
+    yaw: float = 0.0,
+    offset=(0.0, 0.0, 0.0),
+    scale: float = 1.0,
+) -> np.ndarray:
     """(F, 14, 3) global positions: legs swing fore-aft (about X) while the body walks along +Z,
     then the whole motion is turned by ``yaw``, scaled and moved."""
     t = np.arange(frames, dtype=np.float64)
@@ -104,7 +112,7 @@ def ref_nn_dp(gc: np.ndarray, tmin: int) -> float:
         for k in range(nt):
             for l in range(i - tmin + 1):
                 v = G[l] + gc[l, i, k]
-                if v < G[i]:  # noqa: PLR1730 - the kernel's strict update, kept literal
+                if v < G[i]:
                     G[i] = v
     return G[L] / L
 
@@ -156,9 +164,15 @@ def ref_evaluate_character(gt, gen, reps):
     for _ in range(reps):
         subset = random.sample(gen, sample_size)
         cov.append(ref_coverage(np.concatenate(subset), gt, tmin, math.radians(20)))
-    return {"coverage": np.mean(cov) * 100, "local_diversity": np.mean(local), "global_diversity": np.mean(glob),
-            "inter_diversity": np.mean(inter), "intra_diversity_diff": np.mean(diff), "intra_diversity": np.mean(intra),
-            "gt_intra_diversity": np.mean(gt_intra)}
+    return {
+        "coverage": np.mean(cov) * 100,
+        "local_diversity": np.mean(local),
+        "global_diversity": np.mean(glob),
+        "inter_diversity": np.mean(inter),
+        "intra_diversity_diff": np.mean(diff),
+        "intra_diversity": np.mean(intra),
+        "gt_intra_diversity": np.mean(gt_intra),
+    }
 
 
 # ------------------------------------------------------------------------------------------
@@ -198,15 +212,19 @@ def test_metrics_match_anytop_loops_including_random_draws():
     # generations are noisy slices of the GT, so coverage is partial and depends on the sampled subsets
     gt = {c: [smooth(n) for n in (40, 45, 50)] for c in ("Bat", "Ant")}
     noise = [(0, 0.05), (5, 0.15), (10, 0.3), (3, 0.05)]
-    gen = {c: [gt[c][i % 3][s : s + 32] + rng.normal(scale=sig, size=(32, 3, 3)) for i, (s, sig) in enumerate(noise)]
-           for c in ("Bat", "Ant")}
+    gen = {
+        c: [gt[c][i % 3][s : s + 32] + rng.normal(scale=sig, size=(32, 3, 3)) for i, (s, sig) in enumerate(noise)]
+        for c in ("Bat", "Ant")
+    }
     ours = anytop_metrics(gt, gen, raw=True, repetitions=3, seed=7)
     np_state, py_state = np.random.get_state(), random.getstate()
     try:
         np.random.seed(7)  # AnyTop's fixseed, then characters one after the other
         random.seed(7)
-        ref = {c: ref_evaluate_character([anytop_features(m) for m in gt[c]], [anytop_features(m) for m in gen[c]], 3)
-               for c in ("Ant", "Bat")}
+        ref = {
+            c: ref_evaluate_character([anytop_features(m) for m in gt[c]], [anytop_features(m) for m in gen[c]], 3)
+            for c in ("Ant", "Bat")
+        }
     finally:
         np.random.set_state(np_state)
         random.setstate(py_state)
@@ -285,7 +303,11 @@ def test_coverage_threshold_is_strict_at_exactly_radians_20():
 
 def test_motions_of_20_frames_or_fewer_are_dropped():
     gt = {"Dog": [creature(20), creature(21, phase=1.0), creature(60, phase=2.0)], "Cat": [creature(60)]}
-    gen = {"Dog": [creature(120, phase=0.5), creature(20, phase=0.2)], "Cat": [creature(20), creature(15)], "Eel": [creature(120)]}
+    gen = {
+        "Dog": [creature(120, phase=0.5), creature(20, phase=0.2)],
+        "Cat": [creature(20), creature(15)],
+        "Eel": [creature(120)],
+    }
     res = anytop_metrics(gt, gen, {"Dog": PARENTS, "Cat": PARENTS, "Eel": PARENTS})
     ch = res["per_character"]["Dog"]
     assert (ch["n_gt"], ch["n_gt_dropped"], ch["n_gen"], ch["n_gen_dropped"]) == (2, 1, 1, 1)
@@ -316,7 +338,7 @@ def test_normalisation_bone_length_ground_and_facing():
     m = creature(60, yaw=1.1, offset=(5.0, 2.0, -3.0), scale=3.7)
     out, params = anytop_normalise(m, PARENTS, face_joints=FACE_JOINTS)
     assert bone_lengths(out[0], PARENTS).mean() == pytest.approx(HML_AVG_BONELEN, rel=1e-12)
-    assert HML_AVG_BONELEN == pytest.approx(0.2092, abs=1e-4)
+    assert pytest.approx(0.2092, abs=1e-4) == HML_AVG_BONELEN
     assert out[..., 1].min() == pytest.approx(0.0, abs=1e-12)  # lowest joint on the ground
     assert np.allclose(out[0, 0, [0, 2]], 0.0)  # root at the origin on frame 0
     assert facing_yaw(out[:1], FACE_JOINTS)[0] == pytest.approx(0.0, abs=1e-12)  # faces +Z
@@ -371,11 +393,33 @@ def _row(seq_id: str, category: str, parents: list[int], frames: int, success: b
     j = len(parents)
     pos = np.arange(frames * j * 3, dtype=np.float32).reshape(frames, j, 3) + float(ord(seq_id[0]))
     row = {f.name: None for f in SHARD_SCHEMA}
-    row.update(id=seq_id, dataset="zoo", category=category, action="walk", prompt="", fps=30.0, frames=frames, joints=j,
-               joint_names=[f"j{i}" for i in range(j)], parents=parents, rest_joint_positions=pos[0].tolist(),
-               poses=np.zeros((frames, j, 6)).tolist(), global_positions=pos.tolist(), frame_mse=[0.0] * frames,
-               frame_max_error=[0.0] * frames, mse=0.0, max_error=0.0, success=success, failure_reason="",
-               rig_problems=[], rig_method="geometric", solver="gd", source_sha256="", code_version="", schema_version=1)
+    row.update(
+        id=seq_id,
+        dataset="zoo",
+        category=category,
+        action="walk",
+        prompt="",
+        fps=30.0,
+        frames=frames,
+        joints=j,
+        joint_names=[f"j{i}" for i in range(j)],
+        parents=parents,
+        rest_joint_positions=pos[0].tolist(),
+        poses=np.zeros((frames, j, 6)).tolist(),
+        global_positions=pos.tolist(),
+        frame_mse=[0.0] * frames,
+        frame_max_error=[0.0] * frames,
+        mse=0.0,
+        max_error=0.0,
+        success=success,
+        failure_reason="",
+        rig_problems=[],
+        rig_method="geometric",
+        solver="gd",
+        source_sha256="",
+        code_version="",
+        schema_version=1,
+    )
     return row
 
 
@@ -383,8 +427,13 @@ def test_motions_from_shards(tmp_path):
     import pyarrow.parquet as pq
 
     chain = [-1, 0, 1]
-    rows = [_row("b", "dog", chain, 30), _row("a", "dog", chain, 25), _row("c", "dog", chain, 40, success=False),
-            _row("d", "dog", [-1, 0], 22), _row("e", "cat", [-1, 0, 0, 1], 21)]
+    rows = [
+        _row("b", "dog", chain, 30),
+        _row("a", "dog", chain, 25),
+        _row("c", "dog", chain, 40, success=False),
+        _row("d", "dog", [-1, 0], 22),
+        _row("e", "cat", [-1, 0, 0, 1], 21),
+    ]
     pq.write_table(rows_to_table(rows[:3]), tmp_path / "part-0.parquet")
     pq.write_table(rows_to_table(rows[3:]), tmp_path / "part-1.parquet")
     motions, parents = motions_from_shards(tmp_path)
