@@ -28,6 +28,7 @@ from prefect.context import TaskRunContext
 from pydantic import BaseModel, Field
 
 from ..data_schemas.errors import InputError
+from ..data_schemas.hashing import digest
 from ..tasks import dataset as stage
 from ..tasks.ingest.pipeline import sequence_id, source_hash
 from ..tasks.ingest.sources import SourceItem, discover
@@ -118,7 +119,7 @@ def _batch_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
         else:
             return None
         keys.append(stage.outcome_cache_key(item, sha, arguments["config"], str(root.resolve())))
-    return "skelgen4d-batch-" + stage.digest(keys)
+    return "skelgen4d-batch-" + digest(keys)
 
 
 @task(

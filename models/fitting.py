@@ -40,6 +40,7 @@ from ..data_schemas.pose import PoseTrack
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import MeshSequence
 from . import fitting_kernels as kernels
+from .device import resolve_device
 from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
 from .rotations import matrix_to_axis_angle
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
@@ -585,14 +586,6 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
 
 # ----------------------------------------------------------------------------------------------
 # torch solvers: adam-paper, lstsq, anneal
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device", "CUDA was asked for but torch sees no GPU")
-    return torch.device(device)
 
 
 class _TorchProblem:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import time
@@ -32,6 +31,7 @@ from pydantic import BaseModel, Field
 from .. import __version__
 from ..data_schemas.atomic import atomic_path, write_text_atomic
 from ..data_schemas.errors import InputError
+from ..data_schemas.hashing import digest
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import load_sequence
 from ..data_schemas.shards import SHARD_SCHEMA, SHARD_SCHEMA_VERSION, rows_to_table
@@ -92,11 +92,6 @@ class SequenceOutcome(BaseModel):
     sequence_path: str | None = None
     run_id: str = ""
     config_key: str = ""
-
-
-def digest(obj: object) -> str:
-    """A short, stable content digest of a JSON-able value (cache keys, config keys)."""
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def outcome_cache_key(item: SourceItem, source_sha256: str, config: StageConfig, data_root: str) -> str:
