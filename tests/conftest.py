@@ -1,7 +1,12 @@
-"""Shared fixtures: the real assets in ../shared/data.
+"""Shared fixtures (the real assets in ../shared/data, the glTF validator) and the test tiers.
 
-Tests that need them skip when the folder is absent (a user's clone) but fail when
+Tests that need the assets skip when the folder is absent (a user's clone) but fail when
 SKELGEN4D_SHARED_DATA is set and the data is missing (CI).
+
+Tiers: ``scripts/test --fast`` runs the unit tests only. A test is in the slow tier when it lives
+under ``tests/flows/`` (flows need a Prefect server) or carries ``@pytest.mark.slow``. The fast tier
+enforces its promise: there, starting a Prefect server (the test harness or an ephemeral server,
+also in a subprocess) fails the test with a message saying to mark it slow.
 """
 
 from __future__ import annotations
@@ -18,6 +23,39 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
 REPO = Path(__file__).resolve().parents[1]
+SLOW_FOLDERS = (REPO / "tests" / "flows",)
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--fast", action="store_true", help="unit tests only: no Prefect server, no demo (deselects the slow tier)"
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "slow: starts a Prefect server, runs the demo or takes minutes")
+    if not config.getoption("--fast"):
+        return
+    # Any flow run without a server now fails instead of quietly starting an ephemeral one.
+    os.environ["PREFECT_SERVER_EPHEMERAL_ENABLED"] = os.environ["PREFECT_SERVER_ALLOW_EPHEMERAL_MODE"] = "false"
+    os.environ.pop("PREFECT_API_URL", None)
+    import prefect.testing.utilities
+
+    def refuse_server(*args, **kwargs):
+        raise RuntimeError("this test starts a Prefect server: mark it @pytest.mark.slow (scripts/test --fast)")
+
+    prefect.testing.utilities.prefect_test_harness = refuse_server
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if any(Path(item.path).is_relative_to(folder) for folder in SLOW_FOLDERS):
+            item.add_marker(pytest.mark.slow)
+    if config.getoption("--fast"):
+        deselected = [item for item in items if item.get_closest_marker("slow")]
+        if deselected:
+            config.hook.pytest_deselected(items=deselected)
+            items[:] = [item for item in items if not item.get_closest_marker("slow")]
 
 
 def _shared_data_root() -> Path:
