@@ -37,6 +37,7 @@ class Skeleton:
 
     @property
     def num_joints(self) -> int:
+        """J, the joint count."""
         return len(self.parents)
 
 
@@ -234,6 +235,7 @@ def merge_close(tree: Skeleton, distance: float) -> Skeleton:
 
 
 def total_length(tree: Skeleton) -> float:
+    """Sum of the tree's bone lengths (0 for a single joint)."""
     return (
         float(np.linalg.norm(tree.positions[1:] - tree.positions[tree.parents[1:]], axis=1).sum())
         if tree.num_joints > 1

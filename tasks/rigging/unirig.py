@@ -241,8 +241,7 @@ def parse_unirig(
     )
     normed = (v - centre) / scale
     axes, label = _register_axes(probe, normed)
-    to_world = lambda p: (p @ axes) * scale + centre
-    joints_w = to_world(joints)
+    joints_w = (joints @ axes) * scale + centre
     order = _parents_first(parents)
     if not np.array_equal(order, np.arange(j)):
         new = np.empty(j, dtype=np.int64)
@@ -257,7 +256,7 @@ def parse_unirig(
         idx, w = top_k(dense, config.influences)
     else:
         skin = np.clip(np.nan_to_num(skin), 0.0, None)
-        pts_w = to_world(skin_pts) if skin_pts is not None else None
+        pts_w = (skin_pts @ axes) * scale + centre if skin_pts is not None else None
         if pts_w is None:
             if skin.shape[0] != len(v):
                 raise InputError(skin_path, "skin without sampled 'vertices' must have one row per mesh vertex")

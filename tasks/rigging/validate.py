@@ -79,7 +79,7 @@ def validate_rig(
     if j and np.isfinite(rig.bind_matrices).all():
         pos = rig.rest_joint_positions
         child = np.flatnonzero((safe >= 0) & (safe != np.arange(j)))  # a self-parent is a cycle
-        scale = _diagonal(rig.rest_vertices, pos)
+        scale = rig_diagonal(rig.rest_vertices, pos)
         if len(child) and np.any(np.linalg.norm(pos[child] - pos[safe[child]], axis=1) <= bone_tolerance * scale):
             found.add("zero_length_bone")
     n = rig.rest_vertices.shape[0]
@@ -112,7 +112,9 @@ def _has_cycle(parents: np.ndarray) -> bool:
     return bool(np.any(~root[up]))
 
 
-def _diagonal(vertices: np.ndarray, joints: np.ndarray) -> float:
+def rig_diagonal(vertices: np.ndarray, joints: np.ndarray) -> float:
+    """Bounding-box diagonal of the finite (N, 3) ``vertices`` (of the (J, 3) ``joints`` when there
+    are none); 1 when it is empty or zero. The length that rig tolerances are fractions of."""
     pts = vertices if len(vertices) else joints
     pts = pts[np.isfinite(pts).all(axis=1)] if len(pts) else pts
     if len(pts) == 0:

@@ -275,7 +275,10 @@ def write_unirig_outputs(
     rig = creature.rig
     v = rig.rest_vertices.astype(np.float64)
     centre, scale = unirig_normalization(v)
-    to_unirig = lambda p: ((p - centre) / scale) @ BLENDER
+
+    def to_unirig(p):
+        return ((p - centre) / scale) @ BLENDER
+
     joints = rig.rest_joint_positions
     tails = joints + 0.01
     parents = np.array([None if p < 0 else int(p) for p in rig.parents], dtype=object)
@@ -332,7 +335,7 @@ def test_unirig_missing_install(tmp_path, monkeypatch):
     creature = make_creature("fish", seed=0, vertices=500)
     v, f = creature.rig.rest_vertices, creature.faces
     monkeypatch.delenv("SKELGEN4D_UNIRIG", raising=False)
-    with pytest.raises(InputError, match="UniRig is not installed.*SKELGEN4D_UNIRIG"):
+    with pytest.raises(InputError, match=r"UniRig is not installed.*SKELGEN4D_UNIRIG"):
         rig_mesh(v, f, "unirig")
     monkeypatch.setenv("SKELGEN4D_UNIRIG", str(tmp_path / "nowhere"))
     with pytest.raises(InputError, match="no UniRig checkout"):
