@@ -1,242 +1,70 @@
 """glTF 2.0 reader: evaluates the default scene's animation as a viewer does.
 
-Supports ``.glb`` and ``.gltf`` (external or data-URI buffers); node TRS and matrix transforms over the
-whole hierarchy; STEP, LINEAR (slerp for rotations) and CUBICSPLINE samplers; morph targets with
-animated weights (applied before skinning); skins with JOINTS_0/WEIGHTS_0 and JOINTS_1/WEIGHTS_1;
-sparse and normalised-integer accessors; many meshes and primitives.
+Supports ``.glb`` and ``.gltf`` (external or data-URI buffers, read confined to the file's folder);
+node TRS and matrix transforms over the whole hierarchy; STEP, LINEAR (slerp for rotations) and
+CUBICSPLINE samplers; morph targets with animated weights (applied before skinning); skins with
+JOINTS_n/WEIGHTS_n, weights normalised per vertex as three.js and Blender do; sparse and
+normalised-integer accessors; many meshes and primitives.
 
 Vertex order: scene root nodes in order, depth-first; each mesh node's primitives in order; every
 POSITION element, nothing merged (DESIGN.md section 3).
+
+The file's rig (``ReadResult.rig``) merges every skin into one joint set; meshes that are not skinned
+become rigid parts of the nearest joint above them (weight 1), of a shared ``__static__`` joint
+when they do not move, or of a joint of their own.
 """
 
 from __future__ import annotations
 
-import base64
-import json
 import os
-import struct
 from dataclasses import dataclass
-from pathlib import Path
-from urllib.parse import unquote
 
 import numpy as np
 
-from ...data_schemas.errors import InputError
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence
 from ...models.transforms import compose_trs, linear_blend_skinning, nearest_rotation, quaternion_to_matrix
-from .base import ReadResult, SampleSpec, guard_allocation, sample_times
+from .base import ReadResult, SampleSpec, sample_window
+from .gltf_document import (
+    CHUNK_BIN,
+    CHUNK_JSON,
+    GLB_MAGIC,
+    GltfDocument,
+    check_key_times,
+    get_dict,
+    get_indices,
+    get_int,
+    get_list,
+    get_numbers,
+    get_str,
+    load_gltf_document,
+    read_accessor,
+)
 
-READER_VERSION = 1
+__all__ = [
+    "CHUNK_BIN",
+    "CHUNK_JSON",
+    "GLB_MAGIC",
+    "GltfDocument",
+    "animation_names",
+    "clip_ranges",
+    "load_gltf_document",
+    "motion_from_world",
+    "read_accessor",
+    "read_gltf",
+    "sample_sampler",
+]
 
-GLB_MAGIC = b"glTF"
-CHUNK_JSON = 0x4E4F534A
-CHUNK_BIN = 0x004E4942
-COMPONENT_DTYPES = {
-    5120: np.dtype("<i1"),
-    5121: np.dtype("<u1"),
-    5122: np.dtype("<i2"),
-    5123: np.dtype("<u2"),
-    5125: np.dtype("<u4"),
-    5126: np.dtype("<f4"),
-}
-TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-# Normalised integers map to [0, 1] or [-1, 1] (glTF 2.0, "Animations" and "Meshes" sections).
-NORMALIZED_SCALE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0, 5125: 4294967295.0}
+READER_VERSION = 2  # 2: normalised skin weights, rigid parts and merged skins in the rig, no padding
+
 TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
-
-
-@dataclass
-class GltfDocument:
-    """The parsed JSON and the bytes of each buffer."""
-
-    path: Path
-    json: dict
-    buffers: list[bytes]
-
-    def items(self, key: str) -> list[dict]:
-        value = self.json.get(key, [])
-        if not isinstance(value, list):
-            raise InputError(self.path, f"'{key}' must be a list")
-        return value
-
-    def item(self, key: str, index: object) -> dict:
-        items = self.items(key)
-        if not isinstance(index, int) or not 0 <= index < len(items):
-            raise InputError(self.path, f"{key}[{index}] is out of range ({len(items)} {key})")
-        return items[index]
-
-
-def load_gltf_document(path: str | os.PathLike[str]) -> GltfDocument:
-    """Parse a ``.glb`` or ``.gltf`` file and load its buffers; raises :class:`InputError`."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(path, f"cannot read file ({exc.strerror})") from exc
-    if not data:
-        raise InputError(path, "empty file")
-    glb_bin: bytes | None = None
-    if data[:4] == GLB_MAGIC:
-        doc_json, glb_bin = _parse_glb(path, data)
-    else:
-        try:
-            doc_json = json.loads(data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(path, f"not glTF: no 'glTF' magic and not JSON ({exc.__class__.__name__})") from exc
-    if not isinstance(doc_json, dict) or "asset" not in doc_json:
-        raise InputError(path, "not glTF: JSON has no 'asset'")
-    version = str(doc_json["asset"].get("version", ""))
-    if not version.startswith("2."):
-        raise InputError(path, f"unsupported glTF version {version!r} (need 2.x)")
-    buffers = []
-    for i, buf in enumerate(doc_json.get("buffers", [])):
-        buffers.append(_load_buffer(path, i, buf, glb_bin))
-    return GltfDocument(path, doc_json, buffers)
-
-
-def _parse_glb(path: Path, data: bytes) -> tuple[dict, bytes | None]:
-    if len(data) < 20:
-        raise InputError(path, f"truncated GLB header ({len(data)} bytes)")
-    _, version, length = struct.unpack_from("<4sII", data, 0)
-    if version != 2:
-        raise InputError(path, f"unsupported GLB container version {version}")
-    if length > len(data):
-        raise InputError(path, f"truncated GLB: header says {length} bytes, file has {len(data)}")
-    offset, doc_json, bin_chunk = 12, None, None
-    while offset + 8 <= length:
-        chunk_len, chunk_type = struct.unpack_from("<II", data, offset)
-        start, end = offset + 8, offset + 8 + chunk_len
-        if end > length:
-            raise InputError(path, f"truncated GLB chunk at byte {offset}: {chunk_len} bytes past the end")
-        if chunk_type == CHUNK_JSON and doc_json is None:
-            try:
-                doc_json = json.loads(data[start:end].decode("utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise InputError(path, f"GLB JSON chunk is not valid JSON ({exc})") from exc
-        elif chunk_type == CHUNK_BIN and bin_chunk is None:
-            bin_chunk = data[start:end]
-        offset = end + (-chunk_len % 4)
-    if doc_json is None:
-        raise InputError(path, "GLB has no JSON chunk")
-    return doc_json, bin_chunk
-
-
-def _load_buffer(path: Path, index: int, buf: dict, glb_bin: bytes | None) -> bytes:
-    uri = buf.get("uri")
-    length = int(buf.get("byteLength", 0))
-    if uri is None:
-        if glb_bin is None:
-            raise InputError(path, f"buffers[{index}] has no uri and the file has no GLB binary chunk")
-        data = glb_bin
-    elif uri.startswith("data:"):
-        try:
-            data = base64.b64decode(uri.split(",", 1)[1], validate=False)
-        except (IndexError, ValueError) as exc:
-            raise InputError(path, f"buffers[{index}] has a malformed data URI") from exc
-    else:
-        external = path.parent / unquote(uri)
-        try:
-            data = external.read_bytes()
-        except OSError as exc:
-            raise InputError(path, f"buffers[{index}] file {uri!r} cannot be read ({exc.strerror})") from exc
-    if len(data) < length:
-        raise InputError(path, f"buffers[{index}] holds {len(data)} bytes, byteLength says {length}")
-    return data
-
-
-def read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
-    """Decode an accessor to a ``(count, components)`` array (float64 when normalised or float).
-
-    Handles byte strides, accessors without a buffer view (zeros), sparse substitution and
-    normalised integers. Every range is checked before any view is made.
-    """
-    acc = doc.item("accessors", index)
-    try:
-        dtype = COMPONENT_DTYPES[acc["componentType"]]
-        width = TYPE_COMPONENTS[acc["type"]]
-        count = int(acc["count"])
-    except KeyError as exc:
-        raise InputError(doc.path, f"accessors[{index}] has a bad or missing {exc}") from exc
-    guard_allocation(str(doc.path), count, width * 8, f"accessors[{index}] element")
-    if "bufferView" in acc:
-        values = _strided_view(
-            doc, acc["bufferView"], int(acc.get("byteOffset", 0)), dtype, width, count, f"accessors[{index}]"
-        )
-    else:
-        values = np.zeros((count, width), dtype=dtype)
-    if "sparse" in acc:
-        values = values.copy()
-        sparse = acc["sparse"]
-        n = int(sparse["count"])
-        idx_dtype = COMPONENT_DTYPES[sparse["indices"]["componentType"]]
-        indices = _strided_view(
-            doc,
-            sparse["indices"]["bufferView"],
-            int(sparse["indices"].get("byteOffset", 0)),
-            idx_dtype,
-            1,
-            n,
-            f"accessors[{index}].sparse.indices",
-            tight=True,
-        )[:, 0]
-        subst = _strided_view(
-            doc,
-            sparse["values"]["bufferView"],
-            int(sparse["values"].get("byteOffset", 0)),
-            dtype,
-            width,
-            n,
-            f"accessors[{index}].sparse.values",
-            tight=True,
-        )
-        if n and indices.max() >= count:
-            raise InputError(doc.path, f"accessors[{index}] sparse index {int(indices.max())} >= count {count}")
-        values[indices.astype(np.int64)] = subst
-    if acc.get("normalized") and acc["componentType"] in NORMALIZED_SCALE:
-        return np.maximum(values.astype(np.float64) / NORMALIZED_SCALE[acc["componentType"]], -1.0)
-    if dtype.kind == "f":
-        return values.astype(np.float64)
-    return np.array(values)
-
-
-def _strided_view(
-    doc: GltfDocument,
-    view_index: int,
-    offset: int,
-    dtype: np.dtype,
-    width: int,
-    count: int,
-    what: str,
-    tight: bool = False,
-) -> np.ndarray:
-    view = doc.item("bufferViews", view_index)
-    buffer = _buffer_of(doc, view)
-    element = dtype.itemsize * width
-    stride = element if tight else int(view.get("byteStride", element) or element)
-    start = int(view.get("byteOffset", 0)) + offset
-    view_end = int(view.get("byteOffset", 0)) + int(view.get("byteLength", 0))
-    need = start + (stride * (count - 1) + element if count else 0)
-    if start < 0 or need > view_end or view_end > len(buffer):
-        raise InputError(
-            doc.path,
-            f"{what} reads bytes up to {need}, past bufferViews[{view_index}] (ends at {min(view_end, len(buffer))})",
-        )
-    if count == 0:
-        return np.zeros((0, width), dtype=dtype)
-    return np.ndarray((count, width), dtype=dtype, buffer=buffer, offset=start, strides=(stride, dtype.itemsize))
-
-
-def _buffer_of(doc: GltfDocument, view: dict) -> bytes:
-    index = view.get("buffer")
-    if not isinstance(index, int) or not 0 <= index < len(doc.buffers):
-        raise InputError(doc.path, f"bufferView refers to missing buffer {index}")
-    return doc.buffers[index]
-
-
-# ----------------------------------------------------------------------------------------------
-# Animation sampling
+PATH_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
+# Bytes the evaluation allocates per sampled frame, per node and per vertex (float64 TRS, local and
+# world matrices; positions, morph deltas and the skinning temporaries): the size guard's estimate.
+BYTES_PER_NODE_FRAME = 640
+BYTES_PER_VERTEX_FRAME = 160
+STATIC_JOINT = "__static__"
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -251,7 +79,7 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     w0 = np.where(near, 1 - u, np.sin((1 - u) * angle) / safe)
     w1 = np.where(near, u, np.sin(u * angle) / safe)
     out = w0[:, None] * q0 + w1[:, None] * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+    return out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
 
 
 def sample_sampler(
@@ -295,7 +123,7 @@ def sample_sampler(
             + (u3 - u2)[:, None] * d * tangents_in[i + 1]
         )
         if is_rotation:
-            out = out / np.linalg.norm(out, axis=-1, keepdims=True)
+            out = out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
     elif is_rotation:
         out = _slerp(points[i], points[i + 1], u)
     else:
@@ -303,22 +131,73 @@ def sample_sampler(
     return out
 
 
-def list_clips(doc: GltfDocument) -> list[str]:
-    """Names of the animations (``animation_<i>`` for unnamed ones)."""
-    return [a.get("name") or f"animation_{i}" for i, a in enumerate(doc.items("animations"))]
+# ----------------------------------------------------------------------------------------------
+# Clips
 
 
-def _select_clip(doc: GltfDocument, clip: str | int | None) -> int:
-    names = list_clips(doc)
+def animation_names(doc: GltfDocument) -> list[str]:
+    """Names of the animations (``animation_<i>`` for unnamed ones), in file order."""
+    names = []
+    for i in range(len(doc.items("animations"))):
+        name = get_str(doc, doc.item("animations", i), "name", f"animations[{i}]", "")
+        names.append(name or f"animation_{i}")
+    return names
+
+
+@dataclass
+class _Sampler:
+    key_times: np.ndarray  # (K,)
+    values: np.ndarray  # (K or 3K, C)
+    interpolation: str
+
+
+def _read_sampler(doc: GltfDocument, anim: dict, anim_index: int, sampler_index: object) -> _Sampler:
+    samplers = get_list(doc, anim, "samplers", f"animations[{anim_index}]", [])
+    where = f"animations[{anim_index}].samplers[{sampler_index}]"
+    if not isinstance(sampler_index, int) or isinstance(sampler_index, bool) or not 0 <= sampler_index < len(samplers):
+        raise doc.fail(f"an animation channel refers to {where}, which does not exist")
+    sampler = samplers[sampler_index]
+    if not isinstance(sampler, dict):
+        raise doc.fail(f"{where} must be an object")
+    key_times = read_accessor(doc, get_int(doc, sampler, "input", where))
+    if key_times.shape[1] != 1:
+        raise doc.fail(f"{where}.input must be a SCALAR accessor of key times")
+    key_times = key_times[:, 0]
+    check_key_times(doc, key_times, where)
+    interpolation = get_str(doc, sampler, "interpolation", where, "LINEAR")
+    if interpolation not in ("STEP", "LINEAR", "CUBICSPLINE"):
+        raise doc.fail(f"{where}.interpolation {interpolation!r} is not STEP, LINEAR or CUBICSPLINE")
+    values = read_accessor(doc, get_int(doc, sampler, "output", where))
+    return _Sampler(key_times, values, interpolation)
+
+
+def clip_ranges(doc: GltfDocument) -> list[tuple[str, float]]:
+    """(name, end time in seconds) of each animation; clips start at 0 s (glTF key times are >= 0)."""
+    out = []
+    for i, name in enumerate(animation_names(doc)):
+        anim = doc.item("animations", i)
+        end = 0.0
+        for j in range(len(get_list(doc, anim, "samplers", f"animations[{i}]", []))):
+            key_times = _read_sampler(doc, anim, i, j).key_times
+            if key_times[0] < 0:
+                raise doc.fail(f"animations[{i}].samplers[{j}] has a negative key time ({key_times[0]:g} s)")
+            end = max(end, float(key_times[-1]))
+        out.append((name, end))
+    return out
+
+
+def _select_clip(doc: GltfDocument, names: list[str], clip: str | int | None) -> int:
     if clip is None:
         return 0
-    if isinstance(clip, int) or (isinstance(clip, str) and clip.isdigit() and clip not in names):
+    if isinstance(clip, bool) or not isinstance(clip, (int, str)):
+        raise doc.fail(f"clip must be a name or an index, got {clip!r}")
+    if isinstance(clip, int) or (clip.isdigit() and clip not in names):
         index = int(clip)
         if not 0 <= index < len(names):
-            raise InputError(doc.path, f"clip index {index} out of range ({len(names)} clips)")
+            raise doc.fail(f"clip index {index} out of range ({len(names)} clips)")
         return index
     if clip not in names:
-        raise InputError(doc.path, f"no clip named {clip!r} (clips: {', '.join(names)})")
+        raise doc.fail(f"no clip named {clip!r} (clips: {', '.join(names)})")
     return names.index(clip)
 
 
@@ -335,27 +214,56 @@ class _SceneEvaluation:
 
 
 def _scene_order(doc: GltfDocument) -> tuple[list[int], dict[int, int]]:
-    scenes = doc.items("scenes")
+    """Nodes of the default scene depth-first, and each one's parent (-1 for roots)."""
     nodes = doc.items("nodes")
-    if scenes:
-        scene = doc.item("scenes", doc.json.get("scene", 0))
-        roots = scene.get("nodes", [])
+    if doc.items("scenes"):
+        scene_index = get_int(doc, doc.json, "scene", "the document", 0)
+        roots = get_indices(doc, doc.item("scenes", scene_index), "nodes", f"scenes[{scene_index}]")
     else:  # no scene: every node without a parent is a root
-        children = {c for n in nodes for c in n.get("children", [])}
+        children = {
+            c for i in range(len(nodes)) for c in get_indices(doc, doc.item("nodes", i), "children", f"nodes[{i}]")
+        }
         roots = [i for i in range(len(nodes)) if i not in children]
     order: list[int] = []
     parent: dict[int, int] = {}
     stack = [(r, -1) for r in reversed(roots)]
     while stack:
         node, par = stack.pop()
-        if not isinstance(node, int) or not 0 <= node < len(nodes):
-            raise InputError(doc.path, f"scene refers to missing node {node}")
+        if not 0 <= node < len(nodes):
+            raise doc.fail(f"the scene refers to node {node}, which does not exist ({len(nodes)} nodes)")
         if node in parent:
-            raise InputError(doc.path, f"node {node} is reached twice (a cycle or a shared child)")
+            raise doc.fail(f"node {node} is reached twice (a cycle or a shared child)")
         parent[node] = par
         order.append(node)
-        stack.extend((c, node) for c in reversed(nodes[node].get("children", [])))
+        kids = get_indices(doc, doc.item("nodes", node), "children", f"nodes[{node}]")
+        stack.extend((c, node) for c in reversed(kids))
     return order, parent
+
+
+def _mesh_of(doc: GltfDocument, node_index: int) -> dict | None:
+    mesh = get_int(doc, doc.item("nodes", node_index), "mesh", f"nodes[{node_index}]", None)
+    return None if mesh is None else doc.item("meshes", mesh)
+
+
+def _primitives(doc: GltfDocument, mesh: dict, where: str) -> list[dict]:
+    prims = get_list(doc, mesh, "primitives", where, [])
+    for k, prim in enumerate(prims):
+        if not isinstance(prim, dict):
+            raise doc.fail(f"{where}.primitives[{k}] must be an object")
+    return prims
+
+
+def _vertex_count(doc: GltfDocument, order: list[int]) -> int:
+    """POSITION elements of every mesh primitive in the scene, from the accessors' counts (no decode)."""
+    total = 0
+    for node_index in order:
+        mesh = _mesh_of(doc, node_index)
+        for prim in _primitives(doc, mesh, f"meshes of nodes[{node_index}]") if mesh is not None else []:
+            attrs = get_dict(doc, prim, "attributes", "a primitive", {})
+            if "POSITION" in attrs:
+                accessor = doc.item("accessors", attrs["POSITION"])
+                total += get_int(doc, accessor, "count", f"accessors[{attrs['POSITION']}]")
+    return total
 
 
 def _evaluate_scene(doc: GltfDocument, times: np.ndarray, clip_index: int | None) -> _SceneEvaluation:
@@ -368,51 +276,56 @@ def _evaluate_scene(doc: GltfDocument, times: np.ndarray, clip_index: int | None
     scale = np.ones((n_frames, len(nodes), 3))
     static_matrix: dict[int, np.ndarray] = {}
     weights: dict[int, np.ndarray] = {}
-    for i, node in enumerate(nodes):
+    for i in order:
+        node, where = doc.item("nodes", i), f"nodes[{i}]"
         if "matrix" in node:
-            static_matrix[i] = np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T  # column-major
-        translation[:, i] = node.get("translation", [0, 0, 0])
-        rotation[:, i] = node.get("rotation", [0, 0, 0, 1])
-        scale[:, i] = node.get("scale", [1, 1, 1])
-        if "mesh" in node:
-            mesh = doc.item("meshes", node["mesh"])
-            n_targets = max((len(p.get("targets", [])) for p in mesh.get("primitives", [])), default=0)
-            default = node.get("weights", mesh.get("weights", [0.0] * n_targets))
-            weights[i] = np.tile(np.asarray(default, dtype=np.float64)[:n_targets], (n_frames, 1))
+            static_matrix[i] = get_numbers(doc, node, "matrix", where, [], 16).reshape(4, 4).T  # column-major
+        translation[:, i] = get_numbers(doc, node, "translation", where, [0, 0, 0], 3)
+        rotation[:, i] = get_numbers(doc, node, "rotation", where, [0, 0, 0, 1], 4)
+        scale[:, i] = get_numbers(doc, node, "scale", where, [1, 1, 1], 3)
+        mesh = _mesh_of(doc, i)
+        if mesh is not None:
+            prims = _primitives(doc, mesh, where)
+            n_targets = max((len(get_list(doc, p, "targets", "a primitive", [])) for p in prims), default=0)
+            default = get_numbers(doc, mesh, "weights", "a mesh", [0.0] * n_targets, None)
+            default = get_numbers(doc, node, "weights", where, default.tolist(), None)[:n_targets]
+            weights[i] = np.tile(np.pad(default, (0, n_targets - len(default))), (n_frames, 1))
     animated: set[int] = set()
     if clip_index is not None:
         anim = doc.item("animations", clip_index)
-        samplers = anim.get("samplers", [])
-        for ch in anim.get("channels", []):
-            target = ch.get("target", {})
-            node_index, path = target.get("node"), target.get("path")
+        channels = get_list(doc, anim, "channels", f"animations[{clip_index}]", [])
+        for c, ch in enumerate(channels):
+            where = f"animations[{clip_index}].channels[{c}]"
+            if not isinstance(ch, dict):
+                raise doc.fail(f"{where} must be an object")
+            target = get_dict(doc, ch, "target", where, {})
+            node_index = get_int(doc, target, "node", f"{where}.target", None)
+            path = get_str(doc, target, "path", f"{where}.target", None)
             if node_index is None or path not in ("translation", "rotation", "scale", "weights"):
                 continue  # KHR_animation_pointer and unknown paths are not node TRS
-            if not isinstance(node_index, int) or not 0 <= node_index < len(nodes):
-                raise InputError(doc.path, f"animation channel targets missing node {node_index}")
-            sampler_index = ch.get("sampler")
-            if not isinstance(sampler_index, int) or not 0 <= sampler_index < len(samplers):
-                raise InputError(doc.path, f"animation channel refers to missing sampler {sampler_index}")
-            sampler = samplers[sampler_index]
-            key_times = read_accessor(doc, sampler["input"])[:, 0]
-            values = read_accessor(doc, sampler["output"])
-            interpolation = sampler.get("interpolation", "LINEAR")
-            if interpolation not in ("STEP", "LINEAR", "CUBICSPLINE"):
-                raise InputError(doc.path, f"unknown interpolation {interpolation!r}")
-            per_key = 3 if interpolation == "CUBICSPLINE" else 1
-            if len(key_times) == 0 or not np.isfinite(key_times).all() or np.any(np.diff(key_times) < 0):
-                raise InputError(doc.path, f"sampler {sampler_index} has empty, non-finite or decreasing key times")
+            if node_index >= len(nodes):
+                raise doc.fail(f"{where} targets node {node_index}, which does not exist ({len(nodes)} nodes)")
+            if node_index not in parent:
+                continue  # a node outside the default scene moves nothing that is drawn
+            sampler = _read_sampler(doc, anim, clip_index, ch.get("sampler"))
+            per_key = 3 if sampler.interpolation == "CUBICSPLINE" else 1
+            values = sampler.values
             if path == "weights":
                 if node_index not in weights:
-                    raise InputError(doc.path, f"weights animation on node {node_index}, which has no morph targets")
+                    raise doc.fail(f"{where} animates morph weights of node {node_index}, which has no morph targets")
                 n_targets = weights[node_index].shape[1]
-                values = values.reshape(-1, n_targets) if n_targets else values.reshape(len(key_times) * per_key, 0)
-            if values.shape[0] != len(key_times) * per_key:
-                raise InputError(
-                    doc.path,
-                    f"sampler {sampler_index}: {values.shape[0]} outputs for {len(key_times)} keys ({interpolation})",
+                if values.size != len(sampler.key_times) * per_key * n_targets:
+                    raise doc.fail(
+                        f"{where}: {values.size} weights for {len(sampler.key_times)} keys x {n_targets} targets"
+                    )
+                values = values.reshape(len(sampler.key_times) * per_key, n_targets)
+            elif values.shape[1] != PATH_WIDTH[path]:
+                raise doc.fail(f"{where}: {path} needs {PATH_WIDTH[path]} components per key, got {values.shape[1]}")
+            if values.shape[0] != len(sampler.key_times) * per_key:
+                raise doc.fail(
+                    f"{where}: {values.shape[0]} outputs for {len(sampler.key_times)} keys ({sampler.interpolation})"
                 )
-            sampled = sample_sampler(key_times, values, interpolation, times, path == "rotation")
+            sampled = sample_sampler(sampler.key_times, values, sampler.interpolation, times, path == "rotation")
             if path == "translation":
                 translation[:, node_index] = sampled
             elif path == "rotation":
@@ -428,22 +341,28 @@ def _evaluate_scene(doc: GltfDocument, times: np.ndarray, clip_index: int | None
         if i not in animated:  # glTF forbids animating a node defined by a matrix
             local[:, i] = m
     world = np.empty_like(local)
-    for node in order:
+    for node in order:  # one step per node, vectorised over frames
         p = parent[node]
         world[:, node] = local[:, node] if p < 0 else world[:, p] @ local[:, node]
-    if not np.isfinite(world[:, order]).all():
-        raise InputError(doc.path, "node transforms are not finite")
+    with np.errstate(all="ignore"):
+        finite = bool((np.abs(world[:, order]) <= 1e30).all())
+    if not finite:
+        raise doc.fail("node transforms are not finite (NaN, infinite or absurd translations, rotations or scales)")
     return _SceneEvaluation(order, parent, world, weights)
 
 
 def _triangles(doc: GltfDocument, primitive: dict, n_vertices: int) -> np.ndarray:
-    mode = primitive.get("mode", TRIANGLES)
+    """(F, 3) int64 triangles of a primitive (strips and fans unrolled; points and lines give none)."""
+    mode = get_int(doc, primitive, "mode", "a primitive", TRIANGLES)
     if "indices" in primitive:
-        idx = read_accessor(doc, primitive["indices"])[:, 0].astype(np.int64)
+        idx = read_accessor(doc, primitive["indices"])
+        if idx.shape[1] != 1 or idx.dtype.kind not in "iu":
+            raise doc.fail(f"primitive indices (accessors[{primitive['indices']}]) must be SCALAR integers")
+        idx = idx[:, 0].astype(np.int64)
     else:
         idx = np.arange(n_vertices, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= n_vertices):
-        raise InputError(doc.path, f"primitive index {int(idx.max())} out of range ({n_vertices} vertices)")
+        raise doc.fail(f"primitive index {int(idx.max())} out of range ({n_vertices} vertices)")
     if mode == TRIANGLES:
         return idx[: len(idx) // 3 * 3].reshape(-1, 3)
     if mode == TRIANGLE_STRIP and len(idx) >= 3:
@@ -455,7 +374,7 @@ def _triangles(doc: GltfDocument, primitive: dict, n_vertices: int) -> np.ndarra
     if mode == TRIANGLE_FAN and len(idx) >= 3:
         k = np.arange(1, len(idx) - 1)
         return np.stack([np.full_like(k, idx[0]), idx[k], idx[k + 1]], axis=1)
-    return np.zeros((0, 3), dtype=np.int64)  # points and lines carry no faces
+    return np.zeros((0, 3), dtype=np.int64)
 
 
 @dataclass
@@ -465,35 +384,57 @@ class _Primitive:
     faces: np.ndarray  # (F, 3) local indices
     skin: int | None
     joints: np.ndarray | None  # (n, K) joint slots of the skin
-    weights: np.ndarray | None  # (n, K)
+    weights: np.ndarray | None  # (n, K) normalised: rows sum to 1
+
+
+def normalize_skin_weights(joints: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Skin weights scaled to sum to 1 per vertex, as three.js and Blender do on import.
+
+    Parameters
+    ----------
+    joints : (n, K) joint slots (only their shape is used)
+    weights : (n, K) raw weights; negative ones count as 0
+
+    Returns
+    -------
+    (n, K) float64 weights whose rows sum to 1; a row without weight gets 1 in its first slot
+    (three.js ``normalizeSkinWeights``)
+    """
+    w = np.maximum(np.asarray(weights, dtype=np.float64), 0.0)
+    total = w.sum(axis=1)
+    out = w / np.where(total > 0, total, 1.0)[:, None]
+    out[total <= 0, 0] = 1.0
+    return out.reshape(joints.shape)
 
 
 def _read_primitives(doc: GltfDocument, scene: _SceneEvaluation) -> list[_Primitive]:
-    nodes = doc.items("nodes")
     out = []
     n_frames = scene.world.shape[0]
     for node_index in scene.order:
-        node = nodes[node_index]
-        if "mesh" not in node:
+        mesh = _mesh_of(doc, node_index)
+        if mesh is None:
             continue
-        mesh = doc.item("meshes", node["mesh"])
-        for prim in mesh.get("primitives", []):
-            attrs = prim.get("attributes", {})
+        node, where = doc.item("nodes", node_index), f"nodes[{node_index}]"
+        skin = get_int(doc, node, "skin", where, None)
+        for p, prim in enumerate(_primitives(doc, mesh, where)):
+            pwhere = f"the mesh of {where}, primitives[{p}]"
+            attrs = get_dict(doc, prim, "attributes", pwhere, {})
             if "POSITION" not in attrs:
                 continue
             base = read_accessor(doc, attrs["POSITION"])
+            if base.shape[1] != 3 or base.dtype.kind != "f":
+                raise doc.fail(f"{pwhere}: POSITION must be float VEC3, got {base.shape[1]} components")
             n = base.shape[0]
-            guard_allocation(str(doc.path), n_frames * n, 3 * 8, "vertex x frame")
             positions = np.broadcast_to(base, (n_frames, n, 3)).copy()
-            targets = prim.get("targets", [])
             morph = scene.weights.get(node_index)
-            for k, target in enumerate(targets):
+            for k, target in enumerate(get_list(doc, prim, "targets", pwhere, [])):
+                if not isinstance(target, dict):
+                    raise doc.fail(f"{pwhere}.targets[{k}] must be an object")
                 if "POSITION" in target and morph is not None and k < morph.shape[1] and np.any(morph[:, k]):
                     delta = read_accessor(doc, target["POSITION"])
                     if delta.shape != base.shape:
-                        raise InputError(doc.path, f"morph target {k} has {delta.shape[0]} positions, mesh has {n}")
+                        raise doc.fail(f"{pwhere}: morph target {k} has {delta.shape[0]} positions, mesh has {n}")
                     positions += morph[:, k, None, None] * delta[None]
-            skin = node.get("skin")
             joints = weights = None
             if skin is not None:
                 slots, ws = [], []
@@ -501,13 +442,17 @@ def _read_primitives(doc: GltfDocument, scene: _SceneEvaluation) -> list[_Primit
                     j_key, w_key = f"JOINTS_{set_index}", f"WEIGHTS_{set_index}"
                     if j_key not in attrs or w_key not in attrs:
                         break
-                    slots.append(read_accessor(doc, attrs[j_key]).astype(np.int64))
+                    slot = read_accessor(doc, attrs[j_key])
+                    if slot.dtype.kind not in "iu":
+                        raise doc.fail(f"{pwhere}: {j_key} must hold unsigned integers")
+                    slots.append(slot.astype(np.int64))
                     ws.append(read_accessor(doc, attrs[w_key]))
                 if not slots:
-                    raise InputError(doc.path, f"node {node_index} has a skin but its mesh has no JOINTS_0/WEIGHTS_0")
-                joints, weights = np.concatenate(slots, axis=1), np.concatenate(ws, axis=1)
-                if joints.shape[0] != n or weights.shape != joints.shape:
-                    raise InputError(doc.path, f"skin attributes of node {node_index} do not match its {n} positions")
+                    raise doc.fail(f"{where} has a skin but its mesh has no JOINTS_0/WEIGHTS_0")
+                joints, raw = np.concatenate(slots, axis=1), np.concatenate(ws, axis=1)
+                if joints.shape[0] != n or raw.shape != joints.shape:
+                    raise doc.fail(f"{pwhere}: skin attributes do not match its {n} positions")
+                weights = normalize_skin_weights(joints, raw)
             out.append(_Primitive(node_index, positions, _triangles(doc, prim, n), skin, joints, weights))
     return out
 
@@ -515,16 +460,20 @@ def _read_primitives(doc: GltfDocument, scene: _SceneEvaluation) -> list[_Primit
 def _skin_matrices(doc: GltfDocument, skin_index: int, world: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
     """Joint nodes, (J, 4, 4) inverse bind matrices and (T, J, 4, 4) joint matrices of a skin."""
     skin = doc.item("skins", skin_index)
-    joint_nodes = skin.get("joints", [])
+    where = f"skins[{skin_index}]"
+    joint_nodes = get_indices(doc, skin, "joints", where)
     n_nodes = world.shape[1]
-    if not joint_nodes or any(not isinstance(j, int) or not 0 <= j < n_nodes for j in joint_nodes):
-        raise InputError(doc.path, f"skins[{skin_index}] lists no joints or a missing node")
+    if not joint_nodes or max(joint_nodes) >= n_nodes:
+        raise doc.fail(f"{where} lists no joints or a node that does not exist")
     if "inverseBindMatrices" in skin:
-        ibm = read_accessor(doc, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
-        if ibm.shape[0] != len(joint_nodes):
-            raise InputError(
-                doc.path, f"skins[{skin_index}] has {ibm.shape[0]} inverse bind matrices for {len(joint_nodes)} joints"
+        ibm = read_accessor(doc, skin["inverseBindMatrices"])
+        if ibm.shape != (len(joint_nodes), 16):
+            raise doc.fail(
+                f"{where}: {ibm.shape[0]} inverse bind matrices of {ibm.shape[1]} values for {len(joint_nodes)} joints"
             )
+        ibm = ibm.reshape(-1, 4, 4).transpose(0, 2, 1)
+        if np.any(np.abs(np.linalg.det(ibm[:, :3, :3])) < 1e-30):
+            raise doc.fail(f"{where} has a singular inverse bind matrix")
     else:
         ibm = np.broadcast_to(np.eye(4), (len(joint_nodes), 4, 4)).copy()
     return joint_nodes, ibm, world[:, joint_nodes] @ ibm
@@ -538,29 +487,38 @@ def read_gltf(
     Parameters
     ----------
     path : ``.glb`` or ``.gltf``
-    spec : clip (name or index; default the first), fps and frame count
+    spec : clip (name or index; default the first), fps, frames per window and window
     require_animation : if False, a file without animations gives its rest pose as one frame
 
     Returns
     -------
-    ReadResult with the world-space vertices (T, N, 3) and, when every mesh is skinned, the file's
-    rig (bind pose, inverse bind matrices, JOINTS/WEIGHTS) and its joints' motion.
+    ReadResult with the world-space vertices (T, N, 3), ``frames_available`` (the clip's frames at
+    ``spec.fps``) and, when the file has a skin, the file's rig (every skin merged, rigid parts for
+    the other meshes; weights normalised) and its joints' motion.
+
+    Raises
+    ------
+    InputError
+        For every problem with the file, naming it and the element at fault.
     """
     doc = load_gltf_document(path)
-    clips = list_clips(doc)
-    if clips:
-        clip_index: int | None = _select_clip(doc, spec.clip)
-        anim = doc.item("animations", clip_index)
-        ends = [read_accessor(doc, s["input"])[:, 0].max(initial=0.0) for s in anim.get("samplers", []) if "input" in s]
-        times = sample_times(0.0, float(max(ends, default=0.0)), spec)
+    names = animation_names(doc)
+    order, _ = _scene_order(doc)
+    bytes_per_frame = (
+        len(doc.items("nodes")) * BYTES_PER_NODE_FRAME + _vertex_count(doc, order) * BYTES_PER_VERTEX_FRAME
+    )
+    if names:
+        clip_index: int | None = _select_clip(doc, names, spec.clip)
+        end = clip_ranges(doc)[clip_index][1]
+        times, available = sample_window(str(doc.path), 0.0, end, spec, bytes_per_frame)
     elif require_animation:
-        raise InputError(doc.path, "no animation in the file")
+        raise doc.fail("no animation in the file")
     else:
-        clip_index, times = None, np.zeros(1)
+        clip_index, times, available = None, np.zeros(1), 1
     scene = _evaluate_scene(doc, times, clip_index)
     prims = _read_primitives(doc, scene)
     if not prims:
-        raise InputError(doc.path, "no mesh with POSITION in the default scene")
+        raise doc.fail("no mesh with POSITION in the default scene")
     skin_cache: dict[int, tuple[list[int], np.ndarray, np.ndarray]] = {}
     world_vertices, faces, base = [], [], 0
     for prim in prims:
@@ -569,20 +527,18 @@ def read_gltf(
                 skin_cache[prim.skin] = _skin_matrices(doc, prim.skin, scene.world)
             joint_nodes, _, joint_mats = skin_cache[prim.skin]
             if prim.joints.size and prim.joints.max() >= len(joint_nodes):
-                raise InputError(
-                    doc.path,
-                    f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]",
+                raise doc.fail(
+                    f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]"
                 )
             # The skinned mesh node's own transform is ignored (glTF 2.0, "Skins").
             world_vertices.append(linear_blend_skinning(prim.positions, joint_mats, prim.joints, prim.weights))
         else:
-            m = scene.world[:, prim.node].astype(np.float32)
-            world_vertices.append(
-                np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions.astype(np.float32)) + m[:, None, :3, 3]
-            )
+            m = scene.world[:, prim.node]
+            world_vertices.append(np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions) + m[:, None, :3, 3])
         faces.append(prim.faces + base)
         base += prim.positions.shape[1]
-    sequence = MeshSequence(np.concatenate(world_vertices, axis=1), np.concatenate(faces, axis=0), times)
+    with np.errstate(over="ignore", invalid="ignore"):
+        sequence = MeshSequence(np.concatenate(world_vertices, axis=1), np.concatenate(faces, axis=0), times)
     sequence.check(doc.path)
     rig, motion = _file_rig(doc, scene, prims, skin_cache, spec.fps)
     return ReadResult(
@@ -592,51 +548,123 @@ def read_gltf(
         fps=spec.fps,
         rig=rig,
         motion=motion,
-        clip=clips[clip_index] if clip_index is not None else None,
+        clip=names[clip_index] if clip_index is not None else None,
+        frames_available=available,
     )
+
+
+def _constant(m: np.ndarray) -> bool:
+    """Whether (T, 4, 4) transforms are the same in every frame (to float32 precision of the file)."""
+    scale = max(1.0, float(np.abs(m[0, :3, 3]).max()))
+    return bool(np.allclose(m, m[:1], rtol=1e-6, atol=1e-6 * scale))
 
 
 def _file_rig(
     doc: GltfDocument, scene: _SceneEvaluation, prims: list[_Primitive], skins: dict, fps: float
 ) -> tuple[Rig | None, SkeletonMotion | None]:
-    """The union of the file's skins as one :class:`Rig`, when every primitive is skinned.
+    """Every skin of the file merged into one :class:`Rig`, with the unskinned meshes as rigid parts.
 
-    A joint shared by several skins must have the same inverse bind matrix in each (otherwise one
-    bind pose per joint cannot express the file, and no rig is returned).
+    Joints are keyed by node; a node that two skins bind with different inverse bind matrices
+    becomes one joint per bind (same motion). An unskinned mesh gets weight 1 on the nearest joint
+    above it when it moves rigidly with that joint, else on the shared identity ``__static__`` joint
+    when it never moves, else on a joint of its own. A joint's constant scale is folded into its
+    bind matrix, so the rig's LBS with the (rigid) motion reproduces the sequence.
     """
-    if not skins or any(p.skin is None for p in prims):
+    if not skins:
         return None, None
-    ibm_of: dict[int, np.ndarray] = {}
-    for joint_nodes, ibm, _ in skins.values():
+    bind_of: dict[tuple[int, int], np.ndarray] = {}  # (node, variant) -> joint-to-world at bind
+    slot_keys: dict[int, list[tuple[int, int]]] = {}  # skin -> joint key per slot
+    for skin_index, (joint_nodes, ibm, _) in skins.items():
+        keys = []
         for node, m in zip(joint_nodes, ibm):
-            if node in ibm_of and not np.allclose(ibm_of[node], m, atol=1e-6):
-                return None, None
-            ibm_of.setdefault(node, m)
+            bind = np.linalg.inv(m)
+            variant = 0
+            while (node, variant) in bind_of and not np.allclose(bind_of[node, variant], bind, atol=1e-6):
+                variant += 1
+            bind_of.setdefault((node, variant), bind)
+            keys.append((node, variant))
+        slot_keys[skin_index] = keys
     rank = {node: i for i, node in enumerate(scene.order)}
-    if any(node not in rank for node in ibm_of):
-        return None, None  # a joint outside the default scene
-    joint_nodes = sorted(ibm_of, key=rank.__getitem__)  # parents before children
-    slot = {node: i for i, node in enumerate(joint_nodes)}
-    parents = []
-    for node in joint_nodes:
-        p = scene.parent[node]
-        while p >= 0 and p not in slot:
-            p = scene.parent[p]
-        parents.append(slot[p] if p >= 0 else -1)
-    nodes = doc.items("nodes")
-    names = [nodes[n].get("name") or f"node_{n}" for n in joint_nodes]
-    bind = np.linalg.inv(np.stack([ibm_of[n] for n in joint_nodes]))
-    rest, idx, w = [], [], []
-    width = max(p.joints.shape[1] for p in prims)
+    if any(node not in rank for node, _ in bind_of):
+        return None, None  # a joint outside the default scene: no tree to put it in
+    joint_nodes_set = {node for node, _ in bind_of}
+    world = scene.world
+    n_frames = world.shape[0]
+
+    def joint_above(node: int) -> int:
+        while node >= 0 and node not in joint_nodes_set:
+            node = scene.parent[node]
+        return node
+
+    rest, idx_rows, w_rows = [], [], []
+    static = (-1, 0)
+    width = max((p.joints.shape[1] for p in prims if p.skin is not None), default=1)
     for prim in prims:
-        skin_nodes = skins[prim.skin][0]
-        remap = np.array([slot[n] for n in skin_nodes])
-        pad = width - prim.joints.shape[1]
-        idx.append(np.pad(remap[prim.joints], ((0, 0), (0, pad))))
-        w.append(np.pad(prim.weights, ((0, 0), (0, pad))))
-        rest.append(prim.positions[0])
-    rig = Rig(names, parents, bind, np.concatenate(rest), np.concatenate(idx), np.concatenate(w), method="source")
-    motion = motion_from_world(names, np.array(parents), scene.world[:, joint_nodes], fps)
+        n = prim.positions.shape[1]
+        if prim.skin is not None:
+            keys = slot_keys[prim.skin]
+            idx_rows.append(np.array(keys, dtype=np.int64)[prim.joints])  # (n, K, 2)
+            w_rows.append(prim.weights)
+            rest.append(prim.positions[0])
+            continue
+        above = joint_above(prim.node)
+        node_world = world[:, prim.node]
+        if above >= 0 and _constant(rel := np.linalg.solve(world[:, above], node_world)):
+            key, bind = (above, 0), bind_of[above, 0] @ rel[0]
+        elif _constant(node_world):
+            key, bind = static, node_world[0]
+            bind_of.setdefault(static, np.eye(4))
+        else:
+            key = (prim.node, 0)
+            bind = bind_of[above, 0] @ rel[0] if above >= 0 else node_world[0]
+            bind_of.setdefault(key, bind)
+            joint_nodes_set.add(prim.node)
+        homo = np.concatenate([prim.positions[0], np.ones((n, 1))], axis=1)
+        rest.append(homo @ bind[:3].T)
+        idx_rows.append(np.broadcast_to(np.array(key, dtype=np.int64), (n, 1, 2)))
+        w_rows.append(np.ones((n, 1)))
+
+    keys = sorted(bind_of, key=lambda k: (rank.get(k[0], len(rank)), k[1]))  # parents first; static last
+    index = {k: i for i, k in enumerate(keys)}
+    parents = []
+    for node, _ in keys:
+        p = scene.parent.get(node, -1) if node >= 0 else -1
+        while p >= 0 and (p, 0) not in index:
+            p = scene.parent[p]
+        parents.append(index[p, 0] if p >= 0 else -1)
+    nodes = doc.items("nodes")
+    names = []
+    for node, variant in keys:
+        base = STATIC_JOINT if node < 0 else get_str(doc, nodes[node], "name", f"nodes[{node}]", "") or f"node_{node}"
+        names.append(base if variant == 0 else f"{base}#{variant}")
+    # one lookup table over the keys: (node, variant) -> joint index, vectorised over every influence
+    lut_nodes = np.array([k[0] for k in keys]) + 1
+    lut = np.full((lut_nodes.max() + 1, 1 + max(k[1] for k in keys)), -1, dtype=np.int64)
+    lut[lut_nodes, [k[1] for k in keys]] = np.arange(len(keys))
+    n_total = sum(len(r) for r in rest)
+    weight_indices = np.zeros((n_total, width), dtype=np.int64)
+    weights = np.zeros((n_total, width))
+    row = 0
+    for key_rows, w in zip(idx_rows, w_rows):
+        n, k = w.shape
+        weight_indices[row : row + n, :k] = lut[key_rows[..., 0] + 1, key_rows[..., 1]]
+        weights[row : row + n, :k] = w
+        row += n
+    world_full = np.stack(
+        [np.broadcast_to(np.eye(4), (n_frames, 4, 4)) if node < 0 else world[:, node] for node, _ in keys], axis=1
+    )
+    rigid = compose_trs(world_full[..., :3, 3], nearest_rotation(world_full[..., :3, :3]))
+    residual = np.linalg.solve(rigid, world_full)  # per-joint scale (and shear) left after the rotation
+    spread = np.abs(residual - residual[:1]).max(axis=(0, 2, 3))
+    steady = spread <= 1e-4 * np.abs(residual[0]).max(axis=(1, 2))
+    bind_matrices = np.stack([bind_of[k] for k in keys]) @ np.linalg.inv(residual[0])
+    extra = {}
+    if not steady.all():
+        extra["animated_scale_joints"] = ",".join(names[j] for j in np.flatnonzero(~steady)[:20])
+    rig = Rig(
+        names, parents, bind_matrices, np.concatenate(rest), weight_indices, weights, method="source", extra=extra
+    )
+    motion = motion_from_world(names, np.array(parents), world_full, fps)
     return rig, motion
 
 

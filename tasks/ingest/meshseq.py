@@ -31,9 +31,10 @@ import numpy as np
 
 from ...data_schemas.errors import InputError
 from ...data_schemas.sequence import MeshSequence
-from .base import ReadResult, SampleSpec, guard_allocation
+from .base import MAX_ABS_VALUE, MAX_CLIP_SECONDS, ReadResult, SampleSpec, check_fps, guard_allocation, window_range
+from .resources import read_regular_file, regular_file_size, resolve_reference
 
-READER_VERSION = 1
+READER_VERSION = 2  # 2: windows, absurd values and PC2 timings refused, confined rest meshes
 MESH_SUFFIXES = (".obj", ".ply")
 
 PC2_MAGIC = b"POINTCACHE2\0"
@@ -53,15 +54,13 @@ _CORNER_TAIL = re.compile(rb"/[^ \t\r\n]*")
 # shared helpers
 
 
-def _frame_count(available: int, spec: SampleSpec) -> int:
-    """How many of ``available`` frames to read: ``spec.frames`` caps the count, ``None`` takes all."""
-    if not (math.isfinite(spec.fps) and spec.fps > 0):
-        raise ValueError(f"fps must be positive, got {spec.fps}")
-    if spec.frames is None:
-        return available
-    if spec.frames <= 0:
-        raise ValueError(f"frames must be positive, got {spec.frames}")
-    return min(available, int(spec.frames))
+def _window(source: str | os.PathLike[str], available: int, spec: SampleSpec) -> tuple[int, int]:
+    """(first frame, frame count) of ``spec``'s window of ``available`` stored frames."""
+    try:
+        check_fps(spec.fps)
+        return window_range(available, spec)
+    except ValueError as exc:
+        raise InputError(source, str(exc)) from exc
 
 
 def _check_faces(source: str | os.PathLike[str], faces: np.ndarray, num_vertices: int) -> np.ndarray:
@@ -84,18 +83,28 @@ def _check_finite(source: str | os.PathLike[str], vertices: np.ndarray, frame: i
     ----------
     vertices : (N, 3) array of one frame
     """
-    finite = np.isfinite(vertices).all(axis=1)
+    finite = (np.abs(vertices) <= MAX_ABS_VALUE).all(axis=1)
     if not finite.all():
-        raise InputError(source, f"non-finite vertex position (frame {frame}, vertex {int(np.argmin(finite))})")
+        raise InputError(
+            source, f"non-finite or absurd vertex position (frame {frame}, vertex {int(np.argmin(finite))})"
+        )
 
 
 def _finish(
-    source: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray, times: np.ndarray, reader: str, fps: float
+    source: str | os.PathLike[str],
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    times: np.ndarray,
+    reader: str,
+    fps: float,
+    available: int,
 ) -> ReadResult:
     """Build the :class:`MeshSequence`, validate it against ``source`` and wrap it in a result."""
     sequence = MeshSequence(vertices, faces, times)
     sequence.check(source)
-    return ReadResult(sequence=sequence, reader=reader, reader_version=READER_VERSION, fps=float(fps))
+    return ReadResult(
+        sequence=sequence, reader=reader, reader_version=READER_VERSION, fps=float(fps), frames_available=available
+    )
 
 
 def _fan_triangulate(corners: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -148,7 +157,7 @@ def _numbers(path: Path, text: bytes, dtype: type, expected: int, what: str) -> 
             warnings.simplefilter("ignore", DeprecationWarning)
             values = np.fromstring(text, dtype=dtype, sep=" ") if expected else np.zeros(0, dtype)
     except ValueError as exc:
-        raise InputError(path, f"bad {what} ({exc})") from exc
+        raise InputError(path, f"bad {what}: a value does not parse as a number") from exc
     if values.shape[0] != expected:
         raise InputError(path, f"bad {what}: {values.shape[0]} of {expected} values parse as numbers")
     return values
@@ -167,10 +176,7 @@ def _parse_obj(path: Path, want_faces: bool) -> tuple[np.ndarray, np.ndarray]:
     vertices : (N, 3) float64
     faces : (F, 3) int64, empty when ``want_faces`` is false or the file has none
     """
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror or exc})") from exc
+    data = read_regular_file(path)
     if b"\0" in data:
         raise InputError(path, "binary data, not OBJ text")
     rows = _V_LINE.findall(data)
@@ -222,18 +228,22 @@ def _parse_ply(path: Path, want_faces: bool) -> tuple[np.ndarray, np.ndarray]:
     vertices : (N, 3) float64
     faces : (F, 3) int64
     """
+    import io
+
     import trimesh
 
+    data = read_regular_file(path)
     try:
-        loaded = trimesh.load(path, file_type="ply", process=False, maintain_order=True)
-    except Exception as exc:
-        raise InputError(path, f"not a readable PLY ({type(exc).__name__}: {exc})") from exc
+        loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False, maintain_order=True)
+    except Exception as exc:  # trimesh raises anything from its parsers; the file is what is wrong
+        raise InputError(path, "not a readable PLY (damaged header or data)") from exc
     vertices = getattr(loaded, "vertices", None)
     if vertices is None:
         raise InputError(path, f"PLY did not load as one mesh (got {type(loaded).__name__})")
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if vertices.shape[0] == 0:
         raise InputError(path, "no vertices in PLY")
+    _check_finite(path, vertices, 0)
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
     return vertices, (faces if want_faces else np.zeros((0, 3), dtype=np.int64))
 
@@ -277,6 +287,30 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
     ReadResult, reader ``meshseq``: vertices (T, N, 3), faces (F, 3), times (T,)
     """
     folder = Path(folder)
+    all_files = frame_files(folder)
+    first_frame, count = _window(folder, len(all_files), spec)
+    files = all_files[first_frame : first_frame + count]
+
+    first, faces = read_mesh_frame(files[0], want_faces=True)
+    count = first.shape[0]
+    guard_allocation(str(folder), len(files) * count, 12, "frame vertex")
+    vertices = np.empty((len(files), count, 3), dtype=np.float32)
+    for k, file in enumerate(files):  # one iteration per frame file; parsing inside is vectorised
+        frame = first if k == 0 else read_mesh_frame(file, want_faces=False)[0]
+        if frame.shape[0] != count:
+            raise InputError(file, f"{frame.shape[0]} vertices, but the first frame {files[0].name} has {count}")
+        vertices[k] = frame
+        _check_finite(file, vertices[k], k)
+    times = (first_frame + np.arange(len(files), dtype=np.float64)) / spec.fps
+    return _finish(folder, vertices, faces, times, "meshseq", spec.fps, len(all_files))
+
+
+def frame_files(folder: str | os.PathLike[str]) -> list[Path]:
+    """The ``.obj``/``.ply`` frames of a frame folder in natural name order (hidden files skipped).
+
+    Raises :class:`InputError` for a missing folder, one without frames, or one mixing both formats.
+    """
+    folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "not a folder")
     files = [
@@ -289,20 +323,7 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
         # a stray rest mesh or export in the other format would silently become a frame
         raise InputError(folder, f"folder mixes {' and '.join(sorted(kinds))} files; keep one format per sequence")
     files.sort(key=lambda p: (natural_key(p.name), p.name))
-    files = files[: _frame_count(len(files), spec)]
-
-    first, faces = read_mesh_frame(files[0], want_faces=True)
-    count = first.shape[0]
-    guard_allocation(str(folder), len(files) * count, 12, "frame vertex")
-    vertices = np.empty((len(files), count, 3), dtype=np.float32)
-    for k, file in enumerate(files):  # one iteration per frame file; parsing inside is vectorised
-        frame = first if k == 0 else read_mesh_frame(file, want_faces=False)[0]
-        if frame.shape[0] != count:
-            raise InputError(file, f"{frame.shape[0]} vertices, but the first frame {files[0].name} has {count}")
-        vertices[k] = frame
-        _check_finite(file, vertices[k], k)
-    times = np.arange(len(files), dtype=np.float64) / spec.fps
-    return _finish(folder, vertices, faces, times, "meshseq", spec.fps)
+    return files
 
 
 def read_pc2_header(path: str | os.PathLike[str]) -> tuple[int, int, float, float]:
@@ -313,12 +334,12 @@ def read_pc2_header(path: str | os.PathLike[str]) -> tuple[int, int, float, floa
     num_points, num_samples, start_frame, sample_rate (frames between samples)
     """
     path = Path(path)
+    size = regular_file_size(path)
     try:
-        size = path.stat().st_size
         with path.open("rb") as fh:
             head = fh.read(PC2_HEADER.size)
     except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror or exc})") from exc
+        raise InputError(path, f"cannot read ({exc.strerror or exc.__class__.__name__})") from exc
     if len(head) < PC2_HEADER.size:
         raise InputError(path, f"{size} bytes, too short for the {PC2_HEADER.size}-byte PC2 header")
     magic, version, num_points, start, rate, num_samples = PC2_HEADER.unpack(head)
@@ -342,15 +363,19 @@ def read_pc2_header(path: str | os.PathLike[str]) -> tuple[int, int, float, floa
         raise InputError(
             path, f"{size - expected} bytes after the {num_points} x {num_samples} samples the header declares"
         )
+    # PC2 counts frames: at any plausible rate (up to 1000 fps) the clip must lie within the bound
+    last = start + (num_samples - 1) * rate
+    if abs(start) > MAX_CLIP_SECONDS * 1000 or abs(last) > MAX_CLIP_SECONDS * 1000:
+        raise InputError(path, f"absurd PC2 timing: start frame {start:g}, sample rate {rate:g}, {num_samples} samples")
     return num_points, num_samples, float(start), float(rate)
 
 
 def _find_rest_mesh(path: Path) -> Path | None:
-    """A mesh named like the cache next to it (``box.pc2`` -> ``box.obj`` / ``box.ply``)."""
+    """A mesh named like the cache next to it (``box.pc2`` -> ``box.obj`` / ``box.ply``), confined to its folder."""
     for suffix in (".obj", ".ply", ".OBJ", ".PLY"):
         candidate = path.with_suffix(suffix)
-        if candidate.is_file():
-            return candidate
+        if candidate.exists() or candidate.is_symlink():
+            return resolve_reference(path, candidate.name, "rest mesh")
     return None
 
 
@@ -371,13 +396,19 @@ def read_pc2(
     """
     path = Path(path)
     num_points, num_samples, start, rate = read_pc2_header(path)
-    count = _frame_count(num_samples, spec)
+    first, count = _window(path, num_samples, spec)
     guard_allocation(str(path), count * num_points, 12, "point sample")
     try:
-        raw = np.fromfile(path, dtype="<f4", count=count * num_points * 3, offset=PC2_HEADER.size)
+        raw = np.fromfile(
+            path, dtype="<f4", count=count * num_points * 3, offset=PC2_HEADER.size + first * num_points * 12
+        )
     except OSError as exc:
-        raise InputError(path, f"cannot read samples ({exc})") from exc
+        raise InputError(path, f"cannot read samples ({exc.strerror or exc.__class__.__name__})") from exc
+    if raw.size != count * num_points * 3:
+        raise InputError(path, "the samples end early (the file changed while it was read)")
     vertices = raw.reshape(count, num_points, 3).astype(np.float32)
+    for k in np.flatnonzero(~(np.abs(vertices) <= MAX_ABS_VALUE).all(axis=(1, 2)))[:1]:
+        _check_finite(path, vertices[k], first + int(k))
 
     rest = Path(rest_mesh) if rest_mesh is not None else _find_rest_mesh(path)
     faces = np.zeros((0, 3), dtype=np.int64)
@@ -387,8 +418,8 @@ def read_pc2(
             raise InputError(
                 rest, f"rest mesh has {rest_vertices.shape[0]} vertices, cache {path.name} has {num_points} points"
             )
-    times = (start + np.arange(count, dtype=np.float64) * rate) / spec.fps
-    return _finish(path, vertices, faces, times, "pc2", spec.fps / rate)
+    times = (start + (first + np.arange(count, dtype=np.float64)) * rate) / spec.fps
+    return _finish(path, vertices, faces, times, "pc2", spec.fps / rate, num_samples)
 
 
 def _npz_member_shape(archive: np.lib.npyio.NpzFile, key: str) -> tuple[int, ...] | None:
@@ -427,22 +458,16 @@ def read_array_file(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(
     suffix = path.suffix.lower()
     load_errors = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile)
     if suffix == ".npy":
-        try:
-            # memory-mapped: the shape is known, and checked, before any data is read
-            array = np.load(path, mmap_mode="r", allow_pickle=False)
-        except load_errors as exc:
-            raise InputError(path, f"not a readable .npy array ({exc})") from exc
-        if not isinstance(array, np.ndarray):
-            raise InputError(path, "not a single .npy array")
-        _vertex_array(path, array)
-        count = _frame_count(array.shape[0], spec)
+        array = _npy_map(path)
+        first, count = _window(path, array.shape[0], spec)
         guard_allocation(str(path), count * array.shape[1], 12, "frame vertex")
-        vertices = np.array(array[:count], dtype=np.float32)
-        times = np.arange(count, dtype=np.float64) / spec.fps
-        return _finish(path, vertices, np.zeros((0, 3)), times, "array", spec.fps)
+        vertices = np.array(array[first : first + count], dtype=np.float32)
+        times = (first + np.arange(count, dtype=np.float64)) / spec.fps
+        return _finish(path, vertices, np.zeros((0, 3)), times, "array", spec.fps, array.shape[0])
     if suffix != ".npz":
         raise InputError(path, f"unsupported array format '{path.suffix}' (expected .npz or .npy)")
 
+    regular_file_size(path)
     try:
         with np.load(path, allow_pickle=False) as archive:
             if "vertices" not in archive.files:
@@ -457,11 +482,13 @@ def read_array_file(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(
     except load_errors as exc:
         if isinstance(exc, InputError):
             raise
-        raise InputError(path, f"not a readable .npz archive ({exc})") from exc
+        raise InputError(path, "not a readable .npz archive (damaged, truncated or holding pickled objects)") from exc
 
     _vertex_array(path, vertices)
-    count = _frame_count(vertices.shape[0], spec)
-    vertices = np.asarray(vertices[:count], dtype=np.float32)
+    available = vertices.shape[0]
+    first, count = _window(path, available, spec)
+    with np.errstate(over="ignore", invalid="ignore"):
+        vertices = np.asarray(vertices[first : first + count], dtype=np.float32)
 
     if fps is not None:
         if fps.size != 1 or fps.dtype.kind not in "fiu" or not (np.isfinite(fps).all() and float(fps) > 0):
@@ -470,13 +497,13 @@ def read_array_file(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(
     if times is None:
         if fps is None:
             fps = spec.fps
-        times = np.arange(count, dtype=np.float64) / fps
+        times = (first + np.arange(count, dtype=np.float64)) / fps
     else:
-        if times.ndim != 1 or times.shape[0] < count or times.dtype.kind not in "fiu":
-            raise InputError(path, f"times must be ({vertices.shape[0]},) numbers, got {times.shape} {times.dtype}")
-        times = times[:count].astype(np.float64)
-        if not np.isfinite(times).all() or (np.diff(times) <= 0).any():
-            raise InputError(path, "times must be finite and strictly increasing")
+        if times.ndim != 1 or times.shape[0] < available or times.dtype.kind not in "fiu":
+            raise InputError(path, f"times must be ({available},) numbers, got {times.shape} {times.dtype}")
+        times = times[first : first + count].astype(np.float64)
+        if not (np.abs(times) <= MAX_CLIP_SECONDS).all() or (np.diff(times) <= 0).any():
+            raise InputError(path, f"times must be strictly increasing and within {MAX_CLIP_SECONDS:g} s")
     if fps is None:
         # the file gives times but no rate: report the rate its samples were taken at
         fps = 1.0 / float(np.median(np.diff(times))) if count > 1 else spec.fps
@@ -490,7 +517,40 @@ def read_array_file(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec(
         polygons = faces.shape[0]
         faces = _fan_triangulate(faces.astype(np.int64).ravel(), np.full(polygons, faces.shape[1], dtype=np.int64))
     faces = _check_faces(path, faces, vertices.shape[1])
-    return _finish(path, vertices, faces, times, "array", fps)
+    return _finish(path, vertices, faces, times, "array", fps, available)
+
+
+def _npy_map(path: Path) -> np.ndarray:
+    """A ``.npy`` (T, N, 3) array memory-mapped: its shape is known, and checked, before data is read."""
+    regular_file_size(path)
+    try:
+        array = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(path, "not a readable .npy array (damaged header, truncated or pickled)") from exc
+    if not isinstance(array, np.ndarray):
+        raise InputError(path, "not a single .npy array")
+    _vertex_array(path, array)
+    return array
+
+
+def array_frame_count(path: str | os.PathLike[str]) -> int:
+    """Frames (T) of a ``.npy`` or ``.npz`` vertex array, from its header (no data read)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npy":
+        return int(_npy_map(path).shape[0])
+    regular_file_size(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            if "vertices" not in archive.files:
+                raise InputError(path, f"no 'vertices' array (has {sorted(archive.files)})")
+            shape = _npz_member_shape(archive, "vertices")
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, "not a readable .npz archive (damaged or truncated)") from exc
+    if shape is None or len(shape) != 3 or shape[2] != 3:
+        raise InputError(path, f"vertices must be (T, N, 3), got {shape}")
+    return int(shape[0])
 
 
 def read_mesh_sequence(path: str | os.PathLike[str], spec: SampleSpec = SampleSpec()) -> ReadResult:

@@ -13,7 +13,7 @@ import pytest
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.models.transforms import linear_blend_skinning
 from skelgen4d.tasks.ingest.base import SampleSpec
-from skelgen4d.tasks.ingest.gltf import list_clips, load_gltf_document, read_accessor, read_gltf
+from skelgen4d.tasks.ingest.gltf import animation_names, load_gltf_document, read_accessor, read_gltf
 
 
 def rot_z(deg: float) -> np.ndarray:
@@ -141,7 +141,7 @@ def test_interpolation_rotation(shared_file):
     verts, local = _node_vertices(doc, result, 5)
     np.testing.assert_allclose(verts[31], local @ rot_z(-45).T + doc.json["nodes"][5]["translation"], atol=1e-5)
     # CUBICSPLINE with the file's tangents: Hermite at u = 1/2, then normalised.
-    anim = doc.json["animations"][list_clips(doc).index("CubicSpline Rotation")]
+    anim = doc.json["animations"][animation_names(doc).index("CubicSpline Rotation")]
     sampler = anim["samplers"][anim["channels"][0]["sampler"]]
     keys = read_accessor(doc, sampler["input"])[:, 0]
     out = read_accessor(doc, sampler["output"])

@@ -112,7 +112,7 @@ def test_pc2_real_header_times_and_faces(shared_file):
     path = shared_file(BOX_PC2)
     result = read_pc2(path, spec=ALL)
     seq = result.sequence
-    assert (result.reader, result.reader_version, result.fps) == ("pc2", 1, 30.0)
+    assert (result.reader, result.reader_version, result.fps) == ("pc2", 2, 30.0)
     assert seq.vertices.shape == (11, 770, 3) and seq.vertices.dtype == np.float32
     # start frame 40, one sample per frame
     np.testing.assert_allclose(seq.times, (40 + np.arange(11)) / 30.0)
@@ -161,7 +161,7 @@ def test_pc2_rest_mesh_faces_on_real_cache(shared_file, tmp_path):
     )
     result = read_pc2(shared_file(BOX_PC2), rest_mesh=rest, spec=ALL)
     np.testing.assert_array_equal(result.sequence.faces, order[obj_faces])
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="does not exist"):
         read_pc2(shared_file(BOX_PC2), rest_mesh=tmp_path / "missing.obj", spec=ALL)
 
 
@@ -182,7 +182,7 @@ def test_obj_folder_natural_order_and_fan_faces(tmp_path):
     (tmp_path / "notes.txt").write_text("not a frame")
     result = read_mesh_folder(tmp_path, ALL)
     seq = result.sequence
-    assert (result.reader, result.reader_version) == ("meshseq", 1)
+    assert (result.reader, result.reader_version) == ("meshseq", 2)
     # frame_2 before frame_10: lexical order would put frame_10 third
     np.testing.assert_allclose(seq.vertices, frames, atol=1e-6)
     np.testing.assert_array_equal(seq.faces, [[0, 1, 2], [0, 2, 3], [0, 3, 4], [3, 4, 5]])
@@ -239,7 +239,7 @@ def test_npz_and_npy_roundtrip(tmp_path):
     times = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
     np.savez(tmp_path / "a.npz", vertices=vertices, faces=np.array([[0, 1, 2, 3]]), times=times)
     result = read_mesh_sequence(tmp_path / "a.npz", ALL)
-    assert (result.reader, result.reader_version, result.fps) == ("array", 1, 2.0)
+    assert (result.reader, result.reader_version, result.fps) == ("array", 2, 2.0)
     np.testing.assert_array_equal(result.sequence.vertices, vertices)
     np.testing.assert_array_equal(result.sequence.faces, [[0, 1, 2], [0, 2, 3]])
     np.testing.assert_array_equal(result.sequence.times, times)
