@@ -97,6 +97,7 @@ def rig_geometric(vertices0: np.ndarray, faces: np.ndarray, config: RigConfig = 
     extra = {
         "work_vertices": str(len(work.vertices)),
         "work_faces": str(len(work.faces)),
+        "decimation": work.decimation,
         "voxel_size": f"{grid.size:.6g}",
         "seconds": f"{time.perf_counter() - start:.3f}",
     }

@@ -6,7 +6,11 @@ Everything here is geometry only (no skeleton): the riggers build on a cleaned *
 
 from __future__ import annotations
 
+import io
+import subprocess
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse
@@ -32,11 +36,13 @@ class WorkMesh:
     faces : (F, 3) int64, no degenerate or repeated triangles
     source_to_work : (N,) int64, a work vertex for every input vertex when the work mesh is only
         welded (exact correspondence); None after decimation (use :func:`transfer_weights`)
+    decimation : how the faces were reduced (:func:`decimate`; ``none``: only welded)
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     source_to_work: np.ndarray | None
+    decimation: str = "none"
 
 
 def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,48 +75,77 @@ def weld(vertices: np.ndarray, faces: np.ndarray, tolerance: float = 1e-7) -> tu
     return welded, f, index
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric edge-collapse decimation with pymeshlab (falls back to vertex clustering).
+MESHLAB_WORKER = Path(__file__).with_name("meshlab_worker.py")
 
-    Returns the decimated (M, 3) float64 vertices and (F, 3) int64 faces; the input unchanged when
-    it already has at most ``target_faces`` faces or when pymeshlab fails on it.
+
+def decimate(
+    vertices: np.ndarray, faces: np.ndarray, target_faces: int, timeout: float = 600.0
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """Quadric edge-collapse decimation with pymeshlab (falls back to vertex clustering), in a child process.
+
+    pymeshlab runs in ``python -I meshlab_worker.py`` (numpy arrays in and out as ``.npz`` on its
+    pipes), never in this process: it is not thread-safe, and after use from worker threads its
+    static destructors abort the interpreter at exit (:mod:`.meshlab_worker`).
+
+    Parameters
+    ----------
+    vertices : (N, 3); faces : (F, 3); target_faces : the face budget
+    timeout : seconds the child may take
+
+    Returns
+    -------
+    vertices (M, 3) float64, faces (G, 3) int64 and how: ``quadric``, ``clustering``, ``none`` (the
+    mesh already fits the budget or both filters failed: input unchanged) or ``failed: <why>`` (the
+    child died or timed out: input unchanged)
     """
     if len(faces) <= target_faces:
-        return vertices, faces
-    import pymeshlab  # local: heavy import, only needed for big meshes
-
-    def run(apply) -> tuple[np.ndarray, np.ndarray] | None:
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices.astype(np.float64), face_matrix=faces.astype(np.int32)))
-        try:
-            apply(ms)
-        except (pymeshlab.PyMeshLabException, RuntimeError, ValueError):  # e.g. non-manifold input
-            return None
-        m = ms.current_mesh()
-        v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
-        return (v, f) if len(f) and len(v) >= 4 else None
-
-    out = run(
-        lambda ms: ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=int(target_faces), preservenormal=True, qualitythr=0.3, autoclean=True
-        )
+        return vertices, faces, "none"
+    request = io.BytesIO()
+    np.savez(
+        request,
+        vertices=np.asarray(vertices, dtype=np.float64),
+        faces=np.asarray(faces, dtype=np.int32),
+        target_faces=np.int64(target_faces),
     )
-    if out is None:
-        cell = pymeshlab.PercentageValue(100.0 * np.sqrt(2.0 / max(target_faces, 1)))
-        out = run(lambda ms: ms.meshing_decimation_clustering(threshold=cell))
-    return out if out is not None else (vertices, faces)
+    try:
+        done = subprocess.run(
+            [sys.executable, "-I", str(MESHLAB_WORKER)],
+            input=request.getvalue(),
+            capture_output=True,
+            timeout=timeout,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        return vertices, faces, f"failed: pymeshlab took over {timeout:g} s"
+    if done.returncode != 0:
+        why = done.stderr.decode(errors="replace").strip().splitlines()[-1:] or [f"exit {done.returncode}"]
+        return vertices, faces, f"failed: {why[0][:200]}"
+    with np.load(io.BytesIO(done.stdout), allow_pickle=False) as reply:
+        method = str(reply["method"])
+        if method == "none":
+            return vertices, faces, method
+        return reply["vertices"].astype(np.float64), reply["faces"].astype(np.int64), method
 
 
 def make_work_mesh(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> WorkMesh:
-    """Weld, then decimate to at most ``target_faces`` faces when the mesh is bigger."""
+    """Weld, then decimate to at most ``target_faces`` faces when the mesh is bigger.
+
+    Parameters
+    ----------
+    vertices : (N, 3); faces : (F, 3); target_faces : the face budget
+
+    Returns
+    -------
+    WorkMesh (``decimation`` says how the faces were reduced, :func:`decimate`)
+    """
     welded, f, index = weld(vertices, faces)
     if len(f) <= target_faces:
         return WorkMesh(welded, f, index)
-    v2, f2 = decimate(welded, f, target_faces)
+    v2, f2, how = decimate(welded, f, target_faces)
     if v2 is welded:
-        return WorkMesh(welded, f, index)
+        return WorkMesh(welded, f, index, how)
     v2, f2, _ = weld(v2, f2)
-    return WorkMesh(v2, f2, None)
+    return WorkMesh(v2, f2, None, how)
 
 
 def edge_graph(vertices: np.ndarray, faces: np.ndarray, bridge: float | None = None) -> scipy.sparse.csr_matrix:
