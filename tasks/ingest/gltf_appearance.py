@@ -8,17 +8,20 @@ image source are dropped (their factors stay), so a copy needs no extension supp
 
 from __future__ import annotations
 
-import base64
 import mimetypes
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import unquote
 
 import numpy as np
 
 from ...data_schemas.errors import InputError
-from .gltf import GltfDocument, _scene_order, _triangles, load_gltf_document, read_accessor
+from .gltf import GltfDocument, _mesh_of, _primitives, _scene_order, _triangles, load_gltf_document, read_accessor
+from .gltf_document import get_dict, get_int, get_str
+from .resources import decode_data_uri, read_regular_file, resolve_reference
+
+# Images larger than this are refused (a texture is a few MiB; the guard keeps a bogus one out of memory).
+MAX_IMAGE_BYTES = 256 << 20
 
 TEXTURE_SLOTS = (
     ("pbrMetallicRoughness", "baseColorTexture"),
@@ -50,22 +53,33 @@ class Appearance:
 
 
 def _image_bytes(doc: GltfDocument, index: int) -> tuple[bytes, str] | None:
-    image = doc.item("images", index)
-    if "bufferView" in image:
-        view = doc.item("bufferViews", image["bufferView"])
-        start = int(view.get("byteOffset", 0))
-        data = doc.buffers[view["buffer"]][start : start + int(view["byteLength"])]
-        return data, image.get("mimeType", "image/png")
-    uri = image.get("uri")
+    """An image's bytes and media type; None for an external image that is not there.
+
+    External images are read confined to the model's folder (regular files, at most
+    ``MAX_IMAGE_BYTES``); one that leads elsewhere is an :class:`InputError`.
+    """
+    image, where = doc.item("images", index), f"images[{index}]"
+    mime = get_str(doc, image, "mimeType", where, "")
+    view_index = get_int(doc, image, "bufferView", where, None)
+    if view_index is not None:
+        view = doc.item("bufferViews", view_index)
+        buffer = get_int(doc, view, "buffer", f"bufferViews[{view_index}]")
+        if buffer >= len(doc.buffers):
+            raise doc.fail(f"bufferViews[{view_index}] refers to missing buffer {buffer}")
+        start = get_int(doc, view, "byteOffset", f"bufferViews[{view_index}]", 0)
+        data = doc.buffers[buffer][start : start + get_int(doc, view, "byteLength", f"bufferViews[{view_index}]")]
+        return data, mime or "image/png"
+    uri = get_str(doc, image, "uri", where, None)
     if uri is None:
         return None
     if uri.startswith("data:"):
-        header, _, payload = uri.partition(",")
-        return base64.b64decode(payload), header[5:].split(";")[0] or "image/png"
-    path = doc.path.parent / unquote(uri)
-    if not path.is_file():
+        data, uri_mime = decode_data_uri(doc.path, uri, None, where)
+        return data, uri_mime or "image/png"
+    target = resolve_reference(doc.path, uri, where, missing_ok=True)
+    if target is None:
         return None
-    return path.read_bytes(), image.get("mimeType") or mimetypes.guess_type(path.name)[0] or "image/png"
+    data = read_regular_file(target, MAX_IMAGE_BYTES, f"{where} file {uri!r}")
+    return data, mime or mimetypes.guess_type(target.name)[0] or "image/png"
 
 
 def _copy_materials(
@@ -109,14 +123,16 @@ def _copy_materials(
     for index in used:
         source = doc.item("materials", index)
         material = {k: v for k, v in source.items() if k not in ("extensions", "extras")}
-        if "pbrMetallicRoughness" in material:
+        if isinstance(material.get("pbrMetallicRoughness"), dict):
             material["pbrMetallicRoughness"] = {
                 k: v for k, v in material["pbrMetallicRoughness"].items() if k not in ("extensions", "extras")
             }
         for parent, slot in TEXTURE_SLOTS:
             holder = material.get(parent, {}) if parent else material
-            ref = holder.get(slot)
-            if ref is None:
+            ref = holder.get(slot) if isinstance(holder, dict) else None
+            if not isinstance(ref, dict):
+                if isinstance(holder, dict):
+                    holder.pop(slot, None)
                 continue
             new = texture(ref["index"]) if ref.get("texCoord", 0) == 0 and isinstance(ref.get("index"), int) else None
             if new is None:
@@ -131,16 +147,16 @@ def read_appearance(path: str | os.PathLike[str]) -> Appearance:
     """UVs and materials of a glTF/GLB in the geometry reader's vertex and face order."""
     doc = load_gltf_document(path)
     order, _ = _scene_order(doc)
-    nodes = doc.items("nodes")
     uvs, face_materials, any_uv = [], [], False
     for node_index in order:
-        if "mesh" not in nodes[node_index]:
+        mesh = _mesh_of(doc, node_index)
+        if mesh is None:
             continue
-        for prim in doc.item("meshes", nodes[node_index]["mesh"]).get("primitives", []):
-            attrs = prim.get("attributes", {})
+        for prim in _primitives(doc, mesh, f"nodes[{node_index}]"):
+            attrs = get_dict(doc, prim, "attributes", f"the mesh of nodes[{node_index}]", {})
             if "POSITION" not in attrs:
                 continue
-            n = int(doc.item("accessors", attrs["POSITION"])["count"])
+            n = get_int(doc, doc.item("accessors", attrs["POSITION"]), "count", f"accessors[{attrs['POSITION']}]")
             if "TEXCOORD_0" in attrs:
                 uv = read_accessor(doc, attrs["TEXCOORD_0"]).astype(np.float32)
                 if uv.shape != (n, 2):

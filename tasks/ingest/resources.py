@@ -82,12 +82,13 @@ def read_referenced_file(model: str | os.PathLike[str], uri: str, length: int | 
     return _read_open(model, target, length, f"{what} file {uri!r}", exact=True)
 
 
-def resolve_reference(model: str | os.PathLike[str], uri: str, what: str) -> Path:
+def resolve_reference(model: str | os.PathLike[str], uri: str, what: str, missing_ok: bool = False) -> Path | None:
     """The real path a model's relative ``uri`` names, checked to lie inside the model's folder.
 
     Returns
     -------
-    Path : symlink-free absolute path of an existing entry inside ``model``'s folder
+    Path : symlink-free absolute path of an existing entry inside ``model``'s folder; None when it
+    does not exist and ``missing_ok``
     """
     model = Path(model)
     if not isinstance(uri, str):
@@ -103,6 +104,8 @@ def resolve_reference(model: str | os.PathLike[str], uri: str, what: str) -> Pat
     try:
         target = (folder / relative).resolve(strict=True)
     except FileNotFoundError as exc:
+        if missing_ok:
+            return None
         raise InputError(model, f"{what} file {uri!r} does not exist next to the model") from exc
     except (OSError, RuntimeError) as exc:  # a symlink loop, a name too long
         raise InputError(model, f"{what} file {uri!r} cannot be resolved ({exc.__class__.__name__})") from exc
