@@ -140,9 +140,11 @@ def _read_open(model: Path, target: Path, limit: int, what: str, exact: bool) ->
             raise InputError(model, f"{what} holds {info.st_size} bytes, fewer than the {limit} declared")
         if not exact and info.st_size > limit:
             raise InputError(model, f"{what} is {info.st_size} bytes, beyond the {limit >> 20} MiB limit")
-        chunks, remaining = [], limit
+        chunks, remaining, unread = [], limit, info.st_size
         while remaining > 0:  # bounded by ``limit`` whatever the file claims or grows to
-            chunk = os.read(fd, min(remaining, 1 << 24))
+            # ask for no more than the file holds (os.read allocates what is asked before reading)
+            chunk = os.read(fd, min(remaining, max(unread, 0) + 1, 1 << 24))
+            unread -= len(chunk)
             if not chunk:
                 break
             chunks.append(chunk)
