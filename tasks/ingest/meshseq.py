@@ -299,8 +299,8 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
         frame = first if k == 0 else read_mesh_frame(file, want_faces=False)[0]
         if frame.shape[0] != count:
             raise InputError(file, f"{frame.shape[0]} vertices, but the first frame {files[0].name} has {count}")
+        _check_finite(file, frame, first_frame + k)  # before the float32 cast, where 1e300 would overflow
         vertices[k] = frame
-        _check_finite(file, vertices[k], k)
     times = (first_frame + np.arange(len(files), dtype=np.float64)) / spec.fps
     return _finish(folder, vertices, faces, times, "meshseq", spec.fps, len(all_files))
 

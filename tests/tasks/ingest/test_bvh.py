@@ -103,3 +103,38 @@ def test_bad_bvh(tmp_path, text, problem):
     with pytest.raises(InputError) as info:
         read_bvh(path)
     assert str(path) in str(info.value) and problem in str(info.value)
+
+
+GOOD = two_joint_bvh("3 Zrotation Xrotation Yrotation", "0 0 0 0 0 0\n0 0 0 0 0 0")
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        (
+            GOOD.replace("OFFSET 0.0 1.0 0.0", "OFFSET 0.0 nan 0.0"),
+            "a joint OFFSET holds an absurd value (not a number",
+        ),
+        (GOOD.replace("OFFSET 0.0 1.0 0.0", "OFFSET 0.0 1e300 0.0"), "a joint OFFSET holds an absurd value (1e+300"),
+        (GOOD.replace("OFFSET 0.0 1.0 0.0", "OFFSET 0.0 one 0.0"), "OFFSET after token"),
+        (GOOD.replace("0 0 0 0 0 0\n0 0 0 0 0 0", "0 0 0 0 0 0\n0 0 1e300 0 0 0"), "channel 2 of frame 1"),
+        (GOOD.replace("Frame Time: 0.0333333", "Frame Time: nan"), "Frame Time must be a positive number"),
+        (GOOD.replace("Frame Time: 0.0333333", "Frame Time: 0"), "Frame Time must be a positive number"),
+        (GOOD.replace("Frame Time: 0.0333333", "Frame Time: 1e5"), "beyond the 3600 s limit"),
+        (
+            GOOD.replace("      OFFSET 0.0 0.5 0.0", "      OFFSET 0.0 0.5 0.0\n CHANNELS 1 Xrotation"),
+            "CHANNELS outside",
+        ),
+        (GOOD.replace("      OFFSET 0.0 0.5 0.0", "      OFFSET 0.0 0.5 0.0\n JOINT X"), "JOINT inside an End Site"),
+        (GOOD.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS three Zrotation", 1), "needs a count"),
+        (GOOD.replace("0 0 0 0 0 0\n0 0 0 0 0 0", "0 0 0 0 0 0\n0 0 x 0 0 0"), "not a number"),
+        (GOOD.split("MOTION")[0].rsplit("}", 3)[0] + "MOTION\nFrames: 1\nFrame Time: 0.1\n0", "ends inside a joint"),
+    ],
+)
+def test_absurd_values_and_damage_are_named_in_words(tmp_path, text, problem):
+    path = tmp_path / "bad.bvh"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        read_bvh(path)
+    assert info.value.source == str(path) and problem in info.value.problem, info.value.problem
+    assert "ValueError" not in info.value.problem and "could not convert" not in info.value.problem

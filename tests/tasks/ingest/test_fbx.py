@@ -398,3 +398,101 @@ def test_no_mesh_is_an_input_error(tmp_path):
     scene = _synthetic_scene()
     scene[1] = ("Objects", [], [c for c in scene[1][2] if c[0] != "Geometry"])
     _expect_input_error(tmp_path / "nomesh.fbx", _fbx_file(scene), "no mesh geometry")
+
+
+# --------------------------------------------------------------------------------------------
+# skin weights and absurd values
+# --------------------------------------------------------------------------------------------
+
+EYE16 = [float(v) for v in np.eye(4).ravel()]
+
+
+def _skinned_scene(weights_a: list[float], weights_b: list[float], points: list[float] | None = None) -> list:
+    """Three points skinned to two bones: bone 40 at the origin, bone 41 moved by +1 in z after bind."""
+    vec = lambda name, x, y, z: _p(name, "Vector3D", ("D", x), ("D", y), ("D", z))  # noqa: E731
+
+    def cluster(oid: int, weights: list[float]) -> tuple:
+        return (
+            "Deformer",
+            [("L", oid), "\x00\x01SubDeformer", "Cluster"],
+            [
+                ("Indexes", [("i", [0, 1, 2])], []),
+                ("Weights", [("d", weights)], []),
+                ("Transform", [("d", EYE16)], []),
+                ("TransformLink", [("d", EYE16)], []),
+            ],
+        )
+
+    points = points if points is not None else [0, 0, 0, 1, 0, 0, 0, 1, 0]
+    objects = (
+        "Objects",
+        [],
+        [
+            (
+                "Geometry",
+                [("L", 10), "\x00\x01Geometry", "Mesh"],
+                [("Vertices", [("d", points)], []), ("PolygonVertexIndex", [("i", [0, 1, ~2])], [])],
+            ),
+            ("Model", [("L", 20), "skin\x00\x01Model", "Mesh"], []),
+            ("Model", [("L", 40), "root\x00\x01Model", "LimbNode"], []),
+            (
+                "Model",
+                [("L", 41), "tip\x00\x01Model", "LimbNode"],
+                [("Properties70", [], [vec("Lcl Translation", 0, 0, 1)])],
+            ),
+            ("Deformer", [("L", 50), "\x00\x01Deformer", "Skin"], []),
+            cluster(51, weights_a),
+            cluster(52, weights_b),
+            (
+                "AnimationStack",
+                [("L", 30), "Take\x00\x01AnimStack", ""],
+                [("Properties70", [], [_p("LocalStop", "KTime", ("L", KTIME_PER_SECOND))])],
+            ),
+        ],
+    )
+    conns = [(20, 0), (10, 20), (40, 0), (41, 40), (50, 10), (51, 50), (52, 50), (40, 51), (41, 52)]
+    connections = ("Connections", [], [("C", ["OO", ("L", a), ("L", b)], []) for a, b in conns])
+    return [objects, connections]
+
+
+def test_skin_weights_are_normalised(tmp_path):
+    path = tmp_path / "skin.fbx"
+    path.write_bytes(_fbx_file(_skinned_scene([1.755, 0.5, 1.0], [0.5, 0.5, 0.0])))  # sums 2.255, 1.0, 1.0
+    result = read_fbx(path, SampleSpec(fps=1.0, frames=None))
+    share_b = np.array([0.5 / 2.255, 0.5, 0.0])  # the moved bone's normalised share per point
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.float64)
+    np.testing.assert_allclose(result.sequence.vertices[0], pts + share_b[:, None] * [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(result.rig.weights.sum(axis=1), 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "weights_a, points, problem",
+    [
+        ([float("nan"), 0.5, 1.0], None, "cluster '' Weights holds an absurd value (not a number"),
+        ([1.0, 1.0, float("inf")], None, "infinite"),
+        ([1.0, 1.0, 1.0], [0, 0, 0, 1e300, 0, 0, 0, 1, 0], "geometry '' Vertices holds an absurd value (1e+300"),
+        ([1.0, 1.0, 1.0], [0, 0, 0, float("nan"), 0, 0, 0, 1, 0], "Vertices holds an absurd value (not a number"),
+    ],
+)
+def test_non_finite_and_absurd_values_are_refused(tmp_path, weights_a, points, problem):
+    path = tmp_path / "bad.fbx"
+    path.write_bytes(_fbx_file(_skinned_scene(weights_a, [0.0, 0.0, 0.0], points)))
+    with pytest.raises(InputError) as info:
+        read_fbx(path)
+    assert info.value.source == str(path) and problem in info.value.problem, info.value.problem
+
+
+def test_stack_beyond_an_hour_and_wrong_types_are_named(tmp_path):
+    scene = _skinned_scene([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])
+    stack = scene[0][2][-1]
+    stack[2][0][2][0] = _p("LocalStop", "KTime", ("L", KTIME_PER_SECOND * 100_000))
+    path = tmp_path / "long.fbx"
+    path.write_bytes(_fbx_file(scene))
+    with pytest.raises(InputError, match="animation end time 100000 s is beyond the 3600 s limit"):
+        read_fbx(path, SampleSpec(frames=None))
+    scene = _skinned_scene([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])
+    scene[0][2][0][2][1] = ("PolygonVertexIndex", ["not numbers"], [])
+    path.write_bytes(_fbx_file(scene))
+    with pytest.raises(InputError) as info:
+        read_fbx(path)
+    assert "wrong type or size" in info.value.problem and "object" not in info.value.problem

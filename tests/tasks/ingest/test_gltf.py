@@ -34,7 +34,7 @@ def test_simple_skin_matches_hand_computed_lbs(shared_file, t, key, fraction):
     quats = read_accessor(doc, doc.json["animations"][0]["samplers"][0]["output"])
     angle = fraction * 2 * math.degrees(math.atan2(quats[key, 2], quats[key, 3]))  # keys rotate about z
     result = read_gltf(path, SampleSpec(fps=4, frames=None))
-    frame = int(round(t * 4))
+    frame = round(t * 4)
     pivot = np.array([0.0, 1.0, 0.0])
     moved = (SIMPLE_SKIN_POSITIONS - pivot) @ rot_z(angle).T + pivot
     expected = (1 - SIMPLE_SKIN_W1)[:, None] * SIMPLE_SKIN_POSITIONS + SIMPLE_SKIN_W1[:, None] * moved
@@ -380,7 +380,7 @@ def test_bad_input_gives_clear_error(tmp_path, name):
 
 
 def test_missing_clip_is_named(shared_file):
-    with pytest.raises(InputError, match="no clip named 'Fly'.*Survey, Walk, Run"):
+    with pytest.raises(InputError, match=r"no clip named 'Fly'.*Survey, Walk, Run"):
         read_gltf(shared_file("gltf/Fox.glb"), SampleSpec(clip="Fly"))
 
 

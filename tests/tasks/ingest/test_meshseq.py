@@ -140,7 +140,7 @@ def test_pc2_samples_match_reference_objs(shared_file):
     np.testing.assert_allclose(offset, BOX_NODE_TRANSLATION, atol=1e-4)
 
     # correspondence found on frame 44 ...
-    order, dist = _nearest(cache44 + BOX_NODE_TRANSLATION, obj44)
+    order, _ = _nearest(cache44 + BOX_NODE_TRANSLATION, obj44)
     assert np.unique(order).size == 770  # a permutation, not a many-to-one match
     assert not np.array_equal(order, np.arange(770))
     for obj, cache in ((obj44, cache44), (obj48, seq.vertices[8].astype(np.float64))):
@@ -387,7 +387,7 @@ def test_nan_in_folder_frame_names_file_frame_and_vertex(tmp_path):
 
 
 def test_bad_folders(tmp_path):
-    with pytest.raises(InputError, match="no .obj or .ply") as info:
+    with pytest.raises(InputError, match=r"no \.obj or \.ply") as info:
         read_mesh_folder(tmp_path, ALL)
     assert str(tmp_path) in str(info.value)
     write_obj(tmp_path / "a.obj", np.zeros((3, 3)))
@@ -410,3 +410,26 @@ def test_guards_allocation_and_rest_mesh_count(tmp_path, monkeypatch):
         with pytest.raises(InputError, match="absurd") as info:
             read_mesh_sequence(guarded, ALL)
         assert str(guarded) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "start, rate, samples, problem",
+    [
+        (3e38, 1.0, None, "absurd PC2 timing: start frame 3e+38"),
+        (0.0, 1e30, None, "absurd PC2 timing"),
+        (0.0, 1.0, np.full((2, 3, 3), 1e35), "non-finite or absurd vertex position (frame 0, vertex 0)"),
+    ],
+)
+def test_pc2_absurd_timing_and_values(tmp_path, start, rate, samples, problem):
+    path = write_pc2(tmp_path / "c.pc2", animated(2, 3) if samples is None else samples, start=start, rate=rate)
+    with pytest.raises(InputError) as info:
+        read_pc2(path)
+    assert info.value.source == str(path) and problem in info.value.problem, info.value.problem
+
+
+def test_obj_absurd_coordinates_are_refused(tmp_path):
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    write_obj(folder / "0.obj", np.array([[0, 0, 0], [1e300, 0, 0], [0, 1, 0]]), ["f 1 2 3"])
+    with pytest.raises(InputError, match=r"non-finite or absurd vertex position \(frame 0, vertex 1\)"):
+        read_mesh_folder(folder)
