@@ -12,6 +12,7 @@ class IngestedSequence(BaseModel):
     path: str
     kind: str = "mesh"  # "mesh", or "skeleton" for BVH-only sequences (path is then a motion file)
     frames: int
+    frames_available: int = 0  # frames of the whole clip at ``fps`` (all windows together)
     vertices: int
     faces: int
     fps: float
@@ -19,7 +20,12 @@ class IngestedSequence(BaseModel):
     category: str
     action: str
     prompt: str
+    clip: str = ""
     source_sha256: str
+    key: str = ""  # the ingest key the outputs were made with
+    outputs: dict[str, str] = {}  # path -> SHA-256 of every file written
+    cached: bool = False  # served from an earlier run (every output verified)
+    rebuilt: str = ""  # why an earlier output with the same key was not served (missing, damaged)
     rig_path: str | None = None
     motion_path: str | None = None
 
@@ -31,6 +37,16 @@ class IngestFailure(BaseModel):
     error: str
 
 
+class SkippedEntry(BaseModel):
+    """A file or folder of a source that discovery did not take, and why."""
+
+    path: str
+    reason: str
+
+
 class IngestReport(BaseModel):
+    """What ``ingest`` did: the sequences written, the inputs that failed, the entries not taken."""
+
     sequences: list[IngestedSequence]
     failures: list[IngestFailure]
+    skipped: list[SkippedEntry] = []

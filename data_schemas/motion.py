@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -10,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..models.transforms import chain_world_transforms, compose_trs
-from .atomic import atomic_path
 from .errors import InputError
+from .npz import load_npz_record, save_npz_record
 
 MOTION_FORMAT_VERSION = 1
 
@@ -73,41 +72,34 @@ class SkeletonMotion:
         return self.world_transforms()[..., :3, 3]
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        path = Path(path)
-        with atomic_path(path) as tmp:
-            np.savez(
-                tmp,
-                joint_names=np.array(self.joint_names, dtype=np.str_),
-                parents=self.parents,
-                offsets=self.offsets,
-                local_rotations=self.local_rotations,
-                local_translations=self.local_translations,
-                global_positions=self.global_positions(),
-                info=np.array(
-                    json.dumps(
-                        {
-                            "fps": self.fps,
-                            "channel_orders": self.channel_orders,
-                            "format_version": MOTION_FORMAT_VERSION,
-                        }
-                    )
-                ),
-            )
-        return path
+        """Write the motion (and its global joint positions, for readers without our code) atomically."""
+        return save_npz_record(
+            path,
+            {
+                "joint_names": np.array(self.joint_names, dtype=np.str_),
+                "parents": self.parents,
+                "offsets": self.offsets,
+                "local_rotations": self.local_rotations,
+                "local_translations": self.local_translations,
+                "global_positions": self.global_positions(),
+            },
+            {"fps": self.fps, "channel_orders": self.channel_orders, "format_version": MOTION_FORMAT_VERSION},
+        )
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> SkeletonMotion:
+        """Read a motion written by :meth:`save`; :class:`InputError` naming the file if it is not one."""
+        names = ("joint_names", "parents", "offsets", "local_rotations", "local_translations")
+        arrays, info = load_npz_record(path, names, "skeleton motion file")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                info = json.loads(str(data["info"]))
-                return cls(
-                    joint_names=list(data["joint_names"]),
-                    parents=data["parents"],
-                    offsets=data["offsets"],
-                    local_rotations=data["local_rotations"],
-                    local_translations=data["local_translations"],
-                    fps=info["fps"],
-                    channel_orders=info["channel_orders"],
-                )
-        except (OSError, ValueError, KeyError) as exc:
+            return cls(
+                joint_names=list(arrays["joint_names"]),
+                parents=arrays["parents"],
+                offsets=arrays["offsets"],
+                local_rotations=arrays["local_rotations"],
+                local_translations=arrays["local_translations"],
+                fps=float(info["fps"]),
+                channel_orders=list(info["channel_orders"]),
+            )
+        except (KeyError, ValueError, TypeError) as exc:
             raise InputError(path, f"not a skeleton motion file ({exc})") from exc

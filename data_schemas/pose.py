@@ -6,15 +6,14 @@ frame every reported error uses.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
 from .errors import InputError
+from .npz import load_npz_record, save_npz_record
 
 POSE_FORMAT_VERSION = 1
 
@@ -54,42 +53,40 @@ class PoseTrack:
         return int(self.poses.shape[0])
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        path = Path(path)
-        with atomic_path(path) as tmp:
-            np.savez(
-                tmp,
-                poses=self.poses.astype(np.float32),
-                global_positions=self.global_positions.astype(np.float32),
-                frame_mse=self.frame_mse,
-                frame_max_error=self.frame_max_error,
-                info=np.array(
-                    json.dumps(
-                        {
-                            "solver": self.solver,
-                            "iterations": self.iterations,
-                            "seconds": self.seconds,
-                            "extra": self.extra,
-                            "format_version": POSE_FORMAT_VERSION,
-                        }
-                    )
-                ),
-            )
-        return path
+        """Write the track to ``path`` (``.npz``, atomically); returns the path."""
+        return save_npz_record(
+            path,
+            {
+                "poses": self.poses.astype(np.float32),
+                "global_positions": self.global_positions.astype(np.float32),
+                "frame_mse": self.frame_mse,
+                "frame_max_error": self.frame_max_error,
+            },
+            {
+                "solver": self.solver,
+                "iterations": self.iterations,
+                "seconds": self.seconds,
+                "extra": self.extra,
+                "format_version": POSE_FORMAT_VERSION,
+            },
+        )
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> PoseTrack:
+        """Read a track written by :meth:`save`; :class:`InputError` naming the file if it is not one."""
+        arrays, info = load_npz_record(
+            path, ("poses", "global_positions", "frame_mse", "frame_max_error"), "pose track file"
+        )
         try:
-            with np.load(path, allow_pickle=False) as data:
-                info = json.loads(str(data["info"]))
-                return cls(
-                    data["poses"],
-                    data["global_positions"],
-                    data["frame_mse"],
-                    data["frame_max_error"],
-                    info["solver"],
-                    info["iterations"],
-                    info["seconds"],
-                    info.get("extra", {}),
-                )
-        except (OSError, ValueError, KeyError) as exc:
+            return cls(
+                arrays["poses"],
+                arrays["global_positions"],
+                arrays["frame_mse"],
+                arrays["frame_max_error"],
+                str(info["solver"]),
+                int(info["iterations"]),
+                float(info["seconds"]),
+                dict(info.get("extra", {})),
+            )
+        except (KeyError, ValueError, TypeError) as exc:
             raise InputError(path, f"not a pose track file ({exc})") from exc

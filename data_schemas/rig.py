@@ -8,15 +8,14 @@ frame 0 uses frame 0 as the rest mesh; a file's skin keeps its own bind pose, so
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_path
 from .errors import InputError
+from .npz import load_npz_record, save_npz_record
 
 RIG_FORMAT_VERSION = 1
 
@@ -68,36 +67,35 @@ class Rig:
         return self.bind_matrices[:, :3, 3]
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        path = Path(path)
-        with atomic_path(path) as tmp:
-            np.savez(
-                tmp,
-                joint_names=np.array(self.joint_names, dtype=np.str_),
-                parents=self.parents,
-                bind_matrices=self.bind_matrices,
-                rest_vertices=self.rest_vertices,
-                weight_indices=self.weight_indices,
-                weights=self.weights,
-                info=np.array(
-                    json.dumps({"method": self.method, "extra": self.extra, "format_version": RIG_FORMAT_VERSION})
-                ),
-            )
-        return path
+        """Write the rig to ``path`` (``.npz``, atomically); returns the path."""
+        return save_npz_record(
+            path,
+            {
+                "joint_names": np.array(self.joint_names, dtype=np.str_),
+                "parents": self.parents,
+                "bind_matrices": self.bind_matrices,
+                "rest_vertices": self.rest_vertices,
+                "weight_indices": self.weight_indices,
+                "weights": self.weights,
+            },
+            {"method": self.method, "extra": self.extra, "format_version": RIG_FORMAT_VERSION},
+        )
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Rig:
+        """Read a rig written by :meth:`save`; :class:`InputError` naming the file if it is not one."""
+        names = ("joint_names", "parents", "bind_matrices", "rest_vertices", "weight_indices", "weights")
+        arrays, info = load_npz_record(path, names, "rig file")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                info = json.loads(str(data["info"]))
-                return cls(
-                    joint_names=list(data["joint_names"]),
-                    parents=data["parents"],
-                    bind_matrices=data["bind_matrices"],
-                    rest_vertices=data["rest_vertices"],
-                    weight_indices=data["weight_indices"],
-                    weights=data["weights"],
-                    method=info["method"],
-                    extra=info.get("extra", {}),
-                )
-        except (OSError, ValueError, KeyError) as exc:
+            return cls(
+                joint_names=list(arrays["joint_names"]),
+                parents=arrays["parents"],
+                bind_matrices=arrays["bind_matrices"],
+                rest_vertices=arrays["rest_vertices"],
+                weight_indices=arrays["weight_indices"],
+                weights=arrays["weights"],
+                method=str(info.get("method", "source")),
+                extra=dict(info.get("extra", {})),
+            )
+        except (ValueError, TypeError) as exc:
             raise InputError(path, f"not a rig file ({exc})") from exc

@@ -14,7 +14,6 @@ Arrays in ``<id>.npz``:
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +21,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
-from .atomic import atomic_path, write_text_atomic
+from .atomic import write_text_atomic
 from .errors import InputError
+from .npz import load_npz_record, save_npz_record
 
 SEQUENCE_FORMAT_VERSION = 1
 
@@ -104,13 +104,16 @@ class MeshSequence:
 
     @property
     def frames(self) -> int:
+        """T, the number of frames."""
         return int(self.vertices.shape[0])
 
     @property
     def num_vertices(self) -> int:
+        """N, the number of vertices."""
         return int(self.vertices.shape[1])
 
     def normalization(self) -> tuple[np.ndarray, float]:
+        """Offset (3,) and scale of the frame-0 unit cube (:func:`unit_cube_normalization`)."""
         return unit_cube_normalization(self.vertices[0])
 
     def normalized_vertices(self) -> np.ndarray:
@@ -120,6 +123,7 @@ class MeshSequence:
 
 
 def sidecar_path(npz_path: str | os.PathLike[str]) -> Path:
+    """The JSON sidecar next to a canonical ``<id>.npz``."""
     return Path(npz_path).with_suffix(".json")
 
 
@@ -130,15 +134,16 @@ def save_sequence(npz_path: str | os.PathLike[str], sequence: MeshSequence, meta
     meta = meta.model_copy(
         update={"frames": sequence.frames, "vertices": sequence.num_vertices, "faces": int(sequence.faces.shape[0])}
     )
-    with atomic_path(npz_path) as tmp:
-        np.savez(
-            tmp,
-            vertices=sequence.vertices,
-            faces=sequence.faces,
-            times=sequence.times,
-            normalize_offset=offset,
-            normalize_scale=np.float64(scale),
-        )
+    save_npz_record(
+        npz_path,
+        {
+            "vertices": sequence.vertices,
+            "faces": sequence.faces,
+            "times": sequence.times,
+            "normalize_offset": offset,
+            "normalize_scale": np.float64(scale),
+        },
+    )
     write_text_atomic(sidecar_path(npz_path), meta.model_dump_json(indent=2))
     return npz_path
 
@@ -146,14 +151,14 @@ def save_sequence(npz_path: str | os.PathLike[str], sequence: MeshSequence, meta
 def load_sequence(npz_path: str | os.PathLike[str]) -> tuple[MeshSequence, SequenceMeta]:
     """Read a canonical sequence; the sidecar is optional (a bare ``.npz`` gets default metadata)."""
     npz_path = Path(npz_path)
-    try:
-        with np.load(npz_path, allow_pickle=False) as data:
-            sequence = MeshSequence(data["vertices"], data["faces"], data["times"])
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(npz_path, f"not a canonical sequence file ({exc})") from exc
+    arrays, _ = load_npz_record(npz_path, ("vertices", "faces", "times"), "canonical sequence file", with_info=False)
+    sequence = MeshSequence(arrays["vertices"], arrays["faces"], arrays["times"])
     side = sidecar_path(npz_path)
     if side.exists():
-        meta = SequenceMeta.model_validate(json.loads(side.read_text()))
+        try:
+            meta = SequenceMeta.model_validate_json(side.read_bytes())
+        except ValueError as exc:
+            raise InputError(side, f"not a sequence sidecar ({str(exc).splitlines()[0]})") from exc
     else:
         meta = SequenceMeta(id=npz_path.stem, frames=sequence.frames, vertices=sequence.num_vertices)
     return sequence, meta

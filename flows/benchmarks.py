@@ -10,9 +10,9 @@ from pathlib import Path
 
 import psutil
 
-from ..tasks import dataset as stage
+from ..tasks import dataset
 from ..tasks.zoo import write_zoo
-from .dataset import DatasetRunParams, _discover_items, run_dataset
+from .dataset import DatasetRunParams, run_dataset
 
 
 class _MemorySampler:
@@ -38,6 +38,7 @@ class _MemorySampler:
         self._thread.join()
 
     def figures(self) -> dict:
+        """Start, peak and first/last-quarter mean resident memory in MiB."""
         mb = [s / 2**20 for s in self.samples] or [0.0]
         quarter = max(1, len(mb) // 4)
         return {
@@ -64,16 +65,16 @@ def _cpu_seconds() -> float:
 
 def _work_seconds(data_root: Path) -> float:
     """Seconds the sequences' own stages took (ingest + rig + fit), from their completion records."""
-    return sum(s.seconds for o in stage.load_outcomes(data_root).values() for s in o.stages.values())
+    return sum(s.seconds for o in dataset.load_outcomes(data_root).values() for s in o.stages.values())
 
 
-def _plain_loop(items, root: Path, config) -> None:
+def _plain_loop(items: list, root: Path, config: dataset.StageConfig) -> None:
     """The flow's work without Prefect: every sequence, then shards, manifest and report."""
     start = time.perf_counter()
-    outcomes = [stage.process_item(item, root, config) for item in items]
-    shards = stage.write_shards(root, outcomes, "loop")
-    stage.write_manifest(root, shards)
-    stage.write_report(root, stage.build_report(outcomes, config, time.perf_counter() - start, "loop"))
+    outcomes = [dataset.process_item(item, root, config) for item in items]
+    shards = dataset.write_shards(root, outcomes, "loop")
+    dataset.write_manifest(root, shards)
+    dataset.write_report(root, dataset.build_report(outcomes, config, time.perf_counter() - start, "loop"))
 
 
 def _timed(run) -> tuple[float, float]:
@@ -108,10 +109,10 @@ def bench_dataset(
         params = DatasetRunParams(
             source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers, rig=rig
         )
-        items, _ = _discover_items(params)
         config = params.stage_config()
+        items = dataset.discover_items(params.source, params.kind, config).items
         for item in items[:3]:
-            stage.process_item(item, tmp / "warm-up", config)
+            dataset.process_item(item, tmp / "warm-up", config)
         # The ephemeral Prefect server starts once per process (and stays up): time it on its own.
         warm_up_flow, _ = _timed(
             lambda: run_dataset(
@@ -126,11 +127,11 @@ def bench_dataset(
         )
         loops, flows = [], []
         for rep in range(repeat):
-            loops.append(_timed(lambda: _plain_loop(items, tmp / f"loop-{rep}", config)))
+            loops.append(_timed(lambda rep=rep: _plain_loop(items, tmp / f"loop-{rep}", config)))
             root = tmp / f"flow_1_worker-{rep}"
             with _MemorySampler() as memory:
                 seconds, cpu = _timed(
-                    lambda: run_dataset(params.model_copy(update={"data_root": str(root), "workers": 1}))
+                    lambda root=root: run_dataset(params.model_copy(update={"data_root": str(root), "workers": 1}))
                 )
             flows.append((seconds, cpu, memory.figures(), _work_seconds(root)))
         loop_seconds, loop_cpu = min(loops)

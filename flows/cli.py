@@ -60,13 +60,21 @@ def main(verbose: bool) -> None:
 )
 @click.option(
     "--kind",
-    type=click.Choice(["auto", "gltf", "fbx", "bvh", "meshseq", "diffusion4d", "truebones"]),
+    type=click.Choice(["auto", "generic", "gltf", "fbx", "bvh", "meshseq", "diffusion4d", "truebones"]),
     default="auto",
     show_default=True,
 )
-@click.option("--clip", default=None, help="Animation clip by name or index (default: the first).")
+@click.option("--clip", default=None, help="Only this animation clip (name or index; default: every clip).")
 @click.option("--fps", type=float, default=30.0, show_default=True)
-@click.option("--frames", default="24", show_default=True, help="Frames to sample, or 'all'.")
+@click.option("--frames", default="24", show_default=True, help="Frames per window, or 'all' (each clip whole).")
+@click.option(
+    "--windows",
+    type=click.Choice(["first", "all"]),
+    default="first",
+    show_default=True,
+    help="A clip longer than --frames: its first window, or every window of --frames frames.",
+)
+@click.option("--wait", is_flag=True, help="Wait for another writer of the data root instead of refusing.")
 @click.option(
     "--objaverse-cache",
     type=click.Path(file_okay=False),
@@ -78,8 +86,11 @@ def main(verbose: bool) -> None:
 )
 @click.option("--download", is_flag=True, help="Diffusion4D: fetch missing uids with the objaverse package (network).")
 @click.option("--json", "as_json", is_flag=True)
-def ingest(sources, data_root, kind, clip, fps, frames, objaverse_cache, captions, download, as_json) -> None:
+def ingest(
+    sources, data_root, kind, clip, fps, frames, windows, wait, objaverse_cache, captions, download, as_json
+) -> None:
     """Read animated meshes (glTF, FBX, BVH, mesh sequences, Diffusion4D, Truebones) into canonical sequences."""
+    from ..data_schemas.dataroot import data_root_lock
     from ..tasks.ingest.base import SampleSpec
     from ..tasks.ingest.pipeline import ingest_sources
 
@@ -87,7 +98,8 @@ def ingest(sources, data_root, kind, clip, fps, frames, objaverse_cache, caption
         spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
     except click.BadParameter as exc:
         raise click.UsageError(f"--frames: {exc}") from exc
-    report = ingest_sources(list(sources), data_root, kind, spec, objaverse_cache, captions, download)
+    with data_root_lock(data_root, wait=wait, command="ingest"):
+        report = ingest_sources(list(sources), data_root, kind, spec, objaverse_cache, captions, download, windows)
     for failure in report.failures:
         logging.getLogger("skelgen4d.ingest").warning("failed: %s", failure.error)
     payload = {
@@ -96,7 +108,10 @@ def ingest(sources, data_root, kind, clip, fps, frames, objaverse_cache, caption
                 include={
                     "id",
                     "path",
+                    "kind",
+                    "clip",
                     "frames",
+                    "frames_available",
                     "vertices",
                     "faces",
                     "fps",
@@ -110,11 +125,13 @@ def ingest(sources, data_root, kind, clip, fps, frames, objaverse_cache, caption
             for s in report.sequences
         ],
         "failures": [f.model_dump() for f in report.failures],
+        "skipped": [s.model_dump() for s in report.skipped],
     }
     _emit(
         payload,
         as_json,
-        f"ingested {len(report.sequences)} sequences into {data_root}, {len(report.failures)} failures",
+        f"ingested {len(report.sequences)} sequences into {data_root}, {len(report.failures)} failures, "
+        f"{len(report.skipped)} entries not taken",
     )
 
 
@@ -185,9 +202,17 @@ def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None
 
 
 @bench.command("dataset")
-@click.option("--sequences", type=int, default=1000, show_default=True)
+@click.argument("sources", nargs=-1)
+@click.option("--sequences", type=int, default=1000, show_default=True, help="Zoo sequences (without SOURCES).")
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--frames", type=int, default=24, show_default=True)
+@click.option(
+    "--rig",
+    type=click.Choice(["geometric", "motion", "source"]),
+    default=None,
+    help="Rig method (default: geometric for SOURCES, as 'dataset run'; source for the zoo).",
+)
+@click.option("--windows", type=click.Choice(["all", "first"]), default="all", show_default=True)
 @click.option(
     "--repeat",
     type=int,
@@ -197,11 +222,30 @@ def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None
 )
 @click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the bench folder here.")
 @click.option("--json", "as_json", is_flag=True)
-def bench_dataset(sequences, workers, frames, repeat, keep, as_json) -> None:
-    """The dataset flow on a zoo of N sequences: plain loop vs flow, cached re-run, memory."""
+def bench_dataset(sources, sequences, workers, frames, rig, windows, repeat, keep, as_json) -> None:
+    """With SOURCES: the stages over real files (seconds per file, slowest sequence vs the median per
+    1,000 vertices). Without: the dataset flow on a zoo of N sequences (plain loop vs flow, cached re-run)."""
+    if sources:
+        from ..tasks.bench import bench_dataset_files
+
+        figures = bench_dataset_files(list(sources), rig=rig or "geometric", frames=frames, windows=windows)
+        lines = [f"{'file':<28} {'seqs':>5} {'ok':>4} {'verts':>7} {'joints':>6} {'seconds':>8}"]
+        lines += [
+            f"{name:<28} {f['sequences']:>5} {f['succeeded']:>4} {f['vertices']:>7} {f['joints']:>6} "
+            f"{f['seconds']:>8.2f}"
+            for name, f in figures["files"].items()
+        ]
+        lines.append(
+            f"median {figures['median_seconds_per_1k_vertices']} s per 1k vertices; slowest "
+            f"{figures['slowest']['id'] if figures['slowest'] else '-'}: {figures['slowest_vs_median']}x the median"
+        )
+        _emit(figures, as_json, "\n".join(lines))
+        return
     from .benchmarks import bench_dataset as run_bench
 
-    figures = run_bench(sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat)
+    figures = run_bench(
+        sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat, rig=rig or "source"
+    )
     _emit(figures, as_json, json.dumps(figures, indent=1))
 
 
@@ -224,6 +268,14 @@ def bench_rig(methods, as_json) -> None:
     _emit(figures, as_json, "\n".join(lines))
 
 
+def _fail_json(exc: InputError, as_json: bool, **fields) -> None:
+    """A single-input command's failure: with ``--json`` one JSON object on stdout (exit 0), else raise."""
+    if not as_json:
+        raise exc
+    logging.getLogger("skelgen4d").warning("failed: %s", exc)
+    click.echo(json.dumps({"error": str(exc), "source": exc.source, "problem": exc.problem, **fields}))
+
+
 @main.command("rig")
 @click.argument("source")
 @click.option(
@@ -236,30 +288,44 @@ def bench_rig(methods, as_json) -> None:
     type=click.Path(dir_okay=False),
     help="Also write the rigged rest mesh as a skinned GLB.",
 )
+@click.option("--clip", default=None, help="Animation clip by name or index (default: the first).")
+@click.option("--fps", type=float, default=30.0, show_default=True)
 @click.option("--frames", default="all", show_default=True, help="Frames the motion rigger may use.")
+@click.option("--window", type=int, default=0, show_default=True, help="Which window of --frames frames.")
 @click.option("--json", "as_json", is_flag=True)
-def rig_command(source, method, out, export_glb, frames, as_json) -> None:
+def rig_command(source, method, out, export_glb, clip, fps, frames, window, as_json) -> None:
     """Rig the first frame of a sequence or mesh (the motion rigger uses the whole sequence)."""
-    import time as _time
+    import time
 
-    from ..tasks.export.gltf_writer import write_skinned_glb
-    from ..tasks.fit import load_sequence_and_rig
+    from ..tasks.fit import rig_source
     from ..tasks.ingest.base import SampleSpec
-    from ..tasks.rigging import validate_rig
 
-    start = _time.perf_counter()
-    sequence, rig = load_sequence_and_rig(
-        source, method, SampleSpec(frames=_frames_option(frames)), require_animation=False
-    )
-    seconds = _time.perf_counter() - start
+    start = time.perf_counter()
+    spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip), window=window)
+    try:
+        sequence, rig, problems, available = rig_source(source, method, spec, require_animation=False)
+    except InputError as exc:
+        _fail_json(exc, as_json, method=method, valid=False)
+        return
+    seconds = time.perf_counter() - start
     rig.save(out)
     if export_glb:
+        from ..tasks.export.gltf_writer import write_skinned_glb
+
         write_skinned_glb(export_glb, rig, sequence.faces, None, name=Path(source).stem)
-    problems = validate_rig(rig)
     _emit(
-        {"method": method, "joints": rig.num_joints, "valid": not problems, "problems": problems, "seconds": seconds},
+        {
+            "method": method,
+            "joints": rig.num_joints,
+            "valid": not problems,
+            "problems": problems,
+            "frames": sequence.frames,
+            "frames_available": available,
+            "seconds": seconds,
+        },
         as_json,
-        f"{method} rig: {rig.num_joints} joints, {'valid' if not problems else 'problems: ' + ', '.join(problems)} -> {out}",
+        f"{method} rig: {rig.num_joints} joints, "
+        f"{'valid' if not problems else 'problems: ' + ', '.join(problems)} -> {out}",
     )
 
 
@@ -283,9 +349,10 @@ def rig_command(source, method, out, export_glb, frames, as_json) -> None:
     show_default=True,
     help="For the torch solvers; fast always runs on the CPU (the JSON says where it ran).",
 )
-@click.option("--clip", default=None)
+@click.option("--clip", default=None, help="Animation clip by name or index (default: the first).")
 @click.option("--fps", type=float, default=30.0, show_default=True)
-@click.option("--frames", default="24", show_default=True)
+@click.option("--frames", default="24", show_default=True, help="Frames per window, or 'all'.")
+@click.option("--window", type=int, default=0, show_default=True, help="Which window of --frames frames.")
 @click.option(
     "--temporal-weight",
     type=float,
@@ -293,20 +360,54 @@ def rig_command(source, method, out, export_glb, frames, as_json) -> None:
     show_default=True,
     help="fast: weight of the bones' frame-to-frame motion against the data term.",
 )
+@click.option("--success-mse", type=float, default=1e-3, show_default=True, help="Verdict: MSE below this.")
+@click.option(
+    "--success-ratio",
+    type=float,
+    default=0.1,
+    show_default=True,
+    help="Verdict: max vertex error at most this fraction of the motion's max displacement.",
+)
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the PoseTrack (.npz).")
 @click.option("--json", "as_json", is_flag=True)
-def fit_command(source, rig_method, solver, device, clip, fps, frames, temporal_weight, out, as_json) -> None:
-    """Fit per-frame skeleton poses to one sequence (errors in the frame-0 unit-cube frame)."""
-    from ..models.fitting import FitConfig
+def fit_command(
+    source,
+    rig_method,
+    solver,
+    device,
+    clip,
+    fps,
+    frames,
+    window,
+    temporal_weight,
+    success_mse,
+    success_ratio,
+    out,
+    as_json,
+) -> None:
+    """Fit per-frame skeleton poses to one sequence, as a dataset run does (errors in the frame-0 unit cube)."""
+    from ..tasks.dataset.stages import StageConfig
     from ..tasks.fit import fit_source
     from ..tasks.ingest.base import SampleSpec
 
-    spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip))
     if temporal_weight and solver != "fast":
         raise click.UsageError("--temporal-weight applies to the fast solver")
-    _, summary = fit_source(
-        source, rig_method, FitConfig(solver=solver, device=device, temporal_weight=temporal_weight), spec, out
+    config = StageConfig(
+        fps=fps,
+        frames=_frames_option(frames),
+        rig=rig_method,
+        solver=solver,
+        device=device,
+        temporal_weight=temporal_weight,
+        success_mse=success_mse,
+        success_ratio=success_ratio,
     )
+    spec = SampleSpec(fps=fps, frames=config.frames, clip=_clip_option(clip), window=window)
+    try:
+        _, summary = fit_source(source, config, spec, out)
+    except InputError as exc:
+        _fail_json(exc, as_json, rig=rig_method, solver=solver, success=False)
+        return
     _emit(summary, as_json, " ".join(f"{k}={v}" for k, v in summary.items()))
 
 
@@ -391,9 +492,23 @@ def dataset() -> None:
 @click.option("--dask-address", default=None, help="Address of a running Dask scheduler (default: a LocalCluster).")
 @click.option("--workers", type=int, default=2, show_default=True)
 @click.option("--fps", type=float, default=30.0, show_default=True)
-@click.option("--frames", default="24", show_default=True)
+@click.option("--frames", default="24", show_default=True, help="Frames per window, or 'all' (each clip whole).")
 @click.option(
-    "--success-mse", type=float, default=1e-3, show_default=True, help="Criterion ii threshold (frame-0 unit cube)."
+    "--windows",
+    type=click.Choice(["all", "first"]),
+    default="all",
+    show_default=True,
+    help="A clip longer than --frames: every window of --frames frames (all), or only its first.",
+)
+@click.option(
+    "--success-mse", type=float, default=1e-3, show_default=True, help="Verdict: MSE below this (frame-0 unit cube)."
+)
+@click.option(
+    "--success-ratio",
+    type=float,
+    default=0.1,
+    show_default=True,
+    help="Verdict: max vertex error at most this fraction of the motion's max displacement from frame 0.",
 )
 @click.option("--only-failed", is_flag=True, help="Re-process exactly the sequences the manifest marks failed.")
 @click.option("--objaverse-cache", default=None)
@@ -411,7 +526,9 @@ def dataset_run(
     workers,
     fps,
     frames,
+    windows,
     success_mse,
+    success_ratio,
     only_failed,
     objaverse_cache,
     captions,
@@ -432,20 +549,22 @@ def dataset_run(
         dask_address=dask_address,
         fps=fps,
         frames=_frames_option(frames),
+        windows=windows,
         success_mse=success_mse,
+        success_ratio=success_ratio,
         only_failed=only_failed,
         objaverse_cache=objaverse_cache,
         captions=captions,
         wait_for_lock=wait,
     )
     summary = run_dataset(params)
-    payload = summary.model_dump(
-        include={"run_id", "total", "succeeded", "failed", "success_rate", "shards", "manifest", "report"}
-    )
+    payload = summary.model_dump(exclude={"seconds"})
     _emit(
         payload,
         as_json,
-        f"run {summary.run_id}: {summary.succeeded}/{summary.total} succeeded; report {summary.report}",
+        f"run {summary.run_id}: {summary.succeeded}/{summary.total - summary.skeleton_motion} mesh sequences "
+        f"succeeded ({summary.static} static, {summary.skeleton_motion} skeleton-only rows, "
+        f"{len(summary.skipped)} entries not taken); report {summary.report}",
     )
 
 

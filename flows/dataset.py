@@ -4,8 +4,9 @@ The flow only composes tasks; the tasks are thin wrappers around ``tasks/dataset
 sequence is one unit of work (ingest -> rig -> fit, its own completion record, bad input recorded
 as its own failure); a task run takes a small batch of them, so Prefect's per-task cost (state
 round trips, result persistence) stays a few percent of the work, and batches run in parallel on
-the chosen task runner, cached on each source's content hash + stage config + code version; shards,
-manifest and report follow.
+the chosen task runner. Caching is the stage functions' own (every output verified against the hash
+its completion record holds), not Prefect's result cache, which would serve outcomes without
+looking at the files; shards, manifest and report follow.
 """
 
 from __future__ import annotations
@@ -28,10 +29,10 @@ from prefect.context import TaskRunContext
 from pydantic import BaseModel, Field
 
 from ..data_schemas.errors import InputError
-from ..data_schemas.hashing import digest
-from ..tasks import dataset as stage
-from ..tasks.ingest.pipeline import sequence_id, source_hash
-from ..tasks.ingest.sources import SourceItem, discover
+from ..data_schemas.ingest import SkippedEntry
+from ..tasks import dataset
+from ..tasks.ingest.pipeline import sequence_id
+from ..tasks.ingest.sources import Discovery, SourceItem
 
 SourceKind = Literal["auto", "zoo", "generic", "truebones", "diffusion4d"]
 
@@ -45,8 +46,12 @@ class DatasetRunParams(BaseModel):
     rig: str = Field("geometric", description="geometric (default), motion, unirig, or source (the file's own skin)")
     solver: str = "fast"
     fps: float = 30.0
-    frames: int | None = 24
+    frames: int | None = Field(24, description="Frames per window ('all' on the CLI: each clip whole)")
+    windows: Literal["all", "first"] = Field(
+        "all", description="Every window of --frames frames of a long clip (all), or only its first"
+    )
     success_mse: float = 1e-3
+    success_ratio: float = Field(0.1, description="Max vertex error / the motion's max displacement, at most")
     runner: Literal["threads", "processes", "dask"] = "threads"
     workers: int = 2
     dask_address: str | None = None
@@ -61,99 +66,89 @@ class DatasetRunParams(BaseModel):
     )
     wait_for_lock: bool = Field(False, description="Wait for another run on the same data root instead of refusing")
 
-    def stage_config(self) -> stage.StageConfig:
-        return stage.StageConfig(
-            fps=self.fps, frames=self.frames, rig=self.rig, solver=self.solver, success_mse=self.success_mse
+    def stage_config(self) -> dataset.StageConfig:
+        """The stage settings and thresholds these parameters ask for."""
+        return dataset.StageConfig(
+            fps=self.fps,
+            frames=self.frames,
+            windows=self.windows,
+            rig=self.rig,
+            solver=self.solver,
+            success_mse=self.success_mse,
+            success_ratio=self.success_ratio,
         )
 
 
 class RunSummary(BaseModel):
+    """What a run did, in counts (``failed`` excludes static clips and skeleton-only rows)."""
+
     run_id: str
     total: int
     succeeded: int
     failed: int
+    static: int = 0
+    skeleton_motion: int = 0
     success_rate: float
+    frames_used: int = 0
+    frames_available: int = 0
+    rebuilt: int = 0
+    skipped: list[SkippedEntry] = []
     shards: list[str]
     manifest: str
     report: str
     seconds: float
 
 
-def _discover_items(params: DatasetRunParams) -> tuple[list[SourceItem], list[str]]:
-    """Work items of the run, and the source problems that left nothing to discover."""
-    kind = "auto" if params.kind == "generic" else params.kind
-    try:
-        return discover(params.source, kind, None, params.objaverse_cache, params.captions), []
-    except InputError as exc:
-        return [], [str(exc)]
-
-
 @task(name="discover", cache_policy=NO_CACHE)
-def discover_task(params: DatasetRunParams) -> list[SourceItem]:
-    items, problems = _discover_items(params)
+def discover_task(params: DatasetRunParams) -> Discovery:
+    """The run's work items and the entries not taken (:func:`skelgen4d.tasks.dataset.discover_items`)."""
+    found = dataset.discover_items(
+        params.source, params.kind, params.stage_config(), params.objaverse_cache, params.captions
+    )
     logger = get_run_logger()
-    for problem in problems:
-        logger.warning("source problem: %s", problem)
-    if not items and problems:
-        raise InputError(params.source, "; ".join(problems))
+    for entry in found.skipped:
+        logger.info("not taken: %s (%s)", entry.path, entry.reason)
     if params.only_failed:
-        failed = stage.failed_ids(params.data_root)
-        items = [i for i in items if sequence_id(i) in failed]
-        logger.info("--only-failed: %d sequences marked failed in the manifest", len(items))
-    return items
+        failed = dataset.failed_ids(params.data_root)
+        found = found.model_copy(update={"items": [i for i in found.items if sequence_id(i) in failed]})
+        logger.info("--only-failed: %d sequences marked failed in the records", len(found.items))
+    return found
 
 
-def _batch_cache_key(context: TaskRunContext, arguments: dict) -> str | None:
-    """Each item's source bytes + stage config + code version + data root; None (no caching)
-    when an item has no completion record under this data root (a deleted root must not be
-    "served") or its source vanished since discovery."""
-    root = Path(arguments["data_root"])
-    keys = []
-    for item in arguments["items"]:
-        if not (root / "records" / f"{sequence_id(item)}.json").exists():
-            return None
-        if item.missing_reason:
-            sha = "missing"  # recorded as failed without reading anything; a new source is a new item
-        elif Path(item.source).exists() and (not item.mesh or Path(item.mesh).exists()):
-            sha = source_hash(item)
-        else:
-            return None
-        keys.append(stage.outcome_cache_key(item, sha, arguments["config"], str(root.resolve())))
-    return "skelgen4d-batch-" + digest(keys)
-
-
-@task(
-    name="process-sequences", cache_key_fn=_batch_cache_key, retries=2, retry_delay_seconds=[1, 4], persist_result=True
-)
+@task(name="process-sequences", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=[1, 4])
 def process_batch_task(
-    items: list[SourceItem], data_root: str, config: stage.StageConfig, run_id: str
-) -> list[stage.SequenceOutcome]:
+    items: list[SourceItem], data_root: str, config: dataset.StageConfig, run_id: str
+) -> list[dataset.SequenceOutcome]:
+    """:func:`skelgen4d.tasks.dataset.process_batch` (its stage caches verify what they serve)."""
     context = TaskRunContext.get()
     attempt = context.task_run.run_count if context and context.task_run else 1
-    return stage.process_batch(items, data_root, config, run_id=run_id, attempt=attempt)
+    return dataset.process_batch(items, data_root, config, run_id=run_id, attempt=attempt)
 
 
 @task(name="write-shards", cache_policy=NO_CACHE)
 def write_shards_task(
-    data_root: str, outcomes: list[stage.SequenceOutcome], run_id: str, target_mb: float
+    data_root: str, outcomes: list[dataset.SequenceOutcome], run_id: str, target_mb: float
 ) -> list[str]:
-    return stage.write_shards(data_root, outcomes, run_id, int(target_mb * 2**20))
+    """:func:`skelgen4d.tasks.dataset.write_shards`."""
+    return dataset.write_shards(data_root, outcomes, run_id, int(target_mb * 2**20))
 
 
 @task(name="manifest-and-report", cache_policy=NO_CACHE)
 def report_task(
     data_root: str,
-    outcomes: list[stage.SequenceOutcome],
+    outcomes: list[dataset.SequenceOutcome],
     shards: list[str],
-    config: stage.StageConfig,
+    config: dataset.StageConfig,
     seconds: float,
     run_id: str,
+    skipped: list[SkippedEntry],
 ) -> tuple[str, str, dict]:
-    manifest = stage.write_manifest(data_root, shards)
-    report = stage.build_report(outcomes, config, seconds, run_id)
-    json_path, md_path = stage.write_report(data_root, report)
+    """Manifest, report (JSON + Markdown) and the run's Prefect artifacts; returns their paths and the report."""
+    manifest = dataset.write_manifest(data_root, shards)
+    report = dataset.build_report(outcomes, config, seconds, run_id, skipped)
+    json_path, _ = dataset.write_report(data_root, report)
     create_markdown_artifact(
-        key="success-rate-report", markdown=stage.report_markdown(report), description="Success-rate report"
+        key="success-rate-report", markdown=dataset.report_markdown(report), description="Success-rate report"
     )
     table = [
         {"scope": name, **{k: round(v, 4) if isinstance(v, float) else v for k, v in rate.items()}}
@@ -189,17 +184,18 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
     run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
     start = time.perf_counter()
     root = Path(params.data_root)
-    with stage.data_root_lock(root, wait=params.wait_for_lock):
-        if removed := stage.remove_stale_temporaries(root):
+    with dataset.data_root_lock(root, wait=params.wait_for_lock):
+        if removed := dataset.remove_stale_temporaries(root):
             logger.info("removed %d temporary files left by an interrupted run", removed)
-        items = discover_task(params)
+        found = discover_task(params)
+        items = found.items
         config = params.stage_config()
         progress = create_progress_artifact(progress=0.0, key="dataset-progress", description="Sequences processed")
-        batches = stage.plan_batches(items, params.workers, params.batch_size)
-        outcomes: list[stage.SequenceOutcome] = []
+        batches = dataset.plan_batches(items, params.workers, params.batch_size)
+        outcomes: list[dataset.SequenceOutcome] = []
         done = 0
         in_process_workers = params.workers if params.runner == "threads" else 1
-        with stage.one_compute_thread_per_worker(in_process_workers):
+        with dataset.one_compute_thread_per_worker(in_process_workers):
             futures = [process_batch_task.submit(batch, str(root), config, run_id) for batch in batches]
             for batch, future in zip(batches, futures):
                 future.wait()
@@ -211,21 +207,21 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
                     message = future.state.message or "task failed"
                     logger.error("a batch of %d sequences failed after retries: %s", len(batch), message)
                     outcomes.extend(
-                        stage.outcomes_after_crash(
+                        dataset.outcomes_after_crash(
                             batch, root, run_id, f"task failed after retries ({message})", attempts=3
                         )
                     )
                 done += len(batch)
                 update_progress_artifact(progress, progress=100.0 * done / max(1, len(items)))
         if params.only_failed:  # shards hold every sequence of the data root, not only this run's
-            known = stage.load_outcomes(root)
+            known = dataset.load_outcomes(root)
             known.update({o.id: o for o in outcomes})
             shard_outcomes = list(known.values())
         else:
             shard_outcomes = outcomes
         shards = write_shards_task(str(root), shard_outcomes, run_id, params.shard_target_mb)
         seconds = time.perf_counter() - start
-        manifest, report_path, report = report_task(str(root), outcomes, shards, config, seconds, run_id)
+        manifest, report_path, report = report_task(str(root), outcomes, shards, config, seconds, run_id, found.skipped)
     overall = report["overall"]
     logger.info(
         "run %s: %d/%d succeeded (%.1f%%) in %.1fs",
@@ -239,8 +235,14 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
         run_id=run_id,
         total=overall["total"],
         succeeded=overall["succeeded"],
-        failed=overall["total"] - overall["succeeded"],
+        failed=overall["failed"],
+        static=overall["static"],
+        skeleton_motion=overall["skeleton_motion"],
         success_rate=overall["success_rate"],
+        frames_used=report["frames"]["frames_used"],
+        frames_available=report["frames"]["frames_available"],
+        rebuilt=report["rebuilt"]["outputs"],
+        skipped=found.skipped,
         shards=shards,
         manifest=manifest,
         report=report_path,

@@ -331,3 +331,70 @@ def bench_rig(
         "results": rows,
         "geometric_large": {"vertices": big.num_vertices, "seconds": round(time.perf_counter() - start, 2)},
     }
+
+
+def bench_dataset_files(
+    sources: list[str], rig: str = "geometric", frames: int | None = 24, windows: str = "all", solver: str = "fast"
+) -> dict:
+    """The dataset stages (no Prefect) over real files: seconds per file and per sequence.
+
+    Every clip and window of every file under ``sources`` goes through
+    :func:`skelgen4d.tasks.dataset.process_item` on a scratch data root, after one warm-up
+    sequence (imports, compiled kernels). Reported: per file its sequences, vertices, joints and
+    seconds (ingest + rig + fit); per sequence the seconds per 1,000 vertices, and the slowest
+    sequence against the median of that figure (the bounded-fit target: at most 2x).
+    """
+    from . import dataset
+
+    config = dataset.StageConfig(frames=frames, windows=windows, rig=rig, solver=solver)
+    items = []
+    skipped = []
+    for source in sources:
+        found = dataset.discover_items(source, "generic", config)
+        items += found.items
+        skipped += found.skipped
+    with tempfile.TemporaryDirectory(prefix="skelgen4d-bench-") as tmp:
+        if items:
+            dataset.process_item(items[0], Path(tmp) / "warm-up", config)
+        outcomes = [dataset.process_item(item, Path(tmp) / "data", config) for item in items]
+    per_file: dict[str, dict] = {}
+    per_sequence = []
+    for outcome in outcomes:
+        seconds = sum(s.seconds for s in outcome.stages.values())
+        entry = per_file.setdefault(
+            outcome.source, {"sequences": 0, "succeeded": 0, "seconds": 0.0, "vertices": 0, "joints": 0}
+        )
+        entry["sequences"] += 1
+        entry["succeeded"] += outcome.status == "succeeded"
+        entry["seconds"] += seconds
+        entry["vertices"], entry["joints"] = outcome.vertices, max(entry["joints"], outcome.joints)
+        if outcome.kind == "mesh" and outcome.vertices:
+            fit = outcome.stages.get("fit")
+            per_sequence.append(
+                {
+                    "id": outcome.id,
+                    "vertices": outcome.vertices,
+                    "joints": outcome.joints,
+                    "frames": outcome.frames,
+                    "seconds": round(seconds, 3),
+                    "fit_seconds": round(fit.seconds, 3) if fit else None,
+                    "seconds_per_1k_vertices": seconds / outcome.vertices * 1000,
+                }
+            )
+    rates = [s["seconds_per_1k_vertices"] for s in per_sequence]
+    median = statistics.median(rates) if rates else 0.0
+    slowest = max(per_sequence, key=lambda s: s["seconds_per_1k_vertices"], default=None)
+    for s in per_sequence:
+        s["seconds_per_1k_vertices"] = round(s["seconds_per_1k_vertices"], 4)
+    return {
+        "config": config.model_dump(),
+        "files": {Path(k).name: v | {"seconds": round(v["seconds"], 3)} for k, v in per_file.items()},
+        "sequences": len(outcomes),
+        "succeeded": sum(o.status == "succeeded" for o in outcomes),
+        "skipped": len(skipped),
+        "total_seconds": round(sum(v["seconds"] for v in per_file.values()), 2),
+        "median_seconds_per_1k_vertices": round(median, 4),
+        "slowest": slowest,
+        "slowest_vs_median": round(slowest["seconds_per_1k_vertices"] / median, 2) if slowest and median else None,
+        "per_sequence": per_sequence,
+    }

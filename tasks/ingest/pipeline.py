@@ -3,6 +3,11 @@
 Per sequence ``<id>``: ``<id>.npz`` + ``<id>.json`` (the canonical sequence and its sidecar, written
 last: its presence marks the sequence complete), ``<id>.rig.npz`` when the source has its own rig, and
 ``<id>.motion.npz`` when the source carries joint motion (a skin's joints, a BVH).
+
+The sidecar records the ingest key (source bytes, including a ``.gltf``'s external buffers and
+images, + sampling + code version) and the SHA-256 of every file written, so a re-run serves the
+sequence only when every output is still the one recorded; a missing, damaged or swapped file is
+re-read from the source.
 """
 
 from __future__ import annotations
@@ -19,20 +24,23 @@ import numpy as np
 
 from ...data_schemas.atomic import write_text_atomic
 from ...data_schemas.errors import InputError
-from ...data_schemas.ingest import IngestedSequence, IngestFailure, IngestReport
+from ...data_schemas.hashing import digest
+from ...data_schemas.ingest import IngestedSequence, IngestFailure, IngestReport, SkippedEntry
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
-from ...data_schemas.sequence import MeshSequence, SequenceMeta, load_sequence, save_sequence, sidecar_path
+from ...data_schemas.sequence import MeshSequence, SequenceMeta, save_sequence, sidecar_path
 from ...models.transforms import chain_world_transforms, compose_trs, linear_blend_skinning
-from .base import ReadResult, SampleSpec, sample_times
+from .base import ReadResult, SampleSpec, sample_window
 from .bvh import READER_VERSION as BVH_READER_VERSION
 from .bvh import read_bvh
-from .sources import SourceItem, discover, slug
+from .sources import SourceItem, discover_source, slug
 
 log = logging.getLogger(__name__)
 
 # Truebones: the BVH rest pose must put the mesh's joints within this fraction of its diagonal.
 REST_POSE_TOLERANCE = 0.05
+# Bump when the ingest stage's output for the same input and sampling changes.
+INGEST_VERSION = "ingest-2"  # 2: clips, windows, frames_available, output hashes in the sidecar
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -65,16 +73,23 @@ def _file_digest(path: str, size: int, mtime_ns: int) -> str:
     return digest.hexdigest()
 
 
-def sample_motion(motion: SkeletonMotion, spec: SampleSpec) -> SkeletonMotion:
-    """Frames of ``motion`` nearest to the times ``spec`` asks for (BVH frames are not resampled)."""
-    times = sample_times(0.0, (motion.frames - 1) / motion.fps, spec)
+def sample_motion(motion: SkeletonMotion, spec: SampleSpec, source: str = "motion") -> tuple[SkeletonMotion, int]:
+    """Frames of ``motion`` nearest to the times of ``spec``'s window (BVH frames are not resampled).
+
+    Returns
+    -------
+    (the sampled motion, frames of the whole clip at ``spec.fps``)
+    """
+    bytes_per_frame = motion.num_joints * 12 * 8
+    times, available = sample_window(source, 0.0, (motion.frames - 1) / motion.fps, spec, bytes_per_frame)
     index = np.clip(np.rint(times * motion.fps).astype(np.int64), 0, motion.frames - 1)
-    return replace(
+    sampled = replace(
         motion,
         local_rotations=motion.local_rotations[index],
         local_translations=motion.local_translations[index],
         fps=spec.fps,
     )
+    return sampled, available
 
 
 def rest_world_transforms(motion: SkeletonMotion) -> np.ndarray:
@@ -124,7 +139,8 @@ def skin_with_motion(mesh_path: Path, bvh_path: Path, motion: SkeletonMotion) ->
     if offset > REST_POSE_TOLERANCE * diag:
         raise InputError(
             bvh_path,
-            f"BVH rest pose does not match the bind pose of {mesh_path.name} (a joint is {offset:.3g} away, diagonal {diag:.3g})",
+            f"BVH rest pose does not match the bind pose of {mesh_path.name} "
+            f"(a joint is {offset:.3g} away, diagonal {diag:.3g})",
         )
     # Unmatched (unweighted) joints keep their bind transform and do not move.
     world = motion.world_transforms()  # (T, Jb, 4, 4)
@@ -138,10 +154,21 @@ def skin_with_motion(mesh_path: Path, bvh_path: Path, motion: SkeletonMotion) ->
     return sequence, bound
 
 
+def item_spec(item: SourceItem, spec: SampleSpec) -> SampleSpec:
+    """``spec`` with the item's clip (its index wins over its name) and window."""
+    clip = item.clip_index if item.clip_index is not None else (item.clip if item.clip is not None else spec.clip)
+    return replace(spec, clip=clip, window=item.window if spec.frames is not None else 0)
+
+
 def read_item(
     item: SourceItem, spec: SampleSpec, require_animation: bool = True
-) -> tuple[ReadResult | None, SkeletonMotion | None, str, int]:
-    """Read one work item: (mesh result or None for skeleton-only, ground-truth motion, reader, version).
+) -> tuple[ReadResult | None, SkeletonMotion | None, str, int, int]:
+    """Read one work item (its clip and window of ``spec``).
+
+    Returns
+    -------
+    (mesh result or None for skeleton-only, ground-truth motion, reader, reader version,
+    frames of the whole clip at ``spec.fps``)
 
     ``require_animation=False`` accepts static meshes (a lone OBJ/PLY, a glTF without clips) as one
     frame: what rigging and animating a new mesh start from.
@@ -149,17 +176,17 @@ def read_item(
     source = Path(item.source)
     if item.missing_reason:
         raise InputError(source, item.missing_reason)
-    spec = replace(spec, clip=item.clip if item.clip is not None else spec.clip)
+    spec = item_spec(item, spec)
     if item.kind in ("gltf", "diffusion4d"):
         from .gltf import read_gltf
 
         result = read_gltf(source, spec, require_animation=require_animation)
-        return result, result.motion, result.reader, result.reader_version
+        return result, result.motion, result.reader, result.reader_version, result.frames_available
     if item.kind == "fbx":
         from .fbx import read_fbx
 
         result = read_fbx(source, spec)
-        return result, result.motion, result.reader, result.reader_version
+        return result, result.motion, result.reader, result.reader_version, result.frames_available
     if item.kind == "mesh":
         if require_animation:
             raise InputError(source, "a single OBJ/PLY is a static mesh: give a folder of frames for a sequence")
@@ -168,16 +195,16 @@ def read_item(
         vertices, faces = read_mesh_frame(source)
         sequence = MeshSequence(vertices[None], faces, np.zeros(1))
         sequence.check(source)
-        return ReadResult(sequence=sequence, reader="mesh", reader_version=1, fps=spec.fps), None, "mesh", 1
+        return ReadResult(sequence=sequence, reader="mesh", reader_version=1, fps=spec.fps), None, "mesh", 1, 1
     if item.kind == "meshseq":
         from .meshseq import read_mesh_sequence
 
         result = read_mesh_sequence(source, spec)
-        return result, None, result.reader, result.reader_version
+        return result, None, result.reader, result.reader_version, result.frames_available
     if item.kind in ("bvh", "truebones"):
-        motion = sample_motion(read_bvh(source), spec)
+        motion, available = sample_motion(read_bvh(source), spec, str(source))
         if item.kind == "bvh" or item.mesh is None:
-            return None, motion, "bvh", BVH_READER_VERSION
+            return None, motion, "bvh", BVH_READER_VERSION, available
         sequence, rig = skin_with_motion(Path(item.mesh), source, motion)
         sequence.check(source)
         result = ReadResult(
@@ -187,50 +214,127 @@ def read_item(
             fps=spec.fps,
             rig=rig,
             motion=motion,
+            frames_available=available,
         )
-        return result, motion, result.reader, result.reader_version
+        return result, motion, result.reader, result.reader_version, available
     raise InputError(source, f"unknown source kind {item.kind!r}")
 
 
 def sequence_id(item: SourceItem) -> str:
+    """The item's sequence id: its uid, Truebones ``<creature>__<action>``, or the file's stem, plus
+    ``__<clip>`` when the file has several clips (or one was asked for) and ``__w<k>`` when its
+    clip is split into several windows."""
     if item.uid:
-        return slug(item.uid)
-    if item.dataset == "truebones":
-        return slug(f"{item.category}__{item.action}")
-    stem = Path(item.source).stem if Path(item.source).is_file() else Path(item.source).name
-    return slug(stem + (f"__{item.clip}" if item.clip else ""))
+        base = slug(item.uid)
+    elif item.dataset == "truebones":
+        base = slug(f"{item.category}__{item.action}")
+    else:
+        stem = Path(item.source).stem if Path(item.source).is_file() else Path(item.source).name
+        clip = item.clip or (str(item.clip_index) if item.clip_index is not None else "")
+        base = slug(stem + (f"__{clip}" if clip and item.clips > 1 else ""))
+    return base + (f"__w{item.window:03d}" if item.windows > 1 else "")
+
+
+def referenced_files(path: Path) -> list[Path]:
+    """The files a ``.gltf`` names (external buffers and images) that lie inside its folder.
+
+    References the reader refuses (outside the folder, not regular files) are left out: reading the
+    model fails on them anyway. Other formats reference nothing here.
+    """
+    if path.suffix.lower() != ".gltf" or not path.is_file():
+        return []
+    from .resources import resolve_reference
+
+    try:
+        doc = json.loads(path.read_bytes())
+    except (ValueError, RecursionError, OSError):
+        return []  # not JSON: the reader names the problem
+    files = []
+    for key in ("buffers", "images"):
+        entries = doc.get(key) if isinstance(doc, dict) else None
+        for i, entry in enumerate(entries if isinstance(entries, list) else []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if not isinstance(uri, str) or uri.startswith("data:"):
+                continue
+            try:
+                target = resolve_reference(path, uri, f"{key}[{i}]")
+            except InputError:
+                continue
+            if target.is_file():
+                files.append(target)
+    return files
 
 
 def source_hash(item: SourceItem) -> str:
-    """The content hash of an item: its source file (or folder) and, if any, its mesh."""
-    digest = file_sha256(item.source)
-    if item.mesh:
-        digest = hashlib.sha256((digest + file_sha256(item.mesh)).encode()).hexdigest()
-    return digest
+    """The content hash of an item: its source file (or folder), the files a ``.gltf`` references,
+    and its Truebones mesh (with that mesh's references)."""
+    parts = []
+    for path in [Path(item.source)] + ([Path(item.mesh)] if item.mesh else []):
+        parts.append(file_sha256(path))
+        parts += [file_sha256(ref) for ref in referenced_files(path)]
+    if len(parts) == 1:
+        return parts[0]
+    return hashlib.sha256("".join(parts).encode()).hexdigest()
 
 
-def _cached(npz: Path, sha: str, spec: SampleSpec) -> IngestedSequence | None:
-    """The existing record when ``npz`` was made from the same bytes with the same sampling."""
+def ingest_key(item: SourceItem, spec: SampleSpec, sha: str) -> str:
+    """What decides an item's ingest outputs: source bytes, item metadata, sampling, code version."""
+    return digest(
+        {
+            "sha": sha,
+            "item": item.model_dump(exclude={"missing_reason"}),
+            "spec": [spec.fps, spec.frames, str(spec.clip), spec.window],
+            "version": INGEST_VERSION,
+        }
+    )
+
+
+def output_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a stage output, read in full every time (never the per-mtime memo of sources)."""
+    digest_ = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest_.update(block)
+    return digest_.hexdigest()
+
+
+def verify_outputs(outputs: dict[str, str]) -> str:
+    """``""`` when every ``path -> sha256`` still holds, else what is wrong with the first that does not."""
+    for path, sha in outputs.items():
+        if not Path(path).is_file():
+            return f"{Path(path).name} is missing"
+        if output_sha256(path) != sha:
+            return f"{Path(path).name} is not the file recorded (damaged or replaced)"
+    return ""
+
+
+def _cached(npz: Path, key: str) -> tuple[IngestedSequence | None, str]:
+    """The existing record when ``npz`` was made with ``key`` and every output file is the one its
+    sidecar recorded; else None and, for an earlier output that no longer holds, why."""
     side = sidecar_path(npz)
     if not side.exists():
-        return None
-    meta = SequenceMeta.model_validate(json.loads(side.read_text()))
-    if meta.source_sha256 != sha or meta.extra.get("spec") != _spec_key(spec):
-        return None
-    return _record(meta, npz)
-
-
-def _spec_key(spec: SampleSpec) -> str:
-    return f"fps={spec.fps};frames={spec.frames};clip={spec.clip}"
+        return None, ""
+    try:
+        meta = SequenceMeta.model_validate_json(side.read_bytes())
+        outputs = json.loads(meta.extra.get("outputs", "{}"))
+    except ValueError:
+        return None, f"{side.name} is damaged"
+    if meta.extra.get("key") != key:
+        return None, ""
+    if problem := verify_outputs({str(npz.parent / name): sha for name, sha in outputs.items()}):
+        return None, problem
+    return _record(meta, npz).model_copy(update={"cached": True}), ""
 
 
 def _record(meta: SequenceMeta, npz: Path) -> IngestedSequence:
     rig, motion = npz.with_suffix(".rig.npz"), npz.with_suffix(".motion.npz")
+    skeleton = meta.extra.get("kind") == "skeleton"
     return IngestedSequence(
         id=meta.id,
-        path=str(npz),
+        path=str(motion if skeleton else npz),
         kind=meta.extra.get("kind", "mesh"),
         frames=meta.frames,
+        frames_available=int(meta.extra.get("frames_available", meta.frames)),
         vertices=meta.vertices,
         faces=meta.faces,
         fps=meta.fps,
@@ -238,7 +342,10 @@ def _record(meta: SequenceMeta, npz: Path) -> IngestedSequence:
         category=meta.category,
         action=meta.action,
         prompt=meta.prompt,
+        clip=meta.clip or "",
         source_sha256=meta.source_sha256,
+        key=meta.extra.get("key", ""),
+        outputs={str(npz.parent / name): sha for name, sha in json.loads(meta.extra.get("outputs", "{}")).items()},
         rig_path=str(rig) if rig.exists() else None,
         motion_path=str(motion) if motion.exists() else None,
     )
@@ -247,7 +354,23 @@ def _record(meta: SequenceMeta, npz: Path) -> IngestedSequence:
 def ingest_item(
     item: SourceItem, data_root: str | os.PathLike[str], spec: SampleSpec = SampleSpec()
 ) -> IngestedSequence:
-    """Ingest one work item into ``<data_root>/sequences``; idempotent, atomic, raises InputError."""
+    """THE ingest stage: one work item into ``<data_root>/sequences``; idempotent, atomic.
+
+    Parameters
+    ----------
+    item : what to read (file, clip, window)
+    data_root : the data root (``sequences/`` is written)
+    spec : fps and frames per window (the item picks clip and window)
+
+    Returns
+    -------
+    IngestedSequence: ``cached`` when every output recorded for the same key was served,
+    ``rebuilt`` saying why an earlier output was not (missing, damaged, replaced).
+
+    Raises
+    ------
+    InputError for bad input (naming the file and the problem).
+    """
     out_dir = Path(data_root) / "sequences"
     seq_id = sequence_id(item)
     npz = out_dir / f"{seq_id}.npz"
@@ -256,9 +379,11 @@ def ingest_item(
     if not Path(item.source).exists():
         raise InputError(item.source, "no such file or folder")
     sha = source_hash(item)
-    if (hit := _cached(npz, sha, spec)) is not None:
+    key = ingest_key(item, spec, sha)
+    hit, rebuilt = _cached(npz, key)
+    if hit is not None:
         return hit
-    result, motion, reader, version = read_item(item, spec)
+    result, motion, reader, version, available = read_item(item, spec)
     rig_path, motion_path = npz.with_suffix(".rig.npz"), npz.with_suffix(".motion.npz")
     meta = SequenceMeta(
         id=seq_id,
@@ -267,17 +392,17 @@ def ingest_item(
         action=item.action,
         prompt=item.prompt,
         fps=spec.fps,
-        clip=result.clip if result else None,
+        clip=(result.clip if result else None) or item.clip,
         source_path=str(Path(item.source).resolve()),
         source_sha256=sha,
         reader=reader,
         reader_version=version,
-        extra={"spec": _spec_key(spec), "kind": "mesh" if result else "skeleton"},
+        extra={"key": key, "kind": "mesh" if result else "skeleton", "frames_available": str(available)},
     )
     written: list[Path] = []
     try:
         sidecar_path(npz).unlink(missing_ok=True)  # the sidecar marks completion: drop it first
-        for stale in (rig_path, motion_path):
+        for stale in (rig_path, motion_path, npz):
             stale.unlink(missing_ok=True)
         if result is not None and result.rig is not None:
             written.append(result.rig.save(rig_path))
@@ -285,19 +410,22 @@ def ingest_item(
             written.append(motion.save(motion_path))
         if result is not None:
             written.append(save_sequence(npz, result.sequence, meta))
-            meta = load_sequence(npz)[1]
-        else:  # skeleton-only: the sidecar describes the motion file
-            meta = meta.model_copy(update={"frames": motion.frames})
-            write_text_atomic(sidecar_path(npz), meta.model_dump_json(indent=2))
+            frames = result.sequence.frames
+        else:
+            frames = motion.frames
+        outputs = {p.name: output_sha256(p) for p in written}
+        meta = meta.model_copy(update={"frames": frames, "extra": {**meta.extra, "outputs": json.dumps(outputs)}})
+        if result is not None:
+            meta = meta.model_copy(
+                update={"vertices": result.sequence.num_vertices, "faces": int(result.sequence.faces.shape[0])}
+            )
+        write_text_atomic(sidecar_path(npz), meta.model_dump_json(indent=2))
         written.append(sidecar_path(npz))
     except BaseException:
         for path in written + [npz]:
             path.unlink(missing_ok=True)
         raise
-    record = _record(meta, npz)
-    if result is None:
-        record = record.model_copy(update={"path": str(motion_path)})
-    return record
+    return _record(meta, npz).model_copy(update={"rebuilt": rebuilt})
 
 
 def ingest_sources(
@@ -308,19 +436,26 @@ def ingest_sources(
     objaverse_cache: str | None = None,
     captions: str | None = None,
     download: bool = False,
+    windows: str = "first",
 ) -> IngestReport:
-    """Ingest every source; a bad input becomes one line in ``failures`` and costs nothing else."""
+    """Ingest every source (every clip, and with ``windows="all"`` every window of ``spec.frames``).
+
+    A bad input becomes one line in ``failures`` and costs nothing else; every entry that discovery
+    did not take is listed in ``skipped`` with its reason. The caller holds the data root's lock.
+    """
     sequences: list[IngestedSequence] = []
     failures: list[IngestFailure] = []
+    skipped: list[SkippedEntry] = []
     for source in sources:
         try:
-            items = discover(
-                source, kind, spec.clip if isinstance(spec.clip, str) else None, objaverse_cache, captions, download
+            found = discover_source(
+                source, kind, spec.clip, objaverse_cache, captions, download, spec.fps, spec.frames, windows
             )
         except (InputError, OSError, ValueError) as exc:
             failures.append(IngestFailure(source=str(source), error=str(exc)))
             continue
-        for item in items:
+        skipped += found.skipped
+        for item in found.items:
             try:
                 sequences.append(ingest_item(item, data_root, spec))
             except InputError as exc:
@@ -331,4 +466,4 @@ def ingest_sources(
                 failures.append(
                     IngestFailure(source=item.source, error=f"{item.source}: {exc.__class__.__name__}: {exc}")
                 )
-    return IngestReport(sequences=sequences, failures=failures)
+    return IngestReport(sequences=sequences, failures=failures, skipped=skipped)

@@ -16,6 +16,7 @@ from typing import Literal
 from pydantic import BaseModel
 
 from ...data_schemas.errors import InputError
+from ...data_schemas.ingest import SkippedEntry
 
 MESH_EXTENSIONS = {
     ".glb": "gltf",
@@ -30,15 +31,19 @@ MESH_EXTENSIONS = {
 STATIC_EXTENSIONS = {".obj": "mesh", ".ply": "mesh"}
 FRAME_EXTENSIONS = {".obj", ".ply"}
 TRUEBONES_MESH_EXTENSIONS = (".glb", ".gltf", ".fbx")
+WINDOW_MODES = ("all", "first")
 
 
 def truebones_prompt(category: str, action: str) -> str:
-    """The paper's prompt template for Truebones Zoo."""
-    return f"This model represents a {category} creature or object. This animation shows the {category} performing the action {action}."
+    """The paper's prompt template for Truebones Zoo (also used for generic files: file stem and clip)."""
+    return (
+        f"This model represents a {category} creature or object. "
+        f"This animation shows the {category} performing the action {action}."
+    )
 
 
 class SourceItem(BaseModel):
-    """One sequence to ingest."""
+    """One sequence to ingest: a file (or frame folder), one clip of it and one window of that clip."""
 
     source: str  # the file (or frame folder) to read
     kind: Literal["gltf", "fbx", "bvh", "meshseq", "mesh", "truebones", "diffusion4d"]
@@ -46,33 +51,68 @@ class SourceItem(BaseModel):
     category: str = ""
     action: str = ""
     prompt: str = ""
-    clip: str | None = None
+    clip: str | None = None  # the clip's name (None: the file's first or only clip)
+    clip_index: int | None = None  # the clip's position in the file (wins over ``clip`` for the reader)
+    clips: int = 1  # clips in the file (ids name the clip when there are several)
+    window: int = 0  # which window of ``--frames`` frames of the clip
+    windows: int = 1  # windows this run takes of the clip (ids name the window when there are several)
+    frames_available: int | None = None  # frames of the whole clip at the run's fps, when known
     mesh: str | None = None  # Truebones: the creature's rigged mesh, if any
     uid: str | None = None  # Diffusion4D
     missing_reason: str | None = None  # a known failure, recorded without reading anything
 
 
+class Discovery(BaseModel):
+    """What a source expands to: the work items, and every entry not taken with its reason."""
+
+    items: list[SourceItem]
+    skipped: list[SkippedEntry] = []
+
+
 def slug(text: str) -> str:
+    """``text`` as a file-name-safe id part (letters, digits, ``_.-``)."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "unnamed"
 
 
+def _is_frame_folder(path: Path) -> bool:
+    """A folder of OBJ/PLY frames (at least two) and no animation files of its own."""
+    files = [p for p in path.iterdir() if p.is_file()]
+    frames = sum(p.suffix.lower() in FRAME_EXTENSIONS for p in files)
+    return frames >= 2 and not any(p.suffix.lower() in MESH_EXTENSIONS for p in files)
+
+
+def _looks_like_truebones(path: Path) -> bool:
+    """``<Creature>/<action>.bvh`` folders, at least one with its rigged mesh, and no loose animation
+    files at the top; or one creature folder: BVHs and a single mesh named like the folder."""
+    files = [p for p in path.iterdir() if p.is_file()]
+    if any(p.suffix.lower() in MESH_EXTENSIONS for p in files):
+        meshes = [p for p in files if p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS]
+        others = [p for p in files if p.suffix.lower() in MESH_EXTENSIONS and p.suffix.lower() != ".bvh"]
+        return (
+            len(meshes) == 1
+            and meshes == others
+            and meshes[0].stem.lower() == path.name.lower()
+            and any(p.suffix.lower() == ".bvh" for p in files)
+        )
+    creatures = [d for d in path.iterdir() if d.is_dir() and any(d.glob("*.bvh"))]
+    return any(any(p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS for p in d.iterdir()) for d in creatures)
+
+
 def detect_kind(path: Path) -> str:
-    """Guess a source's kind from its name and contents."""
+    """Guess a source's kind from its name and contents.
+
+    A folder is a zoo (it holds ``zoo_manifest.json``), a frame folder (OBJ/PLY frames), Truebones
+    (see :func:`_looks_like_truebones`) or else ``generic``: every readable file and frame folder
+    below it. A file's kind comes from its extension (``.txt``: a Diffusion4D uid list).
+    """
     if path.is_dir():
         if (path / "zoo_manifest.json").is_file():
             return "zoo"
-        entries = list(path.iterdir())
-        if any(e.is_dir() and any(e.glob("*.bvh")) for e in entries):
-            return "truebones"
-        if any(e.suffix.lower() in FRAME_EXTENSIONS for e in entries):
+        if _is_frame_folder(path):
             return "meshseq"
-        if any(e.suffix.lower() == ".bvh" for e in entries):
+        if _looks_like_truebones(path):
             return "truebones"
-        if any(e.suffix.lower() in MESH_EXTENSIONS for e in entries):
-            return "files"
-        raise InputError(
-            path, "cannot tell what this folder holds (no animated files, BVH, OBJ/PLY frames or creature folders)"
-        )
+        return "generic"
     suffix = path.suffix.lower()
     if suffix in MESH_EXTENSIONS:
         return MESH_EXTENSIONS[suffix]
@@ -91,23 +131,156 @@ def discover(
     captions: str | None = None,
     download: bool = False,
 ) -> list[SourceItem]:
-    """Expand one CLI source into work items; raises :class:`InputError` if it cannot be expanded."""
+    """The work items of one source (see :func:`discover_source`; entries not taken are dropped here)."""
+    return discover_source(path, kind, clip, objaverse_cache, captions, download).items
+
+
+def discover_source(
+    path: str | os.PathLike[str],
+    kind: str = "auto",
+    clip: str | int | None = None,
+    objaverse_cache: str | None = None,
+    captions: str | None = None,
+    download: bool = False,
+    fps: float = 30.0,
+    frames: int | None = None,
+    windows: str = "first",
+) -> Discovery:
+    """Expand one source into work items, listing every entry not taken with its reason.
+
+    Parameters
+    ----------
+    path : a file, a folder (searched recursively for ``generic``), a zoo folder or a uid list
+    kind : ``auto`` (:func:`detect_kind`), ``generic``, ``truebones``, ``zoo``, ``diffusion4d`` or a
+        file kind (``gltf``, ``fbx``, ``bvh``, ``meshseq``, ``mesh``)
+    clip : take only this clip (name or index) of each file; default every clip
+    fps, frames, windows : a clip longer than ``frames`` frames at ``fps`` gives one item per window
+        of ``frames`` frames (``windows="all"``) or only its first (``"first"``); ``frames=None``
+        takes each clip whole
+
+    Raises
+    ------
+    InputError when the source itself does not exist or cannot be expanded.
+    """
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file or folder")
+    if windows not in WINDOW_MODES:
+        raise InputError(path, f"unknown windows mode {windows!r} (available: {', '.join(WINDOW_MODES)})")
     kind = detect_kind(path) if kind == "auto" else kind
-    if kind == "files":  # a generic folder: every readable file in it, in name order
-        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
-        return [item for f in files for item in discover(f, "auto", clip)]
+    if kind in ("generic", "files"):
+        if path.is_file():
+            kind = detect_kind(path)
+        else:
+            return _discover_tree(path, clip, fps, frames, windows)
     if kind == "truebones":
-        return discover_truebones(path)
-    if kind == "zoo":
-        return discover_zoo(path)
-    if kind == "diffusion4d":
-        return discover_diffusion4d(path, objaverse_cache, captions, download)
-    if kind in ("gltf", "fbx", "bvh", "meshseq", "mesh"):
-        return [SourceItem(source=str(path), kind=kind, category=path.parent.name, action=path.stem, clip=clip)]
-    raise InputError(path, f"unknown source kind {kind!r}")
+        items = discover_truebones(path)
+    elif kind == "zoo":
+        items = discover_zoo(path)
+    elif kind == "diffusion4d":
+        items = discover_diffusion4d(path, objaverse_cache, captions, download)
+    elif kind in ("gltf", "fbx", "bvh", "meshseq", "mesh"):
+        return _discover_file(path, kind, clip, fps, frames, windows)
+    else:
+        raise InputError(path, f"unknown source kind {kind!r}")
+    return Discovery(items=[w for item in items for w in _windows_of(item, fps, frames, windows)])
+
+
+def _discover_tree(root: Path, clip: str | int | None, fps: float, frames: int | None, windows: str) -> Discovery:
+    """Every readable file and frame folder below ``root`` (sorted); everything else is skipped."""
+    found = Discovery(items=[])
+    for folder, subdirs, files in os.walk(root):
+        here = Path(folder)
+        subdirs.sort()
+        if here != root and _is_frame_folder(here):
+            found.items += _discover_file(here, "meshseq", clip, fps, frames, windows).items
+            found.skipped += [
+                SkippedEntry(path=str(here / f), reason=f"not a frame of the frame folder {here.name}")
+                for f in sorted(files)
+                if Path(f).suffix.lower() not in FRAME_EXTENSIONS
+            ]
+            subdirs.clear()
+            continue
+        frame_files = [f for f in files if Path(f).suffix.lower() in FRAME_EXTENSIONS]
+        for name in sorted(files):
+            entry = here / name
+            suffix = entry.suffix.lower()
+            if suffix in MESH_EXTENSIONS:
+                part = _discover_file(entry, MESH_EXTENSIONS[suffix], clip, fps, frames, windows)
+                found.items += part.items
+                found.skipped += part.skipped
+            elif suffix in FRAME_EXTENSIONS:
+                reason = (
+                    "a single OBJ/PLY is a static mesh, not a sequence (a folder of frames is one)"
+                    if len(frame_files) == 1
+                    else f"OBJ/PLY frames next to animation files: put them in a folder of their own ({here})"
+                )
+                found.skipped.append(SkippedEntry(path=str(entry), reason=reason))
+            else:
+                found.skipped.append(
+                    SkippedEntry(path=str(entry), reason=f"not an animation format ({suffix or 'no extension'})")
+                )
+    return found
+
+
+def _discover_file(
+    path: Path, kind: str, clip: str | int | None, fps: float, frames: int | None, windows: str
+) -> Discovery:
+    """One file's items: one per clip (or only ``clip``), each split into windows."""
+    base = SourceItem(source=str(path), kind=kind, category=path.stem, action=path.stem)
+    if kind == "mesh":
+        return Discovery(items=[base.model_copy(update={"clip": clip if isinstance(clip, str) else None})])
+    from .clips import list_clips
+
+    try:
+        clips = list_clips(path)
+    except InputError as exc:  # unreadable: one failed sequence naming the problem
+        return Discovery(items=[base.model_copy(update={"missing_reason": exc.problem})])
+    if not clips:
+        return Discovery(items=[], skipped=[SkippedEntry(path=str(path), reason="no animation (a static mesh)")])
+    if clip is not None:
+        chosen = [c for c in clips if c.name == clip or (isinstance(clip, int) and c.index == clip)]
+        if not chosen:
+            names = ", ".join(c.name or str(c.index) for c in clips)
+            return Discovery(items=[base.model_copy(update={"missing_reason": f"no clip {clip!r} (clips: {names})"})])
+        clips_taken, named = chosen, True
+    else:
+        clips_taken, named = clips, len(clips) > 1
+    items = []
+    for info in clips_taken:
+        action = info.name or path.stem
+        item = base.model_copy(
+            update={
+                "clip": info.name or None,
+                "clip_index": info.index,
+                "clips": len(clips) if named else 1,
+                "action": action,
+                "prompt": truebones_prompt(path.stem, action.replace("_", " ")),
+                "frames_available": info.frame_count(fps),
+            }
+        )
+        items += _windows_of(item, fps, frames, windows)
+    return Discovery(items=items)
+
+
+def _windows_of(item: SourceItem, fps: float, frames: int | None, windows: str) -> list[SourceItem]:
+    """``item`` once per window of ``frames`` frames its clip holds (only the first unless ``all``)."""
+    if frames is None or windows == "first" or item.missing_reason:
+        return [item]
+    available = item.frames_available
+    if available is None:
+        from .clips import list_clips
+
+        try:
+            clips = list_clips(item.source)
+        except InputError:
+            return [item]  # the reader names the problem when the item is ingested
+        available = clips[item.clip_index or 0].frame_count(fps) if clips else 1
+        item = item.model_copy(update={"frames_available": available})
+    if available <= frames:
+        return [item]
+    count = -(-available // frames)
+    return [item.model_copy(update={"window": k, "windows": count}) for k in range(count)]
 
 
 def discover_truebones(root: Path) -> list[SourceItem]:

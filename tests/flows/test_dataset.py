@@ -18,7 +18,8 @@ import pytest
 
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.data_schemas.shards import SHARD_SCHEMA, row_arrays
-from skelgen4d.tasks import dataset as stage
+from skelgen4d.tasks import dataset
+from skelgen4d.tasks.dataset import process
 from skelgen4d.tasks.ingest.sources import SourceItem
 from skelgen4d.tasks.zoo import write_zoo
 
@@ -41,12 +42,12 @@ def zoo_dir(tmp_path_factory):
 def _run(**kwargs):
     from skelgen4d.flows.dataset import DatasetRunParams, run_dataset
 
-    return run_dataset(DatasetRunParams(**{"frames": 12, "workers": 2, "rig": "source"} | kwargs))
+    return run_dataset(DatasetRunParams(**{"frames": 12, "windows": "first", "workers": 2, "rig": "source"} | kwargs))
 
 
 def _shard_ids(data_root: Path) -> list[str]:
     ids = []
-    for shard in stage.current_shards(data_root):
+    for shard in dataset.current_shards(data_root):
         ids += pq.read_table(shard, columns=["id"]).column("id").to_pylist()
     return ids
 
@@ -89,18 +90,18 @@ def test_zoo_run_shards_cache_and_refit(prefect_server, zoo_dir, tmp_path):
     second = _run(source=str(zoo_dir), data_root=str(data))
     assert second.succeeded == first.total and sorted(_shard_ids(data)) == sorted(ids)
     assert second.shards == first.shards  # the same fit rows: the shard files are kept, not rewritten
-    records = stage.load_outcomes(data)
+    records = dataset.load_outcomes(data)
     assert all(all(s.cached for s in r.stages.values()) for r in records.values())
 
     # Only the fit config changed: re-fit without re-ingesting or re-rigging.
     third = _run(source=str(zoo_dir), data_root=str(data), solver="lstsq")
     assert third.total == first.total
-    records = stage.load_outcomes(data)
+    records = dataset.load_outcomes(data)
     assert all(
         r.stages["ingest"].cached and r.stages["rig"].cached and not r.stages["fit"].cached for r in records.values()
     )
     assert {
-        pq.read_table(s, columns=["solver"]).column("solver").to_pylist()[0] for s in stage.current_shards(data)
+        pq.read_table(s, columns=["solver"]).column("solver").to_pylist()[0] for s in dataset.current_shards(data)
     } == {"lstsq"}
     _no_partial_files(data)
 
@@ -133,7 +134,7 @@ def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path, shared
     report = json.loads(Path(summary.report).read_text())
     reasons = " ".join(report["failure_reasons"])
     assert "truncated" in reasons and "non-finite" in reasons and "empty file" in reasons
-    records = stage.load_outcomes(data)
+    records = dataset.load_outcomes(data)
     assert records["truncated"].failed_stage == "ingest" and "truncated.glb" in records["truncated"].reason
     bad_rig = records["RecursiveSkeletons"]
     assert bad_rig.failed_stage == "rig" and not bad_rig.rig_valid and "too_many_joints" in bad_rig.rig_problems
@@ -152,7 +153,7 @@ def test_broken_files_then_only_failed(prefect_server, zoo_dir, tmp_path, shared
 def _flaky_ingest(monkeypatch, failing: str, times: int) -> dict:
     """Make ingest raise a transient OSError for the source named ``failing``, ``times`` times."""
     calls: dict[str, int] = {}
-    real = stage.ingest_item
+    real = process.ingest_item
 
     def ingest(item, *args, **kwargs):
         name = Path(item.source).name
@@ -161,7 +162,7 @@ def _flaky_ingest(monkeypatch, failing: str, times: int) -> dict:
             raise OSError(f"simulated transient read error #{calls[name]}")
         return real(item, *args, **kwargs)
 
-    monkeypatch.setattr(stage, "ingest_item", ingest)
+    monkeypatch.setattr(process, "ingest_item", ingest)
     return calls
 
 
@@ -180,7 +181,7 @@ def test_transient_errors_retry_bad_input_does_not(prefect_server, zoo_dir, tmp_
     calls = _flaky_ingest(monkeypatch, good[0].name, times=1)
     summary = _run(source=str(folder), data_root=str(tmp_path / "data"), batch_size=1)
     assert summary.total == 4 and summary.succeeded == 3
-    records = stage.load_outcomes(tmp_path / "data")
+    records = dataset.load_outcomes(tmp_path / "data")
     assert (
         records[good[0].stem].status == "succeeded" and records[good[0].stem].attempts == 2 and calls[good[0].name] == 2
     )
@@ -195,7 +196,7 @@ def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp
     data = tmp_path / "data"
     summary = _run(source=str(folder), data_root=str(data), batch_size=3)  # all three in one task
     assert summary.total == 3 and summary.succeeded == 2 and summary.failed == 1
-    records = stage.load_outcomes(data)
+    records = dataset.load_outcomes(data)
     crashed = records[good[1].stem]
     assert (
         crashed.failed_stage == "crash"
@@ -209,15 +210,15 @@ def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp
 
 def test_batches_balance_workers_and_cap_their_size():
     items = [SourceItem(source=f"/x/{i}.glb", kind="gltf") for i in range(1000)]
-    batches = stage.plan_batches(items, workers=2)
-    assert [i for b in batches for i in b] == items and max(map(len, batches)) == stage.MAX_BATCH
-    assert len(stage.plan_batches(items[:24], workers=2)) == 12 and stage.plan_batches([], 2) == []
-    assert [len(b) for b in stage.plan_batches(items[:5], workers=2, batch_size=2)] == [2, 2, 1]
+    batches = dataset.plan_batches(items, workers=2)
+    assert [i for b in batches for i in b] == items and max(map(len, batches)) == dataset.MAX_BATCH
+    assert len(dataset.plan_batches(items[:24], workers=2)) == 12 and dataset.plan_batches([], 2) == []
+    assert [len(b) for b in dataset.plan_batches(items[:5], workers=2, batch_size=2)] == [2, 2, 1]
 
 
 def test_second_run_on_a_locked_root_refuses(tmp_path):
-    with stage.data_root_lock(tmp_path), pytest.raises(InputError, match="another dataset run holds the lock"):
-        with stage.data_root_lock(tmp_path):
+    with dataset.data_root_lock(tmp_path), pytest.raises(InputError, match="another run holds the lock"):
+        with dataset.data_root_lock(tmp_path):
             pass
 
 
@@ -252,6 +253,8 @@ def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
         "12",
         "--rig",
         "source",
+        "--windows",
+        "first",
         "--json",
     ]
     proc = subprocess.Popen(
@@ -271,7 +274,7 @@ def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     proc.wait()
     assert killed, "the run finished before the kill point"
     # Whatever was on disk at the kill: listed shards are complete, and nothing partial is visible.
-    for shard in stage.current_shards(data):
+    for shard in dataset.current_shards(data):
         pq.read_table(shard)
     rerun = subprocess.run(cmd, env=_cli_env(tmp_path), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]

@@ -47,7 +47,9 @@ def test_mixed_sources_with_broken_files(shared_file, tmp_path):
         ],
         root,
     )
-    assert [s.id for s in report.sequences] == ["Fox", "01_01"]
+    # Every clip of a file is its own sequence (Fox holds three), named by the clip.
+    assert [s.id for s in report.sequences] == ["Fox__Survey", "Fox__Walk", "Fox__Run", "01_01"]
+    assert [s.clip for s in report.sequences[:3]] == ["Survey", "Walk", "Run"]
     assert len(report.failures) == 4
     for failure in report.failures:
         assert failure.source in failure.error and ": " in failure.error
@@ -60,7 +62,8 @@ def test_mixed_sources_with_broken_files(shared_file, tmp_path):
     )
     _no_partial_files(root)
 
-    fox_record, bvh_record = report.sequences
+    fox_record, bvh_record = report.sequences[0], report.sequences[3]
+    assert fox_record.frames_available == 103 and bvh_record.frames_available == 688
     assert fox_record.frames == 24 and fox_record.vertices == 1728 and fox_record.fps == 30
     sequence, meta = load_sequence(fox_record.path)
     assert meta.source_sha256 == fox_record.source_sha256 and meta.reader == "gltf"
@@ -82,7 +85,8 @@ def test_rerun_is_cached_and_changed_source_reprocessed(shared_file, tmp_path):
     side = root / "sequences" / "RiggedSimple.json"
     stamp = side.stat().st_mtime_ns
     again = ingest_sources([str(src)], root).sequences[0]
-    assert again == first and side.stat().st_mtime_ns == stamp  # nothing rewritten
+    assert again.cached and not first.cached and side.stat().st_mtime_ns == stamp  # nothing rewritten
+    assert again.model_copy(update={"cached": False}) == first
     # Other sampling settings re-read the file.
     longer = ingest_sources([str(src)], root, spec=SampleSpec(frames=30)).sequences[0]
     assert longer.frames == 30
@@ -141,7 +145,10 @@ def test_cli_ingest_json(shared_file, tmp_path):
     assert set(seq) == {
         "id",
         "path",
+        "kind",
+        "clip",
         "frames",
+        "frames_available",
         "vertices",
         "faces",
         "fps",
@@ -152,7 +159,8 @@ def test_cli_ingest_json(shared_file, tmp_path):
         "source_sha256",
     }
     assert seq["id"] == "Fox__Walk" and seq["frames"] == 22 and seq["path"].endswith(".npz")
-    assert payload["failures"][0]["source"].endswith("nope.glb")
+    assert seq["clip"] == "Walk" and seq["frames_available"] == 22 and seq["kind"] == "mesh"
+    assert payload["failures"][0]["source"].endswith("nope.glb") and payload["skipped"] == []
 
 
 @pytest.fixture(scope="module")
