@@ -95,11 +95,11 @@ def list_clips(path: str | os.PathLike[str]) -> list[ClipInfo]:
 
 def _gltf_clips(path: Path) -> list[ClipInfo]:
     from .gltf import clip_ranges, load_gltf_document
+    from .gltf_document import get_str
 
     doc = load_gltf_document(path)
-    stored = [a.get("name") for a in doc.items("animations")]
     return [
-        ClipInfo(stored[i] if isinstance(stored[i], str) else "", i, 0.0, end)
+        ClipInfo(get_str(doc, doc.item("animations", i), "name", f"animations[{i}]", ""), i, 0.0, end)
         for i, (_, end) in enumerate(clip_ranges(doc))
     ]
 

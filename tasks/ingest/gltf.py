@@ -217,7 +217,7 @@ def _scene_order(doc: GltfDocument) -> tuple[list[int], dict[int, int]]:
     """Nodes of the default scene depth-first, and each one's parent (-1 for roots)."""
     nodes = doc.items("nodes")
     if doc.items("scenes"):
-        scene_index = get_int(doc, doc.json, "scene", "the document", 0)
+        scene_index = get_int(doc, doc.json, "scene", "", 0)
         roots = get_indices(doc, doc.item("scenes", scene_index), "nodes", f"scenes[{scene_index}]")
     else:  # no scene: every node without a parent is a root
         children = {
@@ -259,7 +259,7 @@ def _vertex_count(doc: GltfDocument, order: list[int]) -> int:
     for node_index in order:
         mesh = _mesh_of(doc, node_index)
         for prim in _primitives(doc, mesh, f"meshes of nodes[{node_index}]") if mesh is not None else []:
-            attrs = get_dict(doc, prim, "attributes", "a primitive", {})
+            attrs = get_dict(doc, prim, "attributes", f"meshes of nodes[{node_index}]", {})
             if "POSITION" in attrs:
                 accessor = doc.item("accessors", attrs["POSITION"])
                 total += get_int(doc, accessor, "count", f"accessors[{attrs['POSITION']}]")
@@ -285,9 +285,13 @@ def _evaluate_scene(doc: GltfDocument, times: np.ndarray, clip_index: int | None
         scale[:, i] = get_numbers(doc, node, "scale", where, [1, 1, 1], 3)
         mesh = _mesh_of(doc, i)
         if mesh is not None:
-            prims = _primitives(doc, mesh, where)
-            n_targets = max((len(get_list(doc, p, "targets", "a primitive", [])) for p in prims), default=0)
-            default = get_numbers(doc, mesh, "weights", "a mesh", [0.0] * n_targets, None)
+            mesh_where = f"meshes[{node['mesh']}]"
+            prims = _primitives(doc, mesh, mesh_where)
+            n_targets = max(
+                (len(get_list(doc, p, "targets", f"{mesh_where}.primitives[{k}]", [])) for k, p in enumerate(prims)),
+                default=0,
+            )
+            default = get_numbers(doc, mesh, "weights", mesh_where, [0.0] * n_targets, None)
             default = get_numbers(doc, node, "weights", where, default.tolist(), None)[:n_targets]
             weights[i] = np.tile(np.pad(default, (0, n_targets - len(default))), (n_frames, 1))
     animated: set[int] = set()

@@ -92,12 +92,17 @@ def _show(value: object) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def _field(where: str, key: str) -> str:
+    """How messages name field ``key`` of ``where`` (``''`` is the top-level object)."""
+    return f"{where}.{key}" if where else f"'{key}'"
+
+
 def get_value(doc: GltfDocument, obj: dict, key: str, where: str, default: Any = _REQUIRED) -> Any:
     """``obj[key]``, or ``default`` when absent; a missing required key is an :class:`InputError`."""
     if key in obj:
         return obj[key]
     if default is _REQUIRED:
-        raise doc.fail(f"{where} has no '{key}'")
+        raise doc.fail(f"{where or 'the document'} has no '{key}'")
     return default
 
 
@@ -107,7 +112,7 @@ def get_int(doc: GltfDocument, obj: dict, key: str, where: str, default: Any = _
     if value is default and key not in obj:
         return value
     if not _is_int(value) or value < minimum:
-        raise doc.fail(f"{where}.{key} must be an integer >= {minimum}, got {_show(value)}")
+        raise doc.fail(f"{_field(where, key)} must be an integer >= {minimum}, got {_show(value)}")
     return value
 
 
@@ -115,7 +120,7 @@ def get_str(doc: GltfDocument, obj: dict, key: str, where: str, default: Any = _
     """A string field (``default`` when absent)."""
     value = get_value(doc, obj, key, where, default)
     if key in obj and not isinstance(value, str):
-        raise doc.fail(f"{where}.{key} must be a string, got {_show(value)}")
+        raise doc.fail(f"{_field(where, key)} must be a string, got {_show(value)}")
     return value
 
 
@@ -123,7 +128,7 @@ def get_list(doc: GltfDocument, obj: dict, key: str, where: str, default: Any = 
     """A list field (``default`` when absent)."""
     value = get_value(doc, obj, key, where, default)
     if key in obj and not isinstance(value, list):
-        raise doc.fail(f"{where}.{key} must be a list, got {_type_name(value)}")
+        raise doc.fail(f"{_field(where, key)} must be a list, got {_type_name(value)}")
     return value
 
 
@@ -131,7 +136,7 @@ def get_dict(doc: GltfDocument, obj: dict, key: str, where: str, default: Any = 
     """An object field (``default`` when absent)."""
     value = get_value(doc, obj, key, where, default)
     if key in obj and not isinstance(value, dict):
-        raise doc.fail(f"{where}.{key} must be an object, got {_type_name(value)}")
+        raise doc.fail(f"{_field(where, key)} must be an object, got {_type_name(value)}")
     return value
 
 
@@ -139,7 +144,7 @@ def get_indices(doc: GltfDocument, obj: dict, key: str, where: str) -> list[int]
     """A list of non-negative integers (empty when absent)."""
     values = get_list(doc, obj, key, where, [])
     if not all(_is_int(v) and v >= 0 for v in values):
-        raise doc.fail(f"{where}.{key} must list non-negative integers")
+        raise doc.fail(f"{_field(where, key)} must list non-negative integers")
     return values
 
 
@@ -149,12 +154,12 @@ def get_numbers(
     """A list of finite numbers of length ``size`` (any length when None), as float64."""
     values = get_list(doc, obj, key, where, default)
     if size is not None and len(values) != size:
-        raise doc.fail(f"{where}.{key} must hold {size} numbers, got {len(values)}")
+        raise doc.fail(f"{_field(where, key)} must hold {size} numbers, got {len(values)}")
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        raise doc.fail(f"{where}.{key} must hold numbers only")
+        raise doc.fail(f"{_field(where, key)} must hold numbers only")
     array = np.asarray(values, dtype=np.float64)
     if not (np.abs(array) <= MAX_ABS_VALUE).all():
-        raise doc.fail(f"{where}.{key} holds a non-finite or absurd number")
+        raise doc.fail(f"{_field(where, key)} holds a non-finite or absurd number")
     return array
 
 

@@ -269,6 +269,7 @@ def read_mesh_frame(path: str | os.PathLike[str], want_faces: bool = True) -> tu
         vertices, faces = _parse_ply(path, want_faces)
     else:
         raise InputError(path, f"unsupported mesh format '{path.suffix}' (expected .obj or .ply)")
+    _check_finite(path, vertices, 0)
     return vertices, _check_faces(path, faces, vertices.shape[0])
 
 
@@ -299,8 +300,7 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
         frame = first if k == 0 else read_mesh_frame(file, want_faces=False)[0]
         if frame.shape[0] != count:
             raise InputError(file, f"{frame.shape[0]} vertices, but the first frame {files[0].name} has {count}")
-        _check_finite(file, frame, first_frame + k)  # before the float32 cast, where 1e300 would overflow
-        vertices[k] = frame
+        vertices[k] = frame  # finite and within MAX_ABS_VALUE: read_mesh_frame checked
     times = (first_frame + np.arange(len(files), dtype=np.float64)) / spec.fps
     return _finish(folder, vertices, faces, times, "meshseq", spec.fps, len(all_files))
 
