@@ -10,7 +10,10 @@ Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
 - ``fast`` (default): weighted Procrustes (Kabsch) per bone in block-coordinate (Gauss-Seidel)
   sweeps, as Dem Bones / SSDR do, compiled (:mod:`.fitting_kernels`), each frame warm-started from
   the previous one and sweeping until its error is below the tolerance; frames where sweeps
-  converge slowly finish with Levenberg-Marquardt on per-bone rigid transforms. An optional
+  converge slowly finish with Levenberg-Marquardt on per-bone rigid transforms (a sparse solve by
+  overlapping bone pairs, so a step costs about what a few sweeps do). Both have a budget (``sweeps``,
+  ``max_lm_steps``); frames that end on it are reported (``extra["capped"]``, ``"capped_frames"``),
+  so the cost of a sequence is bounded by its frames and joints, whatever its vertices. An optional
   temporal smoothness term (``temporal_weight``) couples the frames in LM. With free local
   translations, per-bone world transforms and hierarchical local poses describe the same set of
   skins, so the result converts exactly to local poses.
@@ -31,8 +34,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse
+import scipy.sparse.linalg
 import torch
 
 from ..data_schemas.errors import InputError
@@ -342,14 +345,14 @@ class BoneMoments:
         return self.target_sq - 2 * cross + pred_sq
 
 
-def normal_equations(
+def normal_blocks(
     moments: BoneMoments, rot: np.ndarray, trans: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gauss-Newton system over per-bone world twists (omega, u), ``p -> p + omega x p + u``.
+    """Gauss-Newton system over per-bone world twists (omega, u), ``p -> p + omega x p + u``, by blocks.
 
-    Returns A (T, 6J, 6J), g (T, 6J) (gradient of half the squared error) and the energy (T,).
+    Returns the (T, P, 6, 6) block of every bone pair (row bone ``pair_a``, column bone ``pair_b``),
+    g (T, J, 6) (gradient of half the squared error) and the energy (T,).
     """
-    t, j = rot.shape[:2]
     o, s_a, s_b = moments.pair_terms(rot, trans)
     eye = np.eye(3)
     blocks = np.zeros(o.shape[:2] + (6, 6))
@@ -357,33 +360,76 @@ def normal_equations(
     blocks[..., :3, 3:] = _skew_np(s_a)
     blocks[..., 3:, :3] = -_skew_np(s_b)
     blocks[..., 3:, 3:] = moments.m0[None, :, None, None] * eye
-    a = np.zeros((t, j, j, 6, 6))
-    a[:, moments.pair_a, moments.pair_b] = blocks
-    a = a.transpose(0, 1, 3, 2, 4).reshape(t, 6 * j, 6 * j)
     # g_a = sum_i w_a [p_a x e_i ; e_i], e = pred - x
     pred_cross = moments.sum_by_first(_vee(o - np.swapaxes(o, -1, -2)))
     pred_sum = moments.sum_by_first(s_b)
     target_cross = _vee(moments.c @ np.swapaxes(rot, -1, -2) - rot @ np.swapaxes(moments.c, -1, -2)) + np.cross(
         trans, moments.c1
     )
-    g = np.concatenate([pred_cross - target_cross, pred_sum - moments.c1], axis=-1).reshape(t, 6 * j)
+    g = np.concatenate([pred_cross - target_cross, pred_sum - moments.c1], axis=-1)
     cross = np.einsum("tjik,tjik->t", rot, moments.c) + np.einsum("tji,tji->t", trans, moments.c1)
     energy = moments.target_sq - 2 * cross + np.trace(o, axis1=-2, axis2=-1).sum(1)
-    return a, g, energy
+    return blocks, g, energy
 
 
-def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve the damped (symmetric positive definite) systems a (T, n, n) x = b (T, n).
+def normal_equations(
+    moments: BoneMoments, rot: np.ndarray, trans: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The system of :func:`normal_blocks` as dense matrices (the reference the tests check it by).
 
-    A Cholesky per frame: numpy's batched ``solve`` was 25x slower on these sizes here.
+    Returns A (T, 6J, 6J), g (T, 6J) (gradient of half the squared error) and the energy (T,).
     """
-    out = np.empty_like(b)
-    for t in range(a.shape[0]):
-        try:
-            out[t] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(a[t], check_finite=False), b[t], check_finite=False)
-        except np.linalg.LinAlgError:  # not positive definite (a bone with no support): least squares
-            out[t] = np.linalg.lstsq(a[t], b[t], rcond=None)[0]
-    return out
+    t, j = rot.shape[:2]
+    blocks, g, energy = normal_blocks(moments, rot, trans)
+    a = np.zeros((t, j, j, 6, 6))
+    a[:, moments.pair_a, moments.pair_b] = blocks
+    return a.transpose(0, 1, 3, 2, 4).reshape(t, 6 * j, 6 * j), g.reshape(t, 6 * j), energy
+
+
+# The damped system is symmetric positive definite: a symmetric fill-reducing ordering and no
+# pivoting: on Parrot's 43-bone system (258 rows, 13k non-zeros) 14k factor entries in 0.6 ms instead
+# of 36k in 1.1 ms with SuperLU's default column ordering.
+SPLU_SYMMETRIC = {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.0, "options": {"SymmetricMode": True}}
+
+
+class BlockSystem:
+    """The sparsity of the LM system: a 6x6 block per bone pair that shares a vertex, over the bones
+    that move vertices (a bone without vertices has no row: its step is zero).
+
+    A dense (6J)^3 Cholesky per frame and step made one LM step cost as much as ~600 Kabsch sweeps on
+    a 64-joint rig; a tree's bones overlap only their neighbours, and the sparse LU is cheap.
+    """
+
+    def __init__(self, moments: BoneMoments):
+        self.bones = np.flatnonzero(np.diff(moments.pair_start) > 0)
+        slot = np.full(moments.joints, -1, dtype=np.int64)
+        slot[self.bones] = np.arange(len(self.bones))
+        self.size = 6 * len(self.bones)
+        six = np.arange(6)
+        rows = (6 * slot[moments.pair_a])[:, None, None] + six[None, :, None]
+        cols = (6 * slot[moments.pair_b])[:, None, None] + six[None, None, :]
+        rows, cols = np.broadcast_arrays(rows, cols)
+        pattern = scipy.sparse.csc_matrix(
+            (np.arange(1, rows.size + 1, dtype=np.float64), (rows.ravel(), cols.ravel())), shape=(self.size,) * 2
+        )
+        self.order = pattern.data.astype(np.int64) - 1  # block entries in CSC order (pairs are unique)
+        self.indices, self.indptr = pattern.indices, pattern.indptr
+        self.self_pair = moments.self_pair[self.bones]
+
+    def solve(self, blocks: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Solve the (T, P, 6, 6) block systems for right-hand sides g (T, J, 6); returns (T, J, 6)."""
+        out = np.zeros(g.shape)
+        rhs = g[:, self.bones].reshape(len(g), -1)
+        for t in range(len(g)):
+            matrix = scipy.sparse.csc_matrix(
+                (blocks[t].ravel()[self.order], self.indices, self.indptr), shape=(self.size,) * 2
+            )
+            try:
+                x = scipy.sparse.linalg.splu(matrix, **SPLU_SYMMETRIC).solve(rhs[t])
+            except RuntimeError:  # exactly singular: least squares
+                x = np.linalg.lstsq(matrix.toarray(), rhs[t], rcond=None)[0]
+            out[t, self.bones] = x.reshape(-1, 6)
+        return out
 
 
 def apply_twist(
@@ -469,15 +515,20 @@ def temporal_energy(moments: BoneMoments, rot: np.ndarray, trans: np.ndarray) ->
 
 def _levenberg_marquardt(
     moments: BoneMoments, rot: np.ndarray, trans: np.ndarray, config: FitConfig, n_vertices: int, active: np.ndarray
-) -> int:
+) -> tuple[int, np.ndarray]:
     """LM on per-bone world twists of the ``active`` frames (in place). Without smoothness every
     frame is its own system; with it, even and odd frames take turns (each half-step holds the
-    other frames fixed, so every accepted step lowers the whole objective)."""
+    other frames fixed, so every accepted step lowers the whole objective).
+
+    Returns the steps taken and the (T,) mask of frames still unconverged when the steps ran out.
+    """
     frames = rot.shape[0]
     weight = config.temporal_weight
     lam = np.full(frames, 1e-8)
     active = active.copy()
     groups = [np.arange(frames)] if weight == 0 else [np.arange(0, frames, 2), np.arange(1, frames, 2)]
+    system = BlockSystem(moments)
+    six = np.arange(6)
     steps = 0
     for steps in range(1, config.max_lm_steps + 1):
         if not active.any():
@@ -488,20 +539,18 @@ def _levenberg_marquardt(
             if len(idx) == 0:
                 continue
             sub = _subset(moments, idx)
-            a, g, energy = normal_equations(sub, rot[idx], trans[idx])
+            blocks, g, energy = normal_blocks(sub, rot[idx], trans[idx])
             if weight:
                 hess, grad, smooth = temporal_terms(moments, rot, trans, idx)
-                a.reshape(len(idx), moments.joints, 6, moments.joints, 6)[
-                    :, np.arange(moments.joints), :, np.arange(moments.joints), :
-                ] += weight * hess.transpose(1, 0, 2, 3)
-                g = g + weight * grad.reshape(len(idx), -1)
+                blocks[:, system.self_pair] += weight * hess[:, system.bones]
+                g = g + weight * grad
                 energy = energy + weight * smooth
-            diag = np.einsum("tii->ti", a)
-            # Bones that move no vertex have all-zero rows: pin them (unit diagonal, zero gradient)
-            # so the system stays positive definite and their step is zero.
-            unsupported = diag <= 1e-12 * diag.max(axis=1, keepdims=True)
-            a[:, np.arange(a.shape[1]), np.arange(a.shape[1])] += lam[idx, None] * diag + unsupported
-            step = -_solve_spd(a, g).reshape(len(idx), -1, 6)
+            diag = blocks[:, system.self_pair][..., six, six]  # (F, B, 6)
+            # A direction that moves no vertex (an empty diagonal entry) is pinned with a unit
+            # diagonal, so the system stays non-singular and the step along it is zero.
+            unsupported = diag <= 1e-12 * diag.reshape(len(idx), -1).max(axis=1)[:, None, None]
+            blocks[:, system.self_pair[:, None], six, six] += lam[idx, None, None] * diag + unsupported
+            step = -system.solve(blocks, g)
             new_rot, new_trans = apply_twist(moments, rot[idx], trans[idx], step)
             new_energy = sub.energy(new_rot, new_trans)
             if weight:
@@ -520,7 +569,7 @@ def _levenberg_marquardt(
                 | (np.minimum(new_energy, energy) / n_vertices < config.tolerance)
             )
             active[idx[converged]] = False
-    return steps
+    return steps, active
 
 
 def _subset(moments: BoneMoments, frames: np.ndarray) -> BoneMoments:
@@ -561,7 +610,9 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
 
     sweeps, energy = over_frame_chunks(sweep, t)
     active = np.ones(t, dtype=bool) if config.temporal_weight else (energy >= stop_energy) & (sweeps >= config.sweeps)
-    lm_steps = _levenberg_marquardt(moments, rot, trans, config, n, active) if active.any() else 0
+    lm_steps, capped = (
+        _levenberg_marquardt(moments, rot, trans, config, n, active) if active.any() else (0, np.zeros(t, dtype=bool))
+    )
     skin_mats = np.zeros((t, j, 4, 4))
     skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
     # Bones that move no vertex follow their parent rigidly (their bind-relative pose is kept).
@@ -579,6 +630,9 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
         sweeps=float(sweeps.mean()) if t else 0.0,
         lm_steps=float(lm_steps),
         lm_frames=float(active.sum()),
+        # Frames whose sweeps and LM steps both ran out before converging: they end at the budget.
+        capped=float(capped.any()),
+        capped_frames=float(capped.sum()),
         temporal_weight=float(config.temporal_weight),
         temporal_energy_per_vertex=smoothness,
     )

@@ -497,3 +497,59 @@ def test_rotation_step_keeps_the_spin_of_a_collinear_bone():
         for angle in np.linspace(-np.pi, np.pi, 13):
             other = F.axis_angle_to_matrix_np(u1 * angle) @ out  # also optimal: spun about the line
             assert closeness >= np.trace(other @ start.T) - 1e-9
+
+
+def test_block_system_solves_the_dense_system():
+    """The sparse LM solve equals a dense solve of the same damped system; a bone that moves no
+    vertex gets no row and a zero step."""
+    sequence, rig, _ = synthetic(frames=3, joints=6, per_bone=12)
+    weights = rig.weights.copy()
+    weights[rig.weight_indices == 5] = 0.0  # joint 5 moves nothing
+    weights /= weights.sum(axis=1, keepdims=True)
+    rig = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices, rig.weight_indices, weights)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    moments = F.BoneMoments(problem)
+    rot, trans = random_bone_transforms(3, 6, seed=4)
+    blocks, g, _ = F.normal_blocks(moments, rot, trans)
+    system = F.BlockSystem(moments)
+    assert list(system.bones) == [0, 1, 2, 3, 4]
+    six = np.arange(6)
+    blocks[:, system.self_pair[:, None], six, six] += 1e-3
+    step = system.solve(blocks, g)
+    a = np.zeros((3, 6, 6, 6, 6))
+    a[:, moments.pair_a, moments.pair_b] = blocks
+    a = a.transpose(0, 1, 3, 2, 4).reshape(3, 36, 36)[:, :30, :30]
+    dense = np.linalg.solve(a, g.reshape(3, 36)[:, :30, None])[..., 0].reshape(3, 5, 6)
+    np.testing.assert_allclose(step[:, :5], dense, rtol=1e-8, atol=1e-12)
+    assert np.all(step[:, 5] == 0)
+
+
+def test_fit_budget_is_capped_and_reported():
+    """Too small a budget ends frames at the cap, says so in ``extra``, and still lowers the error;
+    the work is bounded by sweeps + LM steps whatever the mesh."""
+    sequence, rig, _ = synthetic(frames=6, joints=7, per_bone=4, amplitude=0.8)
+    problem = F.FitProblem.from_sequence(sequence, rig)
+    capped = F.fit(problem, F.FitConfig(sweeps=1, max_lm_steps=1))
+    assert capped.extra["capped"] == 1.0 and capped.extra["capped_frames"] >= 1
+    assert capped.iterations <= 2
+    full = F.fit(problem, F.FitConfig())
+    assert full.extra["capped"] == 0.0 and full.mse < 1e-12 < capped.mse
+
+
+def test_flamingo_and_parrot_geometric_fits_are_bounded(shared_file):
+    """Morph-animated birds of a few hundred vertices on 64 geometric joints: with a budget that
+    leaves most frames to LM (the pathological case of a 338-vertex Flamingo: LM on 22 of 24
+    frames, 7-38 s), the sparse LM ends at its cap with the error of the full budget."""
+    from skelgen4d.tasks.ingest.base import SampleSpec
+    from skelgen4d.tasks.ingest.gltf import read_gltf
+    from skelgen4d.tasks.rigging import rig_mesh
+
+    for name in ("real/Flamingo.glb", "real/Parrot.glb"):
+        sequence = read_gltf(shared_file(name), SampleSpec(frames=24)).sequence
+        rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric")
+        problem = F.FitProblem.from_sequence(sequence, rig)
+        full = F.fit(problem, F.FitConfig())
+        short = F.fit(problem, F.FitConfig(sweeps=50))
+        assert short.extra["lm_frames"] >= 12, name
+        assert short.iterations <= 50 + F.FitConfig().max_lm_steps
+        assert short.mse <= 1.01 * full.mse, name
