@@ -20,7 +20,7 @@ import numpy as np
 
 from ...data_schemas.errors import InputError
 from .base import MAX_ABS_VALUE, guard_allocation
-from .resources import decode_data_uri, read_referenced_file, read_regular_file
+from .resources import decode_data_uri, read_referenced_file, read_regular_file, resolve_reference
 
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -212,7 +212,31 @@ def load_gltf_document(path: str | os.PathLike[str]) -> GltfDocument:
         For anything that is not a readable glTF 2.0 document, and for buffers that lead outside the
         file's folder, are not regular files or hold fewer bytes than declared.
     """
-    path = Path(path)
+    doc, glb_bin = _load_json(Path(path))
+    doc.buffers = [_load_buffer(doc, i, glb_bin) for i in range(len(doc.items("buffers")))]
+    return doc
+
+
+def external_references(path: str | os.PathLike[str]) -> list[Path]:
+    """The files a glTF reads besides itself (external buffers and images), resolved inside its folder.
+
+    For cache keys: a ``.gltf`` whose ``.bin`` changes is a changed input. Images that are not there
+    are left out (the reader drops them too); anything leading outside the folder is an InputError.
+    """
+    doc, _ = _load_json(Path(path))
+    out = []
+    for key in ("buffers", "images"):
+        for i in range(len(doc.items(key))):
+            uri = get_str(doc, doc.item(key, i), "uri", f"{key}[{i}]", None)
+            if uri is not None and not uri.startswith("data:"):
+                target = resolve_reference(doc.path, uri, f"{key}[{i}]", missing_ok=key == "images")
+                if target is not None and target not in out:
+                    out.append(target)
+    return out
+
+
+def _load_json(path: Path) -> tuple[GltfDocument, bytes | None]:
+    """The document's JSON (checked to be glTF 2.x, buffers not loaded) and the GLB binary chunk."""
     data = read_regular_file(path)
     if not data:
         raise InputError(path, "empty file")
@@ -231,9 +255,7 @@ def load_gltf_document(path: str | os.PathLike[str]) -> GltfDocument:
     version = asset.get("version")
     if not isinstance(version, str) or not version.startswith("2."):
         raise InputError(path, f'unsupported glTF version {_show(version)} (need "2.x")')
-    doc = GltfDocument(path, doc_json, [])
-    doc.buffers = [_load_buffer(doc, i, glb_bin) for i in range(len(doc.items("buffers")))]
-    return doc
+    return GltfDocument(path, doc_json, []), glb_bin
 
 
 def _parse_glb(path: Path, data: bytes) -> tuple[Any, bytes | None]:

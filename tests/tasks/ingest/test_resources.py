@@ -199,3 +199,18 @@ def test_obj_frame_is_read_as_a_regular_file(tmp_path):
     os.mkfifo(tmp_path / "f.obj")
     with no_hang(), pytest.raises(InputError, match="FIFO"):
         read_mesh_frame(tmp_path / "f.obj")
+
+
+def test_external_references_list_what_a_gltf_reads(layout):
+    from skelgen4d.tasks.ingest.gltf_document import external_references
+
+    path, _ = model_with_uri(layout, "tri.bin")
+    doc = json.loads(path.read_text())
+    (layout / "skin.png").write_bytes(b"\x89PNG")
+    doc["images"] = [{"uri": "skin.png"}, {"uri": "gone.png"}, {"uri": "data:image/png;base64,AAAA"}]
+    path.write_text(json.dumps(doc))
+    assert external_references(path) == [(layout / "tri.bin").resolve(), (layout / "skin.png").resolve()]
+    doc["images"] = [{"uri": "../secret.bin"}]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="leads outside"):
+        external_references(path)
