@@ -243,18 +243,20 @@ def _parse_ply(path: Path, want_faces: bool) -> tuple[np.ndarray, np.ndarray]:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if vertices.shape[0] == 0:
         raise InputError(path, "no vertices in PLY")
-    _check_finite(path, vertices, 0)
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
     return vertices, (faces if want_faces else np.zeros((0, 3), dtype=np.int64))
 
 
-def read_mesh_frame(path: str | os.PathLike[str], want_faces: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def read_mesh_frame(
+    path: str | os.PathLike[str], want_faces: bool = True, frame_index: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Read one ``.obj`` or ``.ply`` mesh with its vertices in file order.
 
     Parameters
     ----------
     path : the mesh file
     want_faces : parse faces too (skipped for all but the first frame of a sequence)
+    frame_index : the frame's position in its sequence, for error messages
 
     Returns
     -------
@@ -269,7 +271,7 @@ def read_mesh_frame(path: str | os.PathLike[str], want_faces: bool = True) -> tu
         vertices, faces = _parse_ply(path, want_faces)
     else:
         raise InputError(path, f"unsupported mesh format '{path.suffix}' (expected .obj or .ply)")
-    _check_finite(path, vertices, 0)
+    _check_finite(path, vertices, frame_index)
     return vertices, _check_faces(path, faces, vertices.shape[0])
 
 
@@ -292,12 +294,12 @@ def read_mesh_folder(folder: str | os.PathLike[str], spec: SampleSpec = SampleSp
     first_frame, count = _window(folder, len(all_files), spec)
     files = all_files[first_frame : first_frame + count]
 
-    first, faces = read_mesh_frame(files[0], want_faces=True)
+    first, faces = read_mesh_frame(files[0], want_faces=True, frame_index=first_frame)
     count = first.shape[0]
     guard_allocation(str(folder), len(files) * count, 12, "frame vertex")
     vertices = np.empty((len(files), count, 3), dtype=np.float32)
     for k, file in enumerate(files):  # one iteration per frame file; parsing inside is vectorised
-        frame = first if k == 0 else read_mesh_frame(file, want_faces=False)[0]
+        frame = first if k == 0 else read_mesh_frame(file, want_faces=False, frame_index=first_frame + k)[0]
         if frame.shape[0] != count:
             raise InputError(file, f"{frame.shape[0]} vertices, but the first frame {files[0].name} has {count}")
         vertices[k] = frame  # finite and within MAX_ABS_VALUE: read_mesh_frame checked
