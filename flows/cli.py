@@ -300,8 +300,8 @@ def rig_command(source, method, out, export_glb, clip, fps, frames, window, as_j
     from ..tasks.fit import rig_source
     from ..tasks.ingest.base import SampleSpec
 
-    start = time.perf_counter()
     spec = SampleSpec(fps=fps, frames=_frames_option(frames), clip=_clip_option(clip), window=window)
+    start = time.perf_counter()
     try:
         sequence, rig, problems, available = rig_source(source, method, spec, require_animation=False)
     except InputError as exc:

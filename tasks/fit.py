@@ -109,10 +109,10 @@ def fit_source(
     (track, summary): the summary holds the joints, the rig's problems, the fit's numbers and the
     verdict; with an invalid rig there is no fit (track None, ``success`` false), as in the flow.
     """
-    from ..models.fitting import solver_device
-
     spec = spec or config.spec()
     sequence, rig, problems, available = rig_source(source, config.rig, spec)
+    from ..models.fitting import solver_device  # after the input is read: bad input fails fast
+
     summary: dict = {
         "solver": config.solver,
         "device": solver_device(config.fit_config()),

@@ -202,6 +202,15 @@ def process_item(
         stage = "rig"
         start = time.perf_counter()
         sequence, meta = load_sequence_meta(record)
+        displacement = max_displacement(sequence.normalized_vertices())
+        if displacement < config.static_tolerance:  # nothing moves: no motion to rig or fit
+            verdict = judge_fit(0.0, 0.0, displacement, config)
+            for name in ("rig", "fit"):
+                outcome.stages[name] = StageRecord(status="skipped", reason=verdict.reason)
+            outcome.status, outcome.static, outcome.reason = "static", True, verdict.reason
+            outcome.max_displacement = displacement
+            write_outcome(root, outcome)
+            return outcome
         ingest_files = outcome.outputs["ingest"].files
         rig_key = config.rig_key(ingest_files)
         rig_path = root / "rigs" / f"{seq_id}.{rig_key}.npz"
@@ -239,9 +248,7 @@ def process_item(
             row = read_shard(fit_path)[0]
         else:
             track = fit_stage(sequence, rig, config, item.source)
-            verdict = judge_fit(
-                track.mse, track.max_vertex_error, max_displacement(sequence.normalized_vertices()), config
-            )
+            verdict = judge_fit(track.mse, track.max_vertex_error, displacement, config)
             row = fitted_row(seq_id, meta, sequence, rig, track, verdict, config, record.frames_available, item.window)
             fit_served = StageOutput(key=fit_key, files=_write_row(fit_path, row))
         outcome.outputs["fit"] = fit_served

@@ -217,9 +217,12 @@ def test_batches_balance_workers_and_cap_their_size():
 
 
 def test_second_run_on_a_locked_root_refuses(tmp_path):
-    with dataset.data_root_lock(tmp_path), pytest.raises(InputError, match="another run holds the lock"):
-        with dataset.data_root_lock(tmp_path):
-            pass
+    with (
+        dataset.data_root_lock(tmp_path),
+        pytest.raises(InputError, match="another run holds the lock"),
+        dataset.data_root_lock(tmp_path),
+    ):
+        pass
 
 
 def _cli_env(tmp_path: Path) -> dict:
@@ -285,3 +288,89 @@ def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     manifest = pq.read_table(data / "manifest.parquet").to_pylist()
     assert len(manifest) == 3 * summary["total"] and all(r["status"] == "succeeded" for r in manifest)
     _no_partial_files(data)
+
+
+def _cli_run(tmp_path: Path, source: Path, data: Path, *options: str) -> dict:
+    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(source), "--data-root", str(data)]
+    result = subprocess.run(
+        cmd + list(options) + ["--json"], env=_cli_env(tmp_path), capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout)
+
+
+def _every_entry_accounted_for(source: Path, summary: dict, data: Path) -> None:
+    """Every file under ``source`` is a sequence's source (or inside a frame folder) or listed as skipped."""
+    sources = {o.source for o in dataset.load_outcomes(data).values()}
+    skipped = {s["path"] for s in summary["skipped"]}
+    assert all(s["reason"] for s in summary["skipped"])
+    for path in source.rglob("*"):
+        if path.is_file():
+            assert str(path) in sources | skipped or str(path.parent) in sources, path
+
+
+def _glb_clips_fitted(data: Path) -> None:
+    """Every clip of every GLB has a fitted row, or is flagged static."""
+    from skelgen4d.tasks.ingest.clips import list_clips
+
+    records = dataset.load_outcomes(data)
+    rows = {r["id"]: r for shard in dataset.current_shards(data) for r in pq.read_table(shard).to_pylist()}
+    glbs = {o.source for o in records.values() if o.source.endswith(".glb")}
+    for glb in glbs:
+        mine = [o for o in records.values() if o.source == glb]
+        assert len(mine) == len(list_clips(glb)), glb
+        for outcome in mine:
+            assert outcome.status == "static" or (outcome.id in rows and rows[outcome.id]["kind"] == "fitted"), (
+                outcome.id,
+                outcome.reason,
+            )
+            if outcome.id in rows:
+                row = rows[outcome.id]
+                assert row["success"] == outcome.success and row["mse"] == pytest.approx(outcome.mse)
+
+
+def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_path):
+    """GLBs and a BVH side by side, with the default geometric rig: exit 0, every GLB clip fitted,
+    the BVH a skeleton-only row, the README skipped with its reason; a row equals what fit prints."""
+    folder = tmp_path / "downloads"
+    folder.mkdir()
+    for glb in sorted((shared_data / "real").glob("*.glb")) + [shared_data / "gltf" / "Fox.glb"]:
+        (folder / glb.name).symlink_to(glb)
+    (folder / "01_01.bvh").symlink_to(shared_data / "bvh" / "cmu" / "01_01.bvh")
+    (folder / "README.md").write_text("downloaded from the web")
+    data = tmp_path / "data"
+    summary = _cli_run(tmp_path, folder, data, "--kind", "generic", "--frames", "4", "--windows", "first")
+    assert summary["skeleton_motion"] == 1 and summary["skipped"] == [
+        {"path": str(folder / "README.md"), "reason": "not an animation format (.md)"}
+    ]
+    _every_entry_accounted_for(folder, summary, data)
+    _glb_clips_fitted(data)
+    report = json.loads(Path(summary["report"]).read_text())
+    assert report["frames"]["frames_used"] == summary["frames_used"] > 0
+    fitted = subprocess.run(
+        [sys.executable, "-m", "skelgen4d", "fit", str(folder / "Fox.glb"), "--rig", "geometric"]
+        + ["--clip", "Run", "--frames", "4", "--json"],
+        env=_cli_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    printed = json.loads(fitted.stdout)
+    (row,) = [
+        r for shard in dataset.current_shards(data) for r in pq.read_table(shard).to_pylist() if r["id"] == "Fox__Run"
+    ]
+    assert printed["joints"] == row["joints"] and printed["success"] == row["success"]
+    assert printed["mse"] == pytest.approx(row["mse"], rel=1e-5, abs=1e-12)
+
+
+def test_nested_shared_data_folder(shared_data, tmp_path):
+    """The whole nested ``shared/data`` (glTF, FBX, BVH, PC2, uid lists, licences): exit 0, every GLB
+    clip fitted or flagged static, every other entry listed with its reason."""
+    data = tmp_path / "data"
+    summary = _cli_run(
+        tmp_path, shared_data, data, "--kind", "generic", "--rig", "motion", "--frames", "4", "--windows", "first"
+    )
+    assert summary["total"] > 50 and summary["skeleton_motion"] >= 1
+    _every_entry_accounted_for(shared_data, summary, data)
+    _glb_clips_fitted(data)
+    assert "SHA256SUMS" in {Path(s["path"]).name for s in summary["skipped"]}
