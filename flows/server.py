@@ -4,7 +4,14 @@
 (SQLite under ``PREFECT_HOME`` by default, PostgreSQL with ``database_url``), bound to 127.0.0.1
 unless told otherwise. ``running_server`` starts one as a subprocess for the length of a ``with``
 block (tests, and runs on the Dask runner, whose worker processes cannot reach the ephemeral
-server that a plain ``skelgen4d dataset run`` starts inside its own process).
+server that a plain ``skelgen4d dataset run`` starts inside its own process). ``ephemeral_server``
+is the API-only server a run uses when no ``PREFECT_API_URL`` is set, started and owned by the run
+itself instead of by Prefect.
+
+Every server child runs under a parent watchdog (``python -m skelgen4d.flows.server --watch-parent
+PID MODULE ARGS...``): when the process that started it dies, even by SIGKILL, which runs no
+``atexit`` hook and no ``finally``, the server stops within a second. Prefect's own ephemeral
+server (``SubprocessASGIServer``, stopped by an ``atexit`` hook) outlived 4 of 5 killed runs.
 
 The server is configured through the environment, never ``--port``: the UI is a static page that
 calls the API URL it is given (``PREFECT_SERVER_UI_API_URL``, else ``PREFECT_API_URL``, else
@@ -15,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import runpy
 import signal
 import socket
 import subprocess
@@ -56,6 +64,7 @@ def _url_host(host: str) -> str:
 
 
 def api_url(host: str = "127.0.0.1", port: int = 4200) -> str:
+    """The API URL of a server on ``host``:``port`` (``http://HOST:PORT/api``)."""
     return f"http://{_url_host(host)}:{port}/api"
 
 
@@ -92,8 +101,80 @@ def server_env(
     return env
 
 
+# Seconds between the watchdog's looks at its parent, and the grace a server gets to stop on SIGTERM.
+WATCH_INTERVAL = 0.25
+STOP_GRACE = 10.0
+
+
+def watched_command(module: str, *args: str, parent: int | None = None) -> list[str]:
+    """The command that runs ``python -m MODULE ARGS`` under the parent watchdog (:func:`watch_parent`).
+
+    Parameters
+    ----------
+    module : the module to run as ``__main__`` (``prefect``, ``uvicorn``); args : its arguments
+    parent : the process whose death stops the child (default: this process)
+    """
+    parent = os.getpid() if parent is None else parent
+    return [sys.executable, "-m", "skelgen4d.flows.server", "--watch-parent", str(parent), module, *args]
+
+
+def watch_parent(parent: int, interval: float = WATCH_INTERVAL, grace: float = STOP_GRACE) -> threading.Thread:
+    """Stop this process when ``parent`` is no longer its parent (it died: the child was re-parented).
+
+    A daemon thread polls ``os.getppid()``; on a change it sends this process SIGTERM (a server
+    shuts down cleanly) and, if it is still alive ``grace`` seconds later, leaves with exit 1.
+    Polling, not ``PR_SET_PDEATHSIG``: that signal fires when the parent *thread* that forked the
+    child exits, so a server started from a short-lived worker thread would be killed while its
+    run goes on.
+    """
+
+    def run() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace)
+        os._exit(1)
+
+    thread = threading.Thread(target=run, name="skelgen4d-parent-watchdog", daemon=True)
+    thread.start()
+    return thread
+
+
+def _watched_main(argv: list[str]) -> None:
+    """``--watch-parent PID MODULE ARGS...``: run MODULE as ``__main__`` while PID lives."""
+    if len(argv) < 3 or argv[0] != "--watch-parent" or not argv[1].isdigit():
+        raise SystemExit("usage: python -m skelgen4d.flows.server --watch-parent PID MODULE [ARGS...]")
+    parent, module = int(argv[1]), argv[2]
+    if os.getppid() != parent:  # the parent died before this child got here
+        raise SystemExit(1)
+    watch_parent(parent)
+    sys.argv = [module, *argv[3:]]
+    runpy.run_module(module, run_name="__main__", alter_sys=True)
+
+
 def _server_command() -> list[str]:
-    return [sys.executable, "-m", "prefect", "server", "start", "--no-prompt"]
+    return watched_command("prefect", "server", "start", "--no-prompt")
+
+
+def _ephemeral_command(port: int) -> list[str]:
+    """The API-only server Prefect's ``SubprocessASGIServer`` runs, under the parent watchdog."""
+    import prefect
+
+    return watched_command(
+        "uvicorn",
+        "--app-dir",
+        str(prefect.__module_path__.parent),
+        "--factory",
+        "prefect.server.api.server:create_app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "error",
+        "--lifespan",
+        "on",
+    )
 
 
 def _print_banner(host: str, port: int, database_url: str | None, home: str | None) -> None:
@@ -104,7 +185,8 @@ def _print_banner(host: str, port: int, database_url: str | None, home: str | No
         else f"SQLite under {home or os.environ.get('PREFECT_HOME', '~/.prefect')}"
     )
     print(
-        f"Prefect UI:  {ui}\nAPI:         {ui}/api\nDatabase:    {db}\nSend runs here with:  export PREFECT_API_URL={ui}/api",
+        f"Prefect UI:  {ui}\nAPI:         {ui}/api\nDatabase:    {db}\n"
+        f"Send runs here with:  export PREFECT_API_URL={ui}/api",
         flush=True,
     )
 
@@ -128,15 +210,22 @@ def health(url: str, timeout: float = 2.0) -> bool:
 
 
 class ServerProcess:
-    """A ``prefect server start`` child process (its own session, so the whole group stops)."""
+    """A server child process (``prefect server start`` unless ``command`` says otherwise), in its
+    own session so that the whole group stops, under the parent watchdog.
 
-    def __init__(self, host: str, port: int, env: dict[str, str], log_path: Path):
+    Parameters
+    ----------
+    host, port : where it listens; env : its environment; log_path : its stdout and stderr
+    command : the command line (default :func:`_server_command`)
+    """
+
+    def __init__(self, host: str, port: int, env: dict[str, str], log_path: Path, command: list[str] | None = None):
         self.host, self.port, self.log_path = host, port, log_path
         self.url = api_url(host, port)
         self.ui_url = self.url.removesuffix("/api")
-        self._log = open(log_path, "ab")
+        self._log = open(log_path, "ab")  # noqa: SIM115 - the child writes to it until stop()
         self.process = subprocess.Popen(
-            _server_command(),
+            command or _server_command(),
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=self._log,
@@ -145,27 +234,33 @@ class ServerProcess:
         )
 
     def log_tail(self, chars: int = 4000) -> str:
+        """The last ``chars`` characters of the server's log ("" when unreadable)."""
         try:
             return self.log_path.read_text(errors="replace")[-chars:]
         except OSError:
             return ""
 
     def wait_healthy(self, timeout: float = 120.0) -> None:
+        """Return when the API answers its health check; RuntimeError (with the log) when the
+        server exits first or is not healthy after ``timeout`` seconds (it is stopped then)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 raise RuntimeError(
-                    f"the Prefect server exited with code {self.process.returncode} before it was healthy; log {self.log_path}:\n{self.log_tail()}"
+                    f"the Prefect server exited with code {self.process.returncode} before it was healthy; "
+                    f"log {self.log_path}:\n{self.log_tail()}"
                 )
             if health(self.url):
                 return
             time.sleep(0.25)
         self.stop()
         raise RuntimeError(
-            f"the Prefect server at {self.url} was not healthy after {timeout:.0f} s; log {self.log_path}:\n{self.log_tail()}"
+            f"the Prefect server at {self.url} was not healthy after {timeout:.0f} s; "
+            f"log {self.log_path}:\n{self.log_tail()}"
         )
 
     def stop(self, timeout: float = 20.0) -> None:
+        """SIGTERM to the server's process group, SIGKILL after ``timeout`` seconds; closes the log."""
         if self.process.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.process.pid, signal.SIGTERM)
@@ -326,3 +421,55 @@ def use_server(url: str) -> Iterator[str]:
             os.environ.pop("PREFECT_API_URL", None)
         else:
             os.environ["PREFECT_API_URL"] = previous
+
+
+def configured_api_url() -> str | None:
+    """The Prefect API URL this process's flow runs go to (environment or profile), None for none."""
+    if os.environ.get("PREFECT_API_URL"):
+        return os.environ["PREFECT_API_URL"]
+    from prefect.settings import get_current_settings
+
+    return get_current_settings().api.url or None
+
+
+@contextlib.contextmanager
+def ephemeral_server(timeout: float = 120.0) -> Iterator[ServerProcess | None]:
+    """The API server a run without a configured one uses, started and owned by this process.
+
+    Prefect would start its own ephemeral server (``SubprocessASGIServer``) on the first flow call
+    and stop it from an ``atexit`` hook, which a SIGKILL of the run never reaches: the server then
+    runs on with nobody to stop it. This one is the same API-only server (same app, same database
+    settings) run under the parent watchdog, so it stops when the block ends, and within a second
+    when this process is killed. Call it from the main thread, around the whole run.
+
+    Yields
+    ------
+    the :class:`ServerProcess` (its ``url`` is in ``PREFECT_API_URL`` for the block), or None when
+    an API URL is configured already (nothing is started, runs go there)
+    """
+    if configured_api_url():
+        yield None
+        return
+    from prefect.settings import get_current_settings
+
+    port = free_port()
+    env = {
+        **os.environ,
+        **get_current_settings().to_environment_variables(exclude_unset=True),
+        "PREFECT_UI_ENABLED": "0",
+        "PREFECT__SERVER_EPHEMERAL": "1",
+        "PREFECT__SERVER_FINAL": "1",
+    }
+    env.pop("PREFECT_API_URL", None)
+    with tempfile.TemporaryDirectory(prefix="skelgen4d-ephemeral-") as folder:
+        server = ServerProcess("127.0.0.1", port, env, Path(folder) / "server.log", _ephemeral_command(port))
+        try:
+            server.wait_healthy(timeout)
+            with use_server(server.url):
+                yield server
+        finally:
+            server.stop()
+
+
+if __name__ == "__main__":
+    _watched_main(sys.argv[1:])

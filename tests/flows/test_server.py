@@ -1,0 +1,92 @@
+"""The ephemeral Prefect server of a run stops with the run, even when the run is SIGKILLed.
+
+Prefect's own ephemeral server (stopped by an ``atexit`` hook) outlived 3 of 3 SIGKILLed runs here;
+``ephemeral_server`` runs the same API server under a parent watchdog."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from skelgen4d.flows.server import ephemeral_server, health, watched_command
+
+RUN = textwrap.dedent(
+    """
+    import time
+    from prefect import flow
+    from skelgen4d.flows.server import ephemeral_server
+
+    @flow
+    def hello() -> int:
+        return 1
+
+    with ephemeral_server() as server:
+        print(server.process.pid, server.url, flush=True)
+        print("ran", hello(), flush=True)
+        time.sleep(600)
+    """
+)
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie waiting for a reaper does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.fixture
+def prefect_env(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
+    return env
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_server_stops_after_sigkill_of_its_run(prefect_env):
+    for _ in range(2):
+        run = subprocess.Popen(
+            [sys.executable, "-c", RUN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=prefect_env
+        )
+        try:
+            pid_text, url = run.stdout.readline().split()
+            assert run.stdout.readline().strip() == "ran 1", run.stderr.read()[-3000:]
+            server = int(pid_text)
+            assert alive(server) and health(url)
+        finally:
+            run.send_signal(signal.SIGKILL)
+            run.wait()
+        deadline = time.monotonic() + 10
+        while alive(server) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if alive(server):
+            os.kill(server, signal.SIGKILL)
+            pytest.fail(f"the server {server} outlived its SIGKILLed run")
+        assert not health(url, timeout=1.0)
+
+
+def test_server_stops_with_its_block_and_a_configured_url_starts_none(monkeypatch, tmp_path):
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect-home"))
+    with ephemeral_server() as server:
+        assert server is not None and health(server.url)
+        assert os.environ["PREFECT_API_URL"] == server.url
+        with ephemeral_server() as inner:
+            assert inner is None  # the run's URL is configured now: nothing more starts
+    assert server.process.poll() is not None and not health(server.url, timeout=1.0)
+    assert "PREFECT_API_URL" not in os.environ
+
+
+def test_watched_child_refuses_an_orphaned_start():
+    """A child whose parent is already gone when it starts stops at once (exit 1)."""
+    done = subprocess.run(watched_command("http.server", "0", parent=1), capture_output=True, timeout=60)
+    assert done.returncode == 1
