@@ -3,7 +3,7 @@
 Each real file is read over one clip; its raw skin (``ReadResult.rig``), posed by the file's own joint
 motion (``ReadResult.motion``), is the reference; the cleaned rig, posed by :func:`carry_poses`, must
 give the same vertices to 1e-6 of the bounding-box diagonal, and so must the reader's evaluated
-sequence where the file's skinning is linear blend skinning.
+(float32) sequence, to 2e-6, where the file's skinning is linear blend skinning.
 """
 
 from __future__ import annotations
@@ -66,8 +66,8 @@ def test_source_rig_reproduces_the_file(shared_file, relative, clip, joints, lbs
     diagonal = rig_diagonal(seq.vertices[0], rig.rest_joint_positions)
     cleaned = rigid_skin(rig, carry_poses(raw, rig, world))
     assert np.abs(cleaned - rigid_skin(raw, world)).max() <= 1e-6 * diagonal
-    if lbs_file:
-        assert np.abs(cleaned - seq.vertices).max() <= 1e-6 * diagonal
+    if lbs_file:  # the reader evaluates in float32
+        assert np.abs(cleaned - seq.vertices).max() <= 2e-6 * diagonal
     # Every kept joint keeps its bind matrix and the same weight.
     source = np.array([int(s) for s in rig.extra["source_joints"].split(",")])
     kept = source >= 0
@@ -106,13 +106,15 @@ def test_robot_expressive(shared_file):
         pytest.skip("the glTF reader returns no merged rig for RobotExpressive yet (helper READERS)")
     seq = result.sequence
     rig = rig_mesh(seq.vertices[0], seq.faces, "source", file_rig=result.rig)
-    assert validate_rig(rig) == []
+    assert validate_rig(rig) == [] and rig.num_joints == 41
+    assert rig.extra["dropped_joints"] == "PoleTarget.L,PoleTarget.R"
+    assert fit(FitProblem.from_sequence(seq, rig), FitConfig(solver="fast")).mse < 1e-10
     world = result.motion.world_transforms()
     diagonal = rig_diagonal(seq.vertices[0], rig.rest_joint_positions)
     cleaned = rigid_skin(rig, carry_poses(result.rig, rig, world))
     assert np.abs(cleaned - rigid_skin(result.rig, world)).max() <= 1e-6 * diagonal
-    # The reader's own evaluation (rigid parts, two skins, weights normalised as three.js does).
-    assert np.abs(cleaned - seq.vertices).max() <= 1e-6 * diagonal
+    # The reader's own float32 evaluation (rigid parts, two skins, weights normalised as three.js does).
+    assert np.abs(cleaned - seq.vertices).max() <= 2e-6 * diagonal
 
 
 def toy_rig() -> Rig:
