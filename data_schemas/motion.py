@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..models.transforms import chain_world_transforms, compose_trs
 from .errors import InputError
+from .kinematics import chain_world_transforms, compose_trs
 from .npz import load_npz_record, save_npz_record
 
 MOTION_FORMAT_VERSION = 1

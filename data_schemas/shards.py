@@ -147,7 +147,7 @@ def build_row(fields: dict, source: str = "shard row") -> dict:
     ----------
     fields : column -> value; arrays may be numpy: ``parents`` (J,), ``rest_joint_positions`` (J, 3),
         ``poses`` (T, J, 6), ``global_positions`` (T, J, 3), ``frame_mse`` and ``frame_max_error`` (T,).
-        Columns of :data:`ROW_DEFAULTS` may be missing (``frames_available`` defaults to ``frames``).
+        Columns of :data:`ROW_DEFAULTS` may be missing or None (``frames_available`` defaults to ``frames``).
     source : what to name in an error (the file the row comes from)
 
     Returns
@@ -159,7 +159,8 @@ def build_row(fields: dict, source: str = "shard row") -> dict:
     InputError for a missing column, arrays whose shapes disagree with ``frames``/``joints``,
     non-finite geometry or errors, or an unknown ``kind``.
     """
-    row = {**ROW_DEFAULTS, "frames_available": fields.get("frames"), **fields}
+    given = {k: v for k, v in fields.items() if v is not None or k not in ROW_DEFAULTS | {"frames_available": 0}}
+    row = {**ROW_DEFAULTS, "frames_available": fields.get("frames"), **given}
     missing = [f.name for f in SHARD_SCHEMA if f.name not in row]
     if missing:
         raise InputError(source, f"shard row {row.get('id', '?')!r} lacks columns {', '.join(missing)}")

@@ -196,7 +196,8 @@ def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None
     lines = [f"{'input':<36} {'solver':<11} {'frames':>6} {'seconds':>9} {'frames/s':>9} {'mse':>10} {'x adam':>7}"]
     for r in figures["results"]:
         lines.append(
-            f"{r['input']:<36} {r['solver']:<11} {r['frames']:>6} {r['seconds']:>9.3f} {r['frames_per_second']:>9.1f} {r['mse']:>10.2e} {r['speedup_vs_adam_paper'] or '':>7}"
+            f"{r['input']:<36} {r['solver']:<11} {r['frames']:>6} {r['seconds']:>9.3f} "
+            f"{r['frames_per_second']:>9.1f} {r['mse']:>10.2e} {r['speedup_vs_adam_paper'] or '':>7}"
         )
     _emit(figures, as_json, "\n".join(lines))
 
@@ -259,11 +260,13 @@ def bench_rig(methods, as_json) -> None:
     figures = run_bench([m.strip() for m in methods.split(",")])
     lines = [f"{'input':<22} {'method':<10} {'joints':>6} {'valid':>6} {'rig s':>7} {'fit s':>7} {'mse':>10}"]
     lines += [
-        f"{r['input']:<22} {r['method']:<10} {r['joints']:>6} {r['valid']!s:>6} {r['rig_seconds']:>7.2f} {r['fit_seconds']:>7.2f} {r['mse']:>10.2e}"
+        f"{r['input']:<22} {r['method']:<10} {r['joints']:>6} {r['valid']!s:>6} {r['rig_seconds']:>7.2f} "
+        f"{r['fit_seconds']:>7.2f} {r['mse']:>10.2e}"
         for r in figures["results"]
     ]
     lines.append(
-        f"geometric rig of a {figures['geometric_large']['vertices']}-vertex mesh: {figures['geometric_large']['seconds']} s"
+        f"geometric rig of a {figures['geometric_large']['vertices']}-vertex mesh: "
+        f"{figures['geometric_large']['seconds']} s"
     )
     _emit(figures, as_json, "\n".join(lines))
 

@@ -92,8 +92,9 @@ def build_deployments(
     ``work_pool_name=None`` is for ``serve_deployments`` (this process runs them); pass a pool
     (``skelgen4d-cpu``) to register them for workers instead. ``runner``/``workers``/
     ``dask_address``/``frames`` and any other ``DatasetRunParams`` field become the stored
-    parameters (None leaves the flow's default: ``frames`` 'all' is set in the UI's form). ``include_training``: None adds the training deployment when ``flows/train.py``
-    defines a ``train`` flow, True requires it, False leaves it out.
+    parameters (None leaves the flow's default: ``frames`` 'all' is set in the UI's form).
+    ``include_training``: None adds the training deployment when ``flows/train.py`` defines a
+    ``train`` flow, True requires it, False leaves it out.
     """
     dataset = process_dataset.to_deployment(
         name=name,

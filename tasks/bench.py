@@ -286,7 +286,9 @@ def bench_fit(
 
 
 def bench_rig(
-    methods: list[str] = ["geometric", "motion", "source"], frames: int | None = None, large_vertices: int = 50000
+    methods: tuple[str, ...] | list[str] = ("geometric", "motion", "source"),
+    frames: int | None = None,
+    large_vertices: int = 50000,
 ) -> dict:
     """Rig quality (the stage-1 MSE each rig allows) per method and asset, and rigging time."""
     from ..data_schemas.sequence import MeshSequence

@@ -26,6 +26,7 @@ from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence, SequenceMeta, unit_cube_normalization
 from ...data_schemas.shards import SHARD_SCHEMA_VERSION, build_row
 from ..ingest.base import SampleSpec
+from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
 CODE_VERSION = f"{__version__}+stage1.3"  # 1.3: clean source rigs, verdicts relative to the motion
@@ -240,11 +241,7 @@ def skeleton_verdict(motion: SkeletonMotion, config: StageConfig) -> tuple[np.nd
     world = motion.world_transforms().copy()
     offset, scale = unit_cube_normalization(world[0, :, :3, 3])
     world[..., :3, 3] = (world[..., :3, 3] + offset) * scale
-    from ...models.transforms import chain_world_transforms, compose_trs
-
-    rest_world = chain_world_transforms(
-        compose_trs(motion.offsets, np.broadcast_to(np.eye(3), (motion.num_joints, 3, 3))), motion.parents
-    )
+    rest_world = rest_world_transforms(motion)
     rest = (rest_world[:, :3, 3] + offset) * scale
     verdict = judge_fit(0.0, 0.0, max_displacement(world[..., :3, 3]), config)
     return world, rest, verdict

@@ -7,12 +7,12 @@ import os
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from ...data_schemas.errors import InputError
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import load_sequence
+from ...data_schemas.shards import read_shard
 from ...models.fitting import poses_to_world
 from ..ingest.gltf import motion_from_world
 from ..ingest.gltf_appearance import Appearance, has_appearance, read_appearance
@@ -54,16 +54,28 @@ def source_appearance(source: str | os.PathLike[str], n_vertices: int, n_faces: 
 def export_sequence(
     seq_id: str, data_root: str | os.PathLike[str], glb: str | None = None, bvh: str | None = None
 ) -> dict:
-    """Write the fitted skeleton of ``seq_id`` (from the last dataset run) as GLB and/or BVH."""
-    from ..dataset import load_outcomes
+    """Write the fitted skeleton of ``seq_id`` (from the last dataset run) as GLB and/or BVH.
+
+    Every file the export reads (sequence, rig, fit row) is checked against the hash its completion
+    record holds: a damaged data root is an :class:`InputError` saying to re-run, never a bad export.
+
+    Returns
+    -------
+    dict: id, frames, joints, mse and the paths written (``glb``, ``bvh``)
+    """
+    from ..dataset import read_outcome
+    from ..ingest.pipeline import verify_outputs
 
     root = Path(data_root)
-    outcome = load_outcomes(root).get(seq_id)
+    outcome = read_outcome(root, seq_id)
     if outcome is None:
         raise InputError(root, f"no sequence {seq_id!r} in this data root (see manifest.parquet)")
-    if not outcome.fit_row or not Path(outcome.fit_row).exists():
+    if not outcome.fit_row or "fit" not in outcome.outputs:
         raise InputError(root, f"sequence {seq_id!r} has no fitted skeleton ({outcome.reason or 'not fitted'})")
-    row = pq.read_table(outcome.fit_row).to_pylist()[0]
+    recorded = {**outcome.outputs["ingest"].files, **outcome.outputs["rig"].files, **outcome.outputs["fit"].files}
+    if problem := verify_outputs(recorded):
+        raise InputError(root, f"sequence {seq_id!r}: {problem}; run 'skelgen4d dataset run' again to rebuild it")
+    row = read_shard(outcome.fit_row)[0]
     sequence, meta = load_sequence(outcome.sequence_path)
     rig = Rig.load(outcome.rig_path)
     offset, scale = sequence.normalization()

@@ -26,10 +26,11 @@ from ...data_schemas.atomic import write_text_atomic
 from ...data_schemas.errors import InputError
 from ...data_schemas.hashing import digest
 from ...data_schemas.ingest import IngestedSequence, IngestFailure, IngestReport, SkippedEntry
+from ...data_schemas.kinematics import chain_world_transforms, compose_trs
 from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence, SequenceMeta, save_sequence, sidecar_path
-from ...models.transforms import chain_world_transforms, compose_trs, linear_blend_skinning
+from ...models.transforms import linear_blend_skinning
 from .base import ReadResult, SampleSpec, sample_window
 from .bvh import READER_VERSION as BVH_READER_VERSION
 from .bvh import read_bvh

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.models.transforms import skin_rig
-from skelgen4d.tasks import dataset as stage
+from skelgen4d.tasks import dataset
 from skelgen4d.tasks.export.sequence_export import export_sequence
 from skelgen4d.tasks.ingest.base import SampleSpec
 from skelgen4d.tasks.ingest.bvh import read_bvh
@@ -20,7 +24,7 @@ def fitted(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     write_zoo(root / "zoo", count=2, vertices=500)
     item = discover(root / "zoo" / "gltf" / "Human_wave.glb")[0]
-    outcome = stage.process_item(item, root / "data", stage.StageConfig(frames=None))
+    outcome = dataset.process_item(item, root / "data", dataset.StageConfig(frames=None))
     assert outcome.status == "succeeded", outcome.reason
     return root, outcome
 
@@ -59,3 +63,17 @@ def test_zoo_glbs_validate(tmp_path, validate_glb):
     for glb in sorted((tmp_path / "gltf").glob("*.glb"))[:6] + sorted((tmp_path / "truebones").glob("*/*.glb")):
         report = validate_glb(glb)
         assert report["errors"] == 0, (glb.name, report["messages"])
+
+
+def test_a_damaged_data_root_is_refused_not_exported(fitted, tmp_path):
+    root, outcome = fitted
+    data = tmp_path / "copy"
+    shutil.copytree(root / "data", data)
+    moved = dataset.read_outcome(data, outcome.id)
+    fit = Path(str(moved.fit_row).replace(str(root / "data"), str(data)))
+    fit.write_bytes(fit.read_bytes()[:-10])
+    text = (data / "records" / f"{outcome.id}.json").read_text().replace(str(root / "data"), str(data))
+    (data / "records" / f"{outcome.id}.json").write_text(text)
+    with pytest.raises(InputError, match="not the file recorded"):
+        export_sequence(outcome.id, data, bvh=str(tmp_path / "out.bvh"))
+    assert not (tmp_path / "out.bvh").exists()
