@@ -63,7 +63,7 @@ PATH_WIDTH = {"translation": 3, "rotation": 4, "scale": 3}
 # Bytes the evaluation allocates per sampled frame, per node and per vertex (float64 TRS, local and
 # world matrices; positions, morph deltas and the skinning temporaries): the size guard's estimate.
 BYTES_PER_NODE_FRAME = 640
-BYTES_PER_VERTEX_FRAME = 160
+BYTES_PER_VERTEX_FRAME = 224
 STATIC_JOINT = "__static__"
 
 
@@ -535,7 +535,10 @@ def read_gltf(
                     f"JOINTS value {int(prim.joints.max())} >= {len(joint_nodes)} joints of skins[{prim.skin}]"
                 )
             # The skinned mesh node's own transform is ignored (glTF 2.0, "Skins").
-            world_vertices.append(linear_blend_skinning(prim.positions, joint_mats, prim.joints, prim.weights))
+            # float64: the float32 kernel's rounding (1e-6 of the size) would be the largest error left
+            world_vertices.append(
+                linear_blend_skinning(prim.positions, joint_mats, prim.joints, prim.weights, dtype=np.float64)
+            )
         else:
             m = scene.world[:, prim.node]
             world_vertices.append(np.einsum("tij,tnj->tni", m[:, :3, :3], prim.positions) + m[:, None, :3, 3])
@@ -544,7 +547,10 @@ def read_gltf(
     with np.errstate(over="ignore", invalid="ignore"):
         sequence = MeshSequence(np.concatenate(world_vertices, axis=1), np.concatenate(faces, axis=0), times)
     sequence.check(doc.path)
-    rig, motion = _file_rig(doc, scene, prims, skin_cache, spec.fps)
+    rig = motion = None
+    if skin_cache:
+        rest_world = _evaluate_scene(doc, np.zeros(1), None).world[0]  # the scene without animation
+        rig, motion = _file_rig(doc, scene, prims, skin_cache, spec.fps, rest_world)
     return ReadResult(
         sequence=sequence,
         reader="gltf",
@@ -557,6 +563,27 @@ def read_gltf(
     )
 
 
+def _mesh_placement(prim: _Primitive, joint_nodes: list[int], ibm: np.ndarray, rest_world: np.ndarray) -> np.ndarray:
+    """The (4, 4) placement ``M`` of a skinned primitive's rest vertices.
+
+    The identity (the spec's mesh space) or the mesh node's rest world transform (three.js's bind
+    matrix), whichever gives the joints' bind matrices ``M IBM^-1`` the scale of the joints' world
+    transforms in the rest pose (weighted by how much the primitive uses each joint): then folding
+    each joint's scale into its bind leaves it rigid, as the fitter assumes.
+    """
+    usage = np.bincount(prim.joints.ravel(), prim.weights.ravel(), minlength=len(joint_nodes))
+    world_scale = np.linalg.norm(rest_world[joint_nodes][:, :3, :3], axis=1)  # (J, 3) column lengths
+    best, best_error = np.eye(4), np.inf
+    for m in (np.eye(4), rest_world[prim.node]):
+        bind_scale = np.linalg.norm((m @ np.linalg.inv(ibm))[:, :3, :3], axis=1)
+        if abs(np.linalg.det(m[:3, :3])) < 1e-12 or not (bind_scale > 0).all() or not (world_scale > 0).all():
+            continue
+        error = float(usage @ np.abs(np.log(bind_scale / world_scale)).mean(axis=1))
+        if error < best_error - 1e-9:
+            best, best_error = m, error
+    return best
+
+
 def _constant(m: np.ndarray) -> bool:
     """Whether (T, 4, 4) transforms are the same in every frame (to float32 precision of the file)."""
     scale = max(1.0, float(np.abs(m[0, :3, 3]).max()))
@@ -564,30 +591,46 @@ def _constant(m: np.ndarray) -> bool:
 
 
 def _file_rig(
-    doc: GltfDocument, scene: _SceneEvaluation, prims: list[_Primitive], skins: dict, fps: float
+    doc: GltfDocument,
+    scene: _SceneEvaluation,
+    prims: list[_Primitive],
+    skins: dict,
+    fps: float,
+    rest_world: np.ndarray,
 ) -> tuple[Rig | None, SkeletonMotion | None]:
     """Every skin of the file merged into one :class:`Rig`, with the unskinned meshes as rigid parts.
 
-    Joints are keyed by node; a node that two skins bind with different inverse bind matrices
-    becomes one joint per bind (same motion). An unskinned mesh gets weight 1 on the nearest joint
-    above it when it moves rigidly with that joint, else on the shared identity ``__static__`` joint
-    when it never moves, else on a joint of its own. A joint's constant scale is folded into its
-    bind matrix, so the rig's LBS with the (rigid) motion reproduces the sequence.
+    A skinned primitive's rest vertices are ``M p``, ``M`` its placement (:func:`_mesh_placement`,
+    from ``rest_world``, (n_nodes, 4, 4) world transforms of the scene without animation), and each
+    joint's bind matrix is ``M IBM^-1``: ``B^-1 M p = IBM p``, so the rig's LBS is exactly the
+    file's whatever ``M`` is, while the rest mesh and the binds sit where the file's rest pose puts
+    them (a mesh node scaled by 100 over 0.01 inverse binds gives rigid binds in world units).
+    Joints are keyed by node; a node bound differently by two skins or meshes becomes one joint per
+    bind.
+
+    An unskinned mesh gets weight 1 on the nearest joint above it when it moves rigidly with that
+    joint, else on the shared identity ``__static__`` joint when it never moves, else on a joint of
+    its own. A joint's constant scale is folded into its bind matrix, so the rig's LBS with the
+    (rigid) motion reproduces the sequence.
     """
-    if not skins:
-        return None, None
     bind_of: dict[tuple[int, int], np.ndarray] = {}  # (node, variant) -> joint-to-world at bind
-    slot_keys: dict[int, list[tuple[int, int]]] = {}  # skin -> joint key per slot
-    for skin_index, (joint_nodes, ibm, _) in skins.items():
+    slot_keys: dict[tuple[int, int], list[tuple[int, int]]] = {}  # (skin, mesh node) -> joint key per slot
+    placement: dict[tuple[int, int], np.ndarray] = {}  # (skin, mesh node) -> M
+    for prim in prims:
+        if prim.skin is None or (prim.skin, prim.node) in slot_keys:
+            continue
+        joint_nodes, ibm, _ = skins[prim.skin]
+        placement[prim.skin, prim.node] = _mesh_placement(prim, joint_nodes, ibm, rest_world)
+        binds = placement[prim.skin, prim.node] @ np.linalg.inv(ibm)
         keys = []
-        for node, m in zip(joint_nodes, ibm):
-            bind = np.linalg.inv(m)
+        for node, bind in zip(joint_nodes, binds):
             variant = 0
-            while (node, variant) in bind_of and not np.allclose(bind_of[node, variant], bind, atol=1e-6):
+            scale = max(1.0, float(np.abs(bind[:3, 3]).max()))
+            while (node, variant) in bind_of and not np.allclose(bind_of[node, variant], bind, atol=1e-6 * scale):
                 variant += 1
             bind_of.setdefault((node, variant), bind)
             keys.append((node, variant))
-        slot_keys[skin_index] = keys
+        slot_keys[prim.skin, prim.node] = keys
     rank = {node: i for i, node in enumerate(scene.order)}
     if any(node not in rank for node, _ in bind_of):
         return None, None  # a joint outside the default scene: no tree to put it in
@@ -606,10 +649,11 @@ def _file_rig(
     for prim in prims:
         n = prim.positions.shape[1]
         if prim.skin is not None:
-            keys = slot_keys[prim.skin]
+            keys = slot_keys[prim.skin, prim.node]
             idx_rows.append(np.array(keys, dtype=np.int64)[prim.joints])  # (n, K, 2)
             w_rows.append(prim.weights)
-            rest.append(prim.positions[0])
+            m = placement[prim.skin, prim.node]
+            rest.append(prim.positions[0] @ m[:3, :3].T + m[:3, 3])
             continue
         above = joint_above(prim.node)
         node_world = world[:, prim.node]

@@ -131,6 +131,8 @@ def test_file_rig_reproduces_every_vertex(shared_file, relative, joints):
         assert rig.num_joints == joints
     assert rig.rest_vertices.shape[0] == result.sequence.num_vertices
     np.testing.assert_allclose(rig.weights.sum(axis=1), 1.0, atol=1e-6)
+    if joints is not None:  # rigid binds (the fitter orthonormalises them): a 0.01/100 scale pair folded away
+        np.testing.assert_allclose(np.linalg.norm(rig.bind_matrices[:, :3, :3], axis=1), 1.0, atol=1e-4)
     vertices = result.sequence.vertices
     diagonal = np.linalg.norm(np.ptp(vertices[0], axis=0))
     error = np.abs(skin_rig(rig, motion.world_transforms()) - vertices).max() / diagonal
