@@ -48,6 +48,7 @@ __all__ = [
     "GLB_MAGIC",
     "GltfDocument",
     "animation_names",
+    "clip_end",
     "clip_ranges",
     "load_gltf_document",
     "motion_from_world",
@@ -171,19 +172,24 @@ def _read_sampler(doc: GltfDocument, anim: dict, anim_index: int, sampler_index:
     return _Sampler(key_times, values, interpolation)
 
 
+def clip_end(doc: GltfDocument, index: int) -> float:
+    """Last key time (seconds) of animation ``index``; clips start at 0 s (glTF key times are >= 0).
+
+    Decodes the samplers' key times only (outputs are read but not interpolated).
+    """
+    anim = doc.item("animations", index)
+    end = 0.0
+    for j in range(len(get_list(doc, anim, "samplers", f"animations[{index}]", []))):
+        key_times = _read_sampler(doc, anim, index, j).key_times
+        if key_times[0] < 0:
+            raise doc.fail(f"animations[{index}].samplers[{j}] has a negative key time ({key_times[0]:g} s)")
+        end = max(end, float(key_times[-1]))
+    return end
+
+
 def clip_ranges(doc: GltfDocument) -> list[tuple[str, float]]:
-    """(name, end time in seconds) of each animation; clips start at 0 s (glTF key times are >= 0)."""
-    out = []
-    for i, name in enumerate(animation_names(doc)):
-        anim = doc.item("animations", i)
-        end = 0.0
-        for j in range(len(get_list(doc, anim, "samplers", f"animations[{i}]", []))):
-            key_times = _read_sampler(doc, anim, i, j).key_times
-            if key_times[0] < 0:
-                raise doc.fail(f"animations[{i}].samplers[{j}] has a negative key time ({key_times[0]:g} s)")
-            end = max(end, float(key_times[-1]))
-        out.append((name, end))
-    return out
+    """(name, end time in seconds) of each animation, in file order (see :func:`clip_end`)."""
+    return [(name, clip_end(doc, i)) for i, name in enumerate(animation_names(doc))]
 
 
 def _select_clip(doc: GltfDocument, names: list[str], clip: str | int | None) -> int:
@@ -513,7 +519,7 @@ def read_gltf(
     )
     if names:
         clip_index: int | None = _select_clip(doc, names, spec.clip)
-        end = clip_ranges(doc)[clip_index][1]
+        end = clip_end(doc, clip_index)
         times, available = sample_window(str(doc.path), 0.0, end, spec, bytes_per_frame)
     elif require_animation:
         raise doc.fail("no animation in the file")
