@@ -429,9 +429,9 @@ def _read_primitives(doc: GltfDocument, scene: _SceneEvaluation) -> list[_Primit
             attrs = get_dict(doc, prim, "attributes", pwhere, {})
             if "POSITION" not in attrs:
                 continue
-            base = read_accessor(doc, attrs["POSITION"])
-            if base.shape[1] != 3 or base.dtype.kind != "f":
-                raise doc.fail(f"{pwhere}: POSITION must be float VEC3, got {base.shape[1]} components")
+            base = read_accessor(doc, attrs["POSITION"]).astype(np.float64)  # KHR_mesh_quantization: ints
+            if base.shape[1] != 3:
+                raise doc.fail(f"{pwhere}: POSITION must be VEC3, got {base.shape[1]} components")
             n = base.shape[0]
             positions = np.broadcast_to(base, (n_frames, n, 3)).copy()
             morph = scene.weights.get(node_index)
@@ -439,7 +439,7 @@ def _read_primitives(doc: GltfDocument, scene: _SceneEvaluation) -> list[_Primit
                 if not isinstance(target, dict):
                     raise doc.fail(f"{pwhere}.targets[{k}] must be an object")
                 if "POSITION" in target and morph is not None and k < morph.shape[1] and np.any(morph[:, k]):
-                    delta = read_accessor(doc, target["POSITION"])
+                    delta = read_accessor(doc, target["POSITION"]).astype(np.float64)
                     if delta.shape != base.shape:
                         raise doc.fail(f"{pwhere}: morph target {k} has {delta.shape[0]} positions, mesh has {n}")
                     positions += morph[:, k, None, None] * delta[None]

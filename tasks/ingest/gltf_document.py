@@ -36,6 +36,15 @@ COMPONENT_DTYPES = {
 TYPE_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 # Normalised integers map to [0, 1] or [-1, 1] (glTF 2.0, "Animations" and "Meshes" sections).
 NORMALIZED_SCALE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0, 5125: 4294967295.0}
+# Required extensions that change nothing the reader evaluates (materials, textures, lights), or
+# that it handles (quantized attributes); any other required extension is refused by name.
+HARMLESS_EXTENSIONS = (
+    "KHR_materials_",
+    "KHR_texture_",
+    "EXT_texture_webp",
+    "KHR_lights_punctual",
+    "KHR_mesh_quantization",
+)
 # JSON deeper than this is refused before Python's parser recurses (glTF needs fewer than 10 levels).
 MAX_JSON_DEPTH = 64
 _REQUIRED = object()
@@ -255,7 +264,14 @@ def _load_json(path: Path) -> tuple[GltfDocument, bytes | None]:
     version = asset.get("version")
     if not isinstance(version, str) or not version.startswith("2."):
         raise InputError(path, f'unsupported glTF version {_show(version)} (need "2.x")')
-    return GltfDocument(path, doc_json, []), glb_bin
+    doc = GltfDocument(path, doc_json, [])
+    required = get_list(doc, doc_json, "extensionsRequired", "", [])
+    unsupported = [e for e in required if not (isinstance(e, str) and e.startswith(HARMLESS_EXTENSIONS))]
+    if unsupported:
+        # geometry we cannot decode (Draco, meshopt) would otherwise be read as zeros without a word
+        names = ", ".join(str(e) for e in unsupported)
+        raise InputError(path, f"needs glTF extensions this reader does not support: {names}")
+    return doc, glb_bin
 
 
 def _parse_glb(path: Path, data: bytes) -> tuple[Any, bytes | None]:

@@ -192,3 +192,27 @@ def test_nan_weights_and_positions_are_refused(tmp_path):
     (tmp_path / "big.gltf").write_text(json.dumps(doc))
     with pytest.raises(InputError, match=r"accessors\[0\] holds non-finite or absurd numbers"):
         read_gltf(tmp_path / "big.gltf")
+
+
+def test_required_extensions_we_cannot_decode_are_named(tmp_path):
+    doc, _ = tiny_gltf(TRIANGLE)
+    doc["extensionsRequired"] = ["KHR_materials_unlit", "KHR_draco_mesh_compression"]
+    (tmp_path / "draco.gltf").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"extensions this reader does not support: KHR_draco_mesh_compression$"):
+        read_gltf(tmp_path / "draco.gltf")
+    doc["extensionsRequired"] = ["KHR_materials_unlit", "KHR_texture_transform"]
+    (tmp_path / "fine.gltf").write_text(json.dumps(doc))
+    assert read_gltf(tmp_path / "fine.gltf", SampleSpec(fps=2, frames=2)).sequence.frames == 2
+
+
+def test_quantized_positions_are_read(tmp_path):
+    """KHR_mesh_quantization: POSITION as normalised shorts."""
+    doc, blob = tiny_gltf(TRIANGLE)
+    shorts = np.array([[0, 0, 0], [32767, 0, 0], [0, 32767, 0]], dtype=np.int16).tobytes() + b"\0\0"
+    blob = blob + shorts
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob) - len(shorts), "byteLength": 18})
+    doc["accessors"][0] = {"bufferView": 3, "componentType": 5122, "normalized": True, "count": 3, "type": "VEC3"}
+    doc["extensionsRequired"] = doc["extensionsUsed"] = ["KHR_mesh_quantization"]
+    (tmp_path / "q.gltf").write_text(json.dumps(_with_buffer(doc, blob)))
+    result = read_gltf(tmp_path / "q.gltf", SampleSpec(fps=2, frames=1))
+    np.testing.assert_allclose(result.sequence.vertices[0], TRIANGLE, atol=1e-6)
