@@ -34,6 +34,8 @@ class RigConfig:
     motion_iterations : cluster-update iterations of the motion rigger
     motion_frames : at most this many frames (evenly spaced) drive the motion clustering
     motion_refits : SSDR rounds of (fit transforms with the stage-1 fitter, re-solve weights)
+    motion_relative_error : the motion rigger doubles its clusters while its blend misses by more
+        than this fraction of the motion's largest displacement (the dataset's success ratio)
     seed : k-means seed (motion)
     unirig_path : UniRig checkout (default: env ``SKELGEN4D_UNIRIG``)
     unirig_commands : shell commands run in the checkout; ``{input}`` (the exported GLB),
@@ -56,6 +58,7 @@ class RigConfig:
     motion_iterations: int = 12
     motion_frames: int = 48
     motion_refits: int = 0
+    motion_relative_error: float = 0.1
     seed: int = 0
     unirig_path: str | None = None
     unirig_commands: tuple[str, ...] = (

@@ -38,6 +38,7 @@ from .mesh import edge_graph, weld
 
 MAX_CLUSTER_POINTS = 8000  # clustering runs on at most this many (welded) vertices
 EXACT_BLEND = 5  # weights are solved exactly over at most this many candidate clusters
+MIN_CLUSTER_VERTICES = 4  # more clusters than a quarter of the (welded) vertices are never tried
 
 
 def rig_motion(sequence: MeshSequence, config: RigConfig = RigConfig(), source: str = "sequence") -> Rig:
@@ -46,12 +47,15 @@ def rig_motion(sequence: MeshSequence, config: RigConfig = RigConfig(), source: 
     Parameters
     ----------
     sequence : (T, N, 3) vertices with fixed topology; frame 0 is the rest mesh
-    config : ``motion_clusters`` (joints), ``motion_iterations``, ``motion_frames``,
-        ``motion_refits``, ``influences``, ``max_joints``, ``seed``
+    config : ``motion_clusters`` (joints; doubled, up to ``max_joints`` and a quarter of the
+        vertices, while the blend misses by more than ``motion_relative_error`` of the motion's
+        largest displacement), ``motion_iterations``, ``motion_frames``, ``motion_refits``,
+        ``influences``, ``max_joints``, ``seed``
 
     Returns
     -------
-    Rig with ``method="motion"`` and ``rest_vertices = sequence.vertices[0]``.
+    Rig with ``method="motion"`` and ``rest_vertices = sequence.vertices[0]``; ``extra`` holds the
+    blend's ``relative_error`` and the ``cluster_rounds`` it took.
     """
     sequence.check(source)
     if sequence.frames < 2:
@@ -68,23 +72,27 @@ def rig_motion(sequence: MeshSequence, config: RigConfig = RigConfig(), source: 
     rest = x[0]
     m = rest.shape[0]
     clusters = int(max(1, min(config.motion_clusters, config.max_joints, m // 12 if m >= 24 else 1)))
+    # A rig that leaves much of the motion unexplained gets more clusters (doubling), down to a
+    # few vertices per cluster (issue 12: a flat bird's 3 joints missed by 0.157 of a 0.335 motion).
+    most = int(max(clusters, min(config.max_joints, m // MIN_CLUSTER_VERTICES)))
+    displacement = float(np.linalg.norm(x - x[:1], axis=-1).max())
     graph = _bridged_graph(rest, faces)
     rng = np.random.default_rng(config.seed)
     sample = np.sort(rng.choice(m, MAX_CLUSTER_POINTS, replace=False)) if m > MAX_CLUSTER_POINTS else np.arange(m)
     sub_graph = graph[sample][:, sample] if len(sample) == m else _knn_graph(rest[sample], 8)
-    labels = _cluster(x[:, sample], sub_graph, clusters, config.motion_iterations, config.seed)
-    rot, trans = kabsch_clusters(x[:, sample], labels, clusters)
-    # Every welded vertex: its best cluster, then one connectivity clean-up on the full graph.
-    errors = cluster_errors(x, rot, trans)
-    labels = _connected_cleanup(graph, np.argmin(errors, axis=1), errors)
-    labels, rot, trans, errors = _compact(labels, rot, trans, errors)
-    parents, order = cluster_tree(graph, labels, rest)
-    labels = np.argsort(order)[labels]
-    rot, trans, errors = rot[order], trans[order], errors[:, order]
-    joints = rotation_centres(rest, labels, parents, rot, trans, graph)
-    mats = _as_matrices(rot, trans)  # (C, T, 4, 4) rest -> frame t
-    idx, w = blend_weights(x, mats, errors, _label_adjacency(graph, labels, len(parents)), labels, config.influences)
+    rounds = 0
+    while True:
+        rounds += 1
+        labels, parents, joints, mats, errors = _cluster_rig(x, graph, sample, sub_graph, clusters, config)
+        idx, w = blend_weights(
+            x, mats, errors, _label_adjacency(graph, labels, len(parents)), labels, config.influences
+        )
+        relative = blend_error(x, mats, idx, w) / displacement if displacement > 0 else 0.0
+        if relative <= config.motion_relative_error or clusters >= most:
+            break
+        clusters = min(most, 2 * clusters)
     rig = _to_rig(joints, parents, idx, w, index, sequence, offset, scale, frames)
+    rig.extra.update(relative_error=f"{relative:.4g}", cluster_rounds=str(rounds))
     for _ in range(config.motion_refits):
         # SSDR's other half: the fitter re-solves every bone's motion for these weights.
         sub = MeshSequence(sequence.vertices[frames], sequence.faces, sequence.times[frames])
@@ -99,6 +107,51 @@ def rig_motion(sequence: MeshSequence, config: RigConfig = RigConfig(), source: 
         )
         rig = _to_rig(joints, parents, idx, w, index, sequence, offset, scale, frames)
     return rig
+
+
+def _cluster_rig(
+    x: np.ndarray,
+    graph: scipy.sparse.csr_matrix,
+    sample: np.ndarray,
+    sub_graph: scipy.sparse.csr_matrix,
+    clusters: int,
+    config: RigConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cluster the (T, M, 3) welded trajectories into at most ``clusters`` rigid parts and make them a
+    joint tree: (M,) labels, (C,) parents, (C, 3) joints, (C, T, 4, 4) motions, (M, C) errors."""
+    rest = x[0]
+    labels = _cluster(x[:, sample], sub_graph, clusters, config.motion_iterations, config.seed)
+    rot, trans = kabsch_clusters(x[:, sample], labels, clusters)
+    # Every welded vertex: its best cluster, then one connectivity clean-up on the full graph.
+    errors = cluster_errors(x, rot, trans)
+    labels = _connected_cleanup(graph, np.argmin(errors, axis=1), errors)
+    labels, rot, trans, errors = _compact(labels, rot, trans, errors)
+    parents, order = cluster_tree(graph, labels, rest)
+    labels = np.argsort(order)[labels]
+    rot, trans, errors = rot[order], trans[order], errors[:, order]
+    joints = rotation_centres(rest, labels, parents, rot, trans, graph)
+    return labels, parents, joints, _as_matrices(rot, trans), errors
+
+
+def blend_error(x: np.ndarray, mats: np.ndarray, idx: np.ndarray, w: np.ndarray, chunk: int = 2048) -> float:
+    """The largest distance between a trajectory and its blend of cluster motions.
+
+    Parameters
+    ----------
+    x : (T, M, 3) trajectories (frame 0 the rest); mats : (C, T, 4, 4) rest-to-frame motions
+    idx, w : (M, K) the blend (:func:`blend_weights`)
+
+    Returns
+    -------
+    max over frames and vertices of ``|sum_k w_k M_{idx_k,t} x_0 - x_t|``
+    """
+    worst = 0.0
+    for lo in range(0, x.shape[1], chunk):
+        part = slice(lo, lo + chunk)
+        blended = np.einsum("mk,mktij->mtij", w[part], mats[idx[part]][..., :3, :])  # (m, T, 3, 4)
+        pred = np.einsum("mtij,mj->tmi", blended[..., :3], x[0, part]) + blended[..., 3].transpose(1, 0, 2)
+        worst = max(worst, float(np.linalg.norm(pred - x[:, part], axis=-1).max()))
+    return worst
 
 
 def _frame_subset(frames: int, limit: int) -> np.ndarray:

@@ -458,3 +458,18 @@ def test_validate_nan_zero_length_and_too_many():
     rig = small_rig()
     rig.bind_matrices[1, :3, :3] = 0.0
     assert validate_rig(rig) == ["degenerate_bind"]
+
+
+def test_motion_rigger_adds_clusters_until_the_motion_is_explained():
+    """Two clusters leave half of a walking quadruped's motion unexplained; doubling them until the
+    blend misses by at most 10% of the largest displacement gives a rig whose fit explains it."""
+    _, seq = zoo_sequence("quadruped", frames=24)
+    normalized = seq.normalized_vertices()
+    displacement = np.linalg.norm(normalized - normalized[:1], axis=-1).max()
+    few = rig_motion(seq, RigConfig(method="motion", motion_clusters=2, motion_relative_error=1.0))
+    grown = rig_motion(seq, RigConfig(method="motion", motion_clusters=2))
+    assert few.num_joints == 2 and float(few.extra["relative_error"]) > 0.3
+    assert grown.num_joints > 2 and int(grown.extra["cluster_rounds"]) > 1
+    assert float(grown.extra["relative_error"]) <= 0.1 and validate_rig(grown) == []
+    errors = [fit(FitProblem.from_sequence(seq, r), FitConfig()).max_vertex_error / displacement for r in (few, grown)]
+    assert errors[1] < 0.15 < errors[0]
