@@ -162,11 +162,11 @@ def bench() -> None:
 @click.option("--zoo-count", type=int, default=5, show_default=True)
 @click.option("--repeat", type=int, default=3, show_default=True)
 @click.option("--json", "as_json", is_flag=True)
-def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
+def bench_ingest_command(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
     """Ingest time of a large skinned GLB (one core) and of the whole zoo."""
-    from ..tasks.bench import bench_ingest as run
+    from ..tasks.bench import bench_ingest
 
-    figures = run(vertices=vertices, joints=joints, frames=frames, zoo_count=zoo_count, repeat=repeat)
+    figures = bench_ingest(vertices=vertices, joints=joints, frames=frames, zoo_count=zoo_count, repeat=repeat)
     human = "\n".join(f"{k}: {v}" for k, v in figures.items())
     _emit(figures, as_json, human)
 
@@ -181,11 +181,11 @@ def bench_ingest(vertices, joints, frames, zoo_count, repeat, as_json) -> None:
 @click.option("--rig", type=click.Choice(["source", "geometric", "motion"]), default="source", show_default=True)
 @click.option("--max-frames", type=int, default=None, help="Fit only each input's first N frames.")
 @click.option("--json", "as_json", is_flag=True)
-def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None:
+def bench_fit_command(sources, solvers, large, device, rig, max_frames, as_json) -> None:
     """Fitting solvers side by side: seconds, frames/s, MSE and speed-up against adam-paper."""
-    from ..tasks.bench import bench_fit as run_bench
+    from ..tasks.bench import bench_fit
 
-    figures = run_bench(
+    figures = bench_fit(
         list(sources),
         [s.strip() for s in solvers.split(",") if s.strip()],
         large=large,
@@ -223,7 +223,7 @@ def bench_fit(sources, solvers, large, device, rig, max_frames, as_json) -> None
 )
 @click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the bench folder here.")
 @click.option("--json", "as_json", is_flag=True)
-def bench_dataset(sources, sequences, workers, frames, rig, windows, repeat, keep, as_json) -> None:
+def bench_dataset_command(sources, sequences, workers, frames, rig, windows, repeat, keep, as_json) -> None:
     """With SOURCES: the stages over real files (seconds per file, slowest sequence vs the median per
     1,000 vertices). Without: the dataset flow on a zoo of N sequences (plain loop vs flow, cached re-run)."""
     if sources:
@@ -242,9 +242,9 @@ def bench_dataset(sources, sequences, workers, frames, rig, windows, repeat, kee
         )
         _emit(figures, as_json, "\n".join(lines))
         return
-    from .benchmarks import bench_dataset as run_bench
+    from .benchmarks import bench_dataset
 
-    figures = run_bench(
+    figures = bench_dataset(
         sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat, rig=rig or "source"
     )
     _emit(figures, as_json, json.dumps(figures, indent=1))
@@ -253,11 +253,11 @@ def bench_dataset(sources, sequences, workers, frames, rig, windows, repeat, kee
 @bench.command("rig")
 @click.option("--methods", default="geometric,motion,source", show_default=True)
 @click.option("--json", "as_json", is_flag=True)
-def bench_rig(methods, as_json) -> None:
+def bench_rig_command(methods, as_json) -> None:
     """Rig quality: the stage-1 MSE each method's rig allows, per asset; and rigging a 50k mesh."""
-    from ..tasks.bench import bench_rig as run_bench
+    from ..tasks.bench import bench_rig
 
-    figures = run_bench([m.strip() for m in methods.split(",")])
+    figures = bench_rig([m.strip() for m in methods.split(",")])
     lines = [f"{'input':<22} {'method':<10} {'joints':>6} {'valid':>6} {'rig s':>7} {'fit s':>7} {'mse':>10}"]
     lines += [
         f"{r['input']:<22} {r['method']:<10} {r['joints']:>6} {r['valid']!s:>6} {r['rig_seconds']:>7.2f} "

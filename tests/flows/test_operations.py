@@ -71,7 +71,7 @@ def _run_flow(url: str, **kwargs):
     from skelgen4d.flows.server import use_server
 
     with use_server(url):
-        return run_dataset(DatasetRunParams(**{"frames": 8, "workers": 2} | kwargs))
+        return run_dataset(DatasetRunParams(**{"frames": 8, "windows": "first", "workers": 2} | kwargs))
 
 
 async def _flow_run_of(data_root: Path):
@@ -264,7 +264,7 @@ def test_dashboard_shows_the_run_and_its_report(server, dashboard_run):
     run, (report,) = dashboard_run["run"], dashboard_run["report"]
     summary = dashboard_run["summary"]
     assert run.state_type.value == "COMPLETED" and report.type == "markdown"
-    assert f"{summary.succeeded} / {summary.total} sequences succeeded" in report.data
+    assert f"{summary.succeeded} / {summary.total} mesh sequences succeeded" in report.data
     ui = server.removesuffix("/api")
 
     run_png = OUTPUT / "prefect-flow-run.png"
@@ -278,7 +278,7 @@ def test_dashboard_shows_the_run_and_its_report(server, dashboard_run):
         ["sequences succeeded", run.name, "Success rate per category"],
         artifact_png,
     )
-    assert f"{summary.succeeded} / {summary.total} sequences succeeded" in dom
+    assert f"{summary.succeeded} / {summary.total} mesh sequences succeeded" in dom
     assert _is_png(artifact_png)
 
 
@@ -359,7 +359,7 @@ def test_prefect_deploy_then_a_process_worker_runs_it(server, one_file, tmp_path
     with use_server(server):
         flow_run = run_deployment(
             "process-dataset/nightly",
-            parameters={"params": {"source": str(one_file), "data_root": str(data), "frames": 8}},
+            parameters={"params": {"source": str(one_file), "data_root": str(data), "frames": 8, "windows": "first"}},
             timeout=0,
         )
     worker = subprocess.run(
@@ -441,7 +441,16 @@ def test_dask_and_process_runners_give_the_same_shards_as_threads(server, tiny_z
         tables[runner] = {r["id"]: r for r in rows}
     assert tables["threads"].keys() == tables["dask"].keys() == tables["processes"].keys()
     # Same rows; numbers equal up to BLAS summation order (workers run one BLAS thread each).
-    numeric = ("poses", "global_positions", "frame_mse", "frame_max_error", "mse", "max_error")
+    numeric = (
+        "poses",
+        "global_positions",
+        "frame_mse",
+        "frame_max_error",
+        "mse",
+        "max_error",
+        "relative_error",
+        "max_displacement",
+    )
     for seq_id, row in tables["threads"].items():
         for other in (tables["dask"][seq_id], tables["processes"][seq_id]):
             assert {k: v for k, v in row.items() if k not in numeric} == {
@@ -495,9 +504,8 @@ def local_postgres():
         full = [*as_user, shlex.join(cmd)] if as_user[:1] == ["su"] else [*as_user, *cmd]
         done = subprocess.run(full, capture_output=True, text=True, timeout=120, check=False)
         if done.returncode:
-            raise RuntimeError(
-                f"{cmd[0]} failed ({done.returncode}): {done.stdout[-2000:]}{done.stderr[-2000:]}{log.read_text()[-2000:] if log.exists() else ''}"
-            )
+            tail = log.read_text()[-2000:] if log.exists() else ""
+            raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stdout[-2000:]}{done.stderr[-2000:]}{tail}")
 
     run(initdb, "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-sync")
     try:
