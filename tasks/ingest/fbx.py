@@ -21,8 +21,9 @@ Evaluation follows the FBX SDK as ufbx implements it:
   added to the control points before skinning;
 - unskinned meshes are ``MeshWorld(t) * G * v``.
 
-Not supported: vertex caches (``VertexCacheDeformer``: the rest mesh is returned), NURBS and
-other non-mesh geometry, TCB tangents (their stored slopes are used as given), constraints.
+Vertex caches (``VertexCacheDeformer``) in PC2 format are read from the file the FBX names, confined
+to the FBX's folder (:func:`.fbx_geometry.vertex_cache_points`). Not supported: Maya MC caches
+(refused by name), NURBS and other non-mesh geometry, TCB tangents (their stored slopes are used as given), constraints.
 
 The file is split along its layers: :mod:`.fbx_nodes` (binary records), :mod:`.fbx_scene` (objects,
 connections, animation curves), :mod:`.fbx_geometry` (meshes, blend shapes, skins) and this module
@@ -54,6 +55,7 @@ from .fbx_geometry import (
     read_skin,
     skin_points,
     triangulate_polygons,
+    vertex_cache_points,
 )
 from .fbx_nodes import BINARY_MAGIC, KTIME_PER_SECOND, MAX_NODE_DEPTH, FbxNode, parse_fbx_nodes
 from .fbx_scene import AnimCurve, AnimEvaluator, FbxObject, FbxScene, pick_stack, stack_range
@@ -80,7 +82,7 @@ __all__ = [
     "triangulate_polygons",
 ]
 
-READER_VERSION = 2  # 2: windows, no padding of short stacks, absurd values refused
+READER_VERSION = 2  # 2: windows, no padding of short stacks, absurd values refused, PC2 vertex caches
 # Bytes evaluation allocates per sampled frame: per model (TRS and matrices) and per control point
 # (blend shape offsets, skinning temporaries, the float64 and float32 vertex arrays).
 BYTES_PER_MODEL_FRAME = 1024
@@ -312,6 +314,9 @@ def _evaluate(scene: FbxScene, spec: SampleSpec) -> ReadResult:
             pvi = geom.node.value("PolygonVertexIndex", np.zeros(0, np.int32))
             faces = triangulate_polygons(pvi, len(points), source)
             offsets = blend_shape_offsets(scene, geom, anim, len(points))
+            cached = vertex_cache_points(scene, geom, times, len(points))
+            if cached is not None:  # the cache holds the deformed points: they replace the control points
+                offsets = cached - points[None]
             base = points if offsets is None else points[None] + offsets
             g = xf.geometry[model.id]
             fallback = xf.world[model.id] @ g

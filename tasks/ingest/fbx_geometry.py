@@ -16,6 +16,8 @@ from ...models.transforms import (
 from .base import check_magnitude, guard_allocation
 from .fbx_scene import AnimEvaluator, FbxObject, FbxScene
 
+BACKSLASH = chr(92)  # Windows separators in FBX file references
+
 # --------------------------------------------------------------------------------------------
 # Geometry, blend shapes and skin
 # --------------------------------------------------------------------------------------------
@@ -332,3 +334,36 @@ def _blend_dual_quaternion(
     dq = compose_trs(translation, quaternion_to_matrix(real), blended_scale)
     b = dq_weight[None, :, None, None]
     return (1.0 - b) * linear + b * dq
+
+
+def vertex_cache_points(scene: FbxScene, geom: FbxObject, times: np.ndarray, n_points: int) -> np.ndarray | None:
+    """(T, N, 3) geometry-space points from the PC2 cache a ``VertexCacheDeformer`` names, or None.
+
+    The cache file (``CacheFileName``, relative to the FBX) is read confined to the FBX's folder;
+    ``CacheAbsoluteFileName`` is never followed. Cache frame ``f`` is at ``f / frame_rate`` seconds
+    (the file's ``TimeMode``); between samples the points are interpolated linearly, outside the
+    cache the first or last sample holds. Other cache types (Maya MC) are refused by name.
+    """
+    from .fbx_scene import frame_rate
+    from .meshseq import read_pc2_header, read_pc2_samples
+    from .resources import resolve_reference
+
+    for deformer in scene.children(geom.id, "Deformer", "VertexCacheDeformer"):
+        for cache in scene.children(deformer.id, "Cache"):
+            kind = (cache.prop("CacheFileType") or [None])[0]
+            name = (cache.prop("CacheFileName") or [None])[0]
+            if kind != 1 or not isinstance(name, str) or not name:
+                raise InputError(
+                    scene.source, f"vertex cache {cache.name!r} is not a PC2 file this reader can follow (type {kind})"
+                )
+            path = resolve_reference(scene.source, name.replace(BACKSLASH, "/"), f"vertex cache {cache.name!r}")
+            num_points, num_samples, start, rate = read_pc2_header(path)
+            if num_points != n_points:
+                raise InputError(path, f"cache has {num_points} points, geometry {geom.name!r} has {n_points}")
+            samples = read_pc2_samples(path, 0, num_samples, num_points).astype(np.float64)
+            position = np.clip((times * frame_rate(scene) - start) / rate, 0.0, num_samples - 1)
+            below = np.minimum(np.floor(position).astype(np.int64), num_samples - 1)
+            above = np.minimum(below + 1, num_samples - 1)
+            u = (position - below)[:, None, None]
+            return (1.0 - u) * samples[below] + u * samples[above]
+    return None

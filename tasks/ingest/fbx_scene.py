@@ -87,6 +87,7 @@ class FbxScene:
         if objects is None:
             raise InputError(source, "FBX file has no Objects section")
         templates = self._templates(top.get("Definitions"))
+        self.global_settings = _properties70(top.get("GlobalSettings"))
         self.objects: dict[int, FbxObject] = {}
         self.order: list[int] = []
         for node in objects.children:
@@ -390,3 +391,35 @@ def stack_range(stack: FbxObject | None) -> tuple[float, float]:
     t0 = float(start[0]) / KTIME_PER_SECOND if isinstance(start[0], (int, float)) else 0.0
     t1 = float(stop[0]) / KTIME_PER_SECOND if isinstance(stop[0], (int, float)) else 0.0
     return t0, max(t0, t1)
+
+
+# FBX TimeMode enum -> frames per second (FbxTime::EMode); 14 is custom (CustomFrameRate).
+_TIME_MODES = {
+    1: 120.0,
+    2: 100.0,
+    3: 60.0,
+    4: 50.0,
+    5: 48.0,
+    6: 30.0,
+    7: 30.0,
+    8: 29.97,
+    9: 29.97,
+    10: 25.0,
+    11: 24.0,
+    12: 1000.0,
+    13: 23.976,
+    15: 96.0,
+    16: 72.0,
+    17: 59.94,
+    18: 119.88,
+}
+
+
+def frame_rate(scene: FbxScene) -> float:
+    """The file's frame rate from ``GlobalSettings`` ``TimeMode`` (``CustomFrameRate`` for custom; 30 by default)."""
+    mode = scene.global_settings.get("TimeMode") or [0]
+    if mode[0] == 14:
+        custom = scene.global_settings.get("CustomFrameRate") or [0]
+        if isinstance(custom[0], (int, float)) and 0 < custom[0] <= 1000:
+            return float(custom[0])
+    return _TIME_MODES.get(mode[0] if isinstance(mode[0], int) else 0, 30.0)

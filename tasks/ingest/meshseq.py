@@ -372,6 +372,29 @@ def read_pc2_header(path: str | os.PathLike[str]) -> tuple[int, int, float, floa
     return num_points, num_samples, float(start), float(rate)
 
 
+def read_pc2_samples(path: str | os.PathLike[str], first: int, count: int, num_points: int) -> np.ndarray:
+    """Samples ``first .. first + count - 1`` of a PC2 cache whose header was checked.
+
+    Returns
+    -------
+    (count, num_points, 3) float32, every value finite and within ``MAX_ABS_VALUE``
+    """
+    path = Path(path)
+    guard_allocation(str(path), count * num_points, 12, "point sample")
+    try:
+        raw = np.fromfile(
+            path, dtype="<f4", count=count * num_points * 3, offset=PC2_HEADER.size + first * num_points * 12
+        )
+    except OSError as exc:
+        raise InputError(path, f"cannot read samples ({exc.strerror or exc.__class__.__name__})") from exc
+    if raw.size != count * num_points * 3:
+        raise InputError(path, "the samples end early (the file changed while it was read)")
+    vertices = raw.reshape(count, num_points, 3).astype(np.float32)
+    for k in np.flatnonzero(~(np.abs(vertices) <= MAX_ABS_VALUE).all(axis=(1, 2)))[:1]:
+        _check_finite(path, vertices[k], first + int(k))
+    return vertices
+
+
 def _find_rest_mesh(path: Path) -> Path | None:
     """A mesh named like the cache next to it (``box.pc2`` -> ``box.obj`` / ``box.ply``), confined to its folder."""
     for suffix in (".obj", ".ply", ".OBJ", ".PLY"):
@@ -399,18 +422,7 @@ def read_pc2(
     path = Path(path)
     num_points, num_samples, start, rate = read_pc2_header(path)
     first, count = _window(path, num_samples, spec)
-    guard_allocation(str(path), count * num_points, 12, "point sample")
-    try:
-        raw = np.fromfile(
-            path, dtype="<f4", count=count * num_points * 3, offset=PC2_HEADER.size + first * num_points * 12
-        )
-    except OSError as exc:
-        raise InputError(path, f"cannot read samples ({exc.strerror or exc.__class__.__name__})") from exc
-    if raw.size != count * num_points * 3:
-        raise InputError(path, "the samples end early (the file changed while it was read)")
-    vertices = raw.reshape(count, num_points, 3).astype(np.float32)
-    for k in np.flatnonzero(~(np.abs(vertices) <= MAX_ABS_VALUE).all(axis=(1, 2)))[:1]:
-        _check_finite(path, vertices[k], first + int(k))
+    vertices = read_pc2_samples(path, first, count, num_points)
 
     rest = Path(rest_mesh) if rest_mesh is not None else _find_rest_mesh(path)
     faces = np.zeros((0, 3), dtype=np.int64)

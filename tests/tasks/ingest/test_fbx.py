@@ -161,14 +161,34 @@ def test_barbarian_blend_shapes_move_vertices(shared_file):
     assert set(result.rig.extra["animated_blend_shapes"].split(",")) == {"hair", "body"}
 
 
-def test_point_cache_file_reads_rest_mesh(shared_file):
-    result = read_fbx(
-        shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx"), SampleSpec(fps=30.0, frames=4)
-    )
+def test_point_cache_file_follows_its_pc2(shared_file):
+    """The FBX names its PC2 cache (object space, frames 40-50 at the file's 30 fps): the reader follows
+    it, so frames 44 and 48 equal 3ds Max's world-space reference OBJs (matched as point sets)."""
+    path = shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx")
+    result = read_fbx(path, SampleSpec(fps=30.0, frames=None))
     seq = result.sequence
-    assert seq.vertices.shape == (4, 770, 3) and seq.faces.shape == (1536, 3)
-    assert np.isfinite(seq.vertices).all()
+    assert seq.faces.shape == (1536, 3) and seq.vertices.shape[1] == 770
     assert result.rig is None and result.motion is None
+    for frame in (44, 48):
+        reference = _read_obj(shared_file(f"mesh_sequences/ufbx_max_cache_box/max_cache_box_{frame}.obj"))[0]
+        ours = seq.vertices[frame].astype(np.float64)
+        gap = np.sqrt(((reference[:, None] - ours[None]) ** 2).sum(-1)).min(axis=1).max()
+        assert gap <= TOLERANCE * np.linalg.norm(np.ptp(reference, axis=0)), (frame, gap)
+    assert np.abs(seq.vertices[44] - seq.vertices[48]).max() > 0.1  # it moves
+    np.testing.assert_array_equal(seq.vertices[0], seq.vertices[40])  # before the cache: its first sample
+
+
+def test_point_cache_reference_is_confined(shared_file, tmp_path):
+    data = shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx").read_bytes()
+    alone = tmp_path / "box.fbx"
+    alone.write_bytes(data)  # the cache is not next to this copy
+    with pytest.raises(InputError, match=r"vertex cache 'VertexCache_max_cache_box.pc2.pc2' file .* does not exist"):
+        read_fbx(alone)
+    (tmp_path / "max_cache_box_7500_binary_fpc").symlink_to(
+        shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary_fpc")
+    )
+    with pytest.raises(InputError, match="leads outside the model's folder"):
+        read_fbx(alone)
 
 
 def test_clip_selection(shared_file):
