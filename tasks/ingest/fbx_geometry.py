@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -336,6 +337,25 @@ def _blend_dual_quaternion(
     return (1.0 - b) * linear + b * dq
 
 
+def _pc2_cache(scene: FbxScene, cache: FbxObject) -> Path:
+    """The confined path of a ``Cache`` object's PC2 file (``CacheFileName``, relative to the FBX)."""
+    from .resources import resolve_reference
+
+    kind = (cache.prop("CacheFileType") or [None])[0]
+    name = (cache.prop("CacheFileName") or [None])[0]
+    if kind != 1 or not isinstance(name, str) or not name:
+        raise InputError(
+            scene.source, f"vertex cache {cache.name!r} is not a PC2 file this reader can follow (type {kind})"
+        )
+    return resolve_reference(scene.source, name.replace(BACKSLASH, "/"), f"vertex cache {cache.name!r}")
+
+
+def cache_files(scene: FbxScene) -> list[Path]:
+    """The PC2 files of every vertex cache in the scene (confined; see :func:`vertex_cache_points`)."""
+    caches = [c for c in scene.of_kind("Cache") if scene.parents(c.id, "Deformer")]
+    return list(dict.fromkeys(_pc2_cache(scene, c) for c in caches))
+
+
 def vertex_cache_points(scene: FbxScene, geom: FbxObject, times: np.ndarray, n_points: int) -> np.ndarray | None:
     """(T, N, 3) geometry-space points from the PC2 cache a ``VertexCacheDeformer`` names, or None.
 
@@ -346,17 +366,10 @@ def vertex_cache_points(scene: FbxScene, geom: FbxObject, times: np.ndarray, n_p
     """
     from .fbx_scene import frame_rate
     from .meshseq import read_pc2_header, read_pc2_samples
-    from .resources import resolve_reference
 
     for deformer in scene.children(geom.id, "Deformer", "VertexCacheDeformer"):
         for cache in scene.children(deformer.id, "Cache"):
-            kind = (cache.prop("CacheFileType") or [None])[0]
-            name = (cache.prop("CacheFileName") or [None])[0]
-            if kind != 1 or not isinstance(name, str) or not name:
-                raise InputError(
-                    scene.source, f"vertex cache {cache.name!r} is not a PC2 file this reader can follow (type {kind})"
-                )
-            path = resolve_reference(scene.source, name.replace(BACKSLASH, "/"), f"vertex cache {cache.name!r}")
+            path = _pc2_cache(scene, cache)
             num_points, num_samples, start, rate = read_pc2_header(path)
             if num_points != n_points:
                 raise InputError(path, f"cache has {num_points} points, geometry {geom.name!r} has {n_points}")

@@ -395,7 +395,7 @@ def read_pc2_samples(path: str | os.PathLike[str], first: int, count: int, num_p
     return vertices
 
 
-def _find_rest_mesh(path: Path) -> Path | None:
+def find_rest_mesh(path: Path) -> Path | None:
     """A mesh named like the cache next to it (``box.pc2`` -> ``box.obj`` / ``box.ply``), confined to its folder."""
     for suffix in (".obj", ".ply", ".OBJ", ".PLY"):
         candidate = path.with_suffix(suffix)
@@ -424,7 +424,7 @@ def read_pc2(
     first, count = _window(path, num_samples, spec)
     vertices = read_pc2_samples(path, first, count, num_points)
 
-    rest = Path(rest_mesh) if rest_mesh is not None else _find_rest_mesh(path)
+    rest = Path(rest_mesh) if rest_mesh is not None else find_rest_mesh(path)
     faces = np.zeros((0, 3), dtype=np.int64)
     if rest is not None:
         rest_vertices, faces = read_mesh_frame(rest, want_faces=True)

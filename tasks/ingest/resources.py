@@ -187,3 +187,29 @@ def decode_data_uri(model: str | os.PathLike[str], uri: str, length: int | None,
             raise InputError(model, f"{what} data URI holds {len(data)} bytes, byteLength says {length}")
         data = data[:length]
     return data, mime
+
+
+def referenced_files(path: str | os.PathLike[str]) -> list[Path]:
+    """Every file a model reads besides itself, resolved and confined (for cache keys and hashes).
+
+    A ``.gltf``/``.glb``'s external buffers and images, an ``.fbx``'s PC2 vertex caches, a ``.pc2``'s
+    rest mesh; nothing for other formats. Raises :class:`InputError` like the readers do.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in (".gltf", ".glb"):
+        from .gltf_document import external_references
+
+        return external_references(path)
+    if suffix == ".fbx":
+        from .fbx_geometry import cache_files
+        from .fbx_nodes import parse_fbx_nodes
+        from .fbx_scene import FbxScene
+
+        return cache_files(FbxScene(parse_fbx_nodes(path)[1], str(path)))
+    if suffix == ".pc2":
+        from .meshseq import find_rest_mesh
+
+        rest = find_rest_mesh(path)
+        return [] if rest is None else [rest]
+    return []

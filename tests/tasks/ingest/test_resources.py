@@ -214,3 +214,16 @@ def test_external_references_list_what_a_gltf_reads(layout):
     path.write_text(json.dumps(doc))
     with pytest.raises(InputError, match="leads outside"):
         external_references(path)
+
+
+def test_referenced_files_of_every_format(shared_file, tmp_path):
+    from skelgen4d.tasks.ingest.resources import referenced_files
+
+    box = shared_file("mesh_sequences/ufbx_max_cache_box/max_cache_box_7500_binary.fbx")
+    assert referenced_files(box) == [(box.parent / "max_cache_box_7500_binary_fpc" / "max_cache_box.pc2").resolve()]
+    assert referenced_files(shared_file("gltf/Fox.glb")) == []  # everything inside the GLB
+    pc2 = write_pc2(tmp_path / "tri.pc2", animated(2, 3))
+    assert referenced_files(pc2) == []
+    write_obj(tmp_path / "tri.obj", TRIANGLE, ["f 1 2 3"])
+    assert referenced_files(pc2) == [(tmp_path / "tri.obj").resolve()]
+    assert referenced_files(shared_file("bvh/cmu/01_01.bvh")) == []
