@@ -1,8 +1,11 @@
 """``demo``: the whole system on built-in data in one flow, with no server, GPU or network.
 
-procedural zoo -> ``process-dataset`` (Truebones layout, the files' own skeletons) -> ``train``
-(small models) -> ``evaluate`` (report) -> animate a zoo creature held out of training from a
-prompt (geometric rig, GLB + BVH + preview). Subflows share the parent's ephemeral Prefect server;
+procedural zoo -> ``process-dataset`` (Truebones layout; pseudo-skeletons from the default
+geometric rigger fitted to the meshes, the paper's setting) -> ``train`` (small models, one
+creature of the dataset held out whole for the unseen-creature figures) -> ``evaluate`` (report)
+-> animate a zoo creature no training sequence shows, from a prompt (geometric rig, GLB + BVH +
+preview with the ground and the root's path, and the animation's quality figures).
+Subflows share the parent's ephemeral Prefect server;
 each stage is cached, so a re-run with nothing changed only re-animates.
 """
 
@@ -36,15 +39,19 @@ class DemoParams(BaseModel):
     samples: int = Field(20, description="Generated motions per character for AnyTop's metrics")
     workers: int = 2
     seed: int = 0
+    rig: str = Field("geometric", description="Rigger of the dataset stage (geometric: the default pseudo-skeletons)")
+    unseen_creatures: int = Field(1, description="Dataset creatures held out of training, evaluated as unseen")
 
 
 @task(name="demo-data", cache_policy=NO_CACHE)
 def demo_data_task(params: DemoParams) -> DemoData:
+    """Write the zoo and the held-out mesh (see :func:`~skelgen4d.tasks.demo.prepare_demo_data`)."""
     return prepare_demo_data(params.out, params.creatures, params.vertices, params.seed)
 
 
 @task(name="animate", cache_policy=NO_CACHE)
 def animate_task(data: DemoData, checkpoints: str, out_dir: str, frames: int, seed: int) -> dict:
+    """Animate the held-out mesh from its prompt (see :func:`~skelgen4d.tasks.animate.animate_mesh`)."""
     out = Path(out_dir)
     name = data.held_out_name
     return animate_mesh(
@@ -76,7 +83,7 @@ def demo_flow(params: DemoParams) -> dict:
         source=data.truebones,
         kind="truebones",
         data_root=str(out / "data"),
-        rig="source",
+        rig=params.rig,
         frames=None,
         workers=params.workers,
     )
@@ -87,7 +94,12 @@ def demo_flow(params: DemoParams) -> dict:
     checkpoints = out / "checkpoints"
     trained = train_flow(
         TrainParams(
-            shards=dataset.data_root, out_dir=str(checkpoints), steps=params.steps, device="cpu", seed=params.seed
+            shards=dataset.data_root,
+            out_dir=str(checkpoints),
+            steps=params.steps,
+            device="cpu",
+            seed=params.seed,
+            unseen_creatures=params.unseen_creatures,
         )
     )
     seconds["train"] = time.perf_counter() - mark
@@ -134,6 +146,7 @@ def demo_flow(params: DemoParams) -> dict:
             "prompt": data.prompt,
             "joints": animation["joints"],
             "frames": animation["frames"],
+            "quality": animation["quality"],
         },
         "dataset": {
             "total": run.total,

@@ -11,10 +11,16 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import Field
 
-from ..tasks import evaluation_report as E
+from ..tasks.evaluation_report import (
+    EvaluationConfig,
+    evaluation_report,
+    report_markdown,
+    summary,
+    write_evaluation_report,
+)
 
 
-class EvaluateParams(E.EvaluationConfig):
+class EvaluateParams(EvaluationConfig):
     """Parameters of an evaluation (the form the Prefect UI shows)."""
 
     data_root: str = Field(description="Data root of a dataset run (reports/ and shards/)")
@@ -22,23 +28,26 @@ class EvaluateParams(E.EvaluationConfig):
     out_dir: str | None = Field(None, description="Where evaluation.json/.md go (default: <data root>/reports)")
     device: str = "auto"
 
-    def config(self) -> E.EvaluationConfig:
-        return E.EvaluationConfig(**self.model_dump(include=set(E.EvaluationConfig.model_fields)))
+    def config(self) -> EvaluationConfig:
+        """The evaluation settings alone."""
+        return EvaluationConfig(**self.model_dump(include=set(EvaluationConfig.model_fields)))
 
     def output_dir(self) -> Path:
+        """Where the report goes: ``out_dir`` or ``<data root>/reports``."""
         return Path(self.out_dir) if self.out_dir else Path(self.data_root) / "reports"
 
 
 @task(name="evaluation-report", cache_policy=NO_CACHE)
 def evaluation_report_task(params: EvaluateParams) -> dict:
-    report = E.evaluation_report(params.data_root, params.checkpoints, params.config(), device=params.device)
-    json_path, md_path = E.write_evaluation_report(params.output_dir(), report)
+    """Build and write the report; returns its paths and headline figures."""
+    report = evaluation_report(params.data_root, params.checkpoints, params.config(), device=params.device)
+    json_path, md_path = write_evaluation_report(params.output_dir(), report)
     create_markdown_artifact(
         key="evaluation-report",
-        markdown=E.report_markdown(report),
+        markdown=report_markdown(report),
         description="Stage-1 figures, GRPO reward terms, AnyTop metrics",
     )
-    return {"json": str(json_path), "markdown": str(md_path), **E.summary(report)}
+    return {"json": str(json_path), "markdown": str(md_path), **summary(report)}
 
 
 @flow(name="evaluate", validate_parameters=True)

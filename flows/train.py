@@ -13,10 +13,8 @@ record. Metrics also go to the Prefect logs and to a markdown artifact linking t
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
-from dataclasses import replace
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
@@ -24,8 +22,22 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.context import TaskRunContext
 from pydantic import BaseModel, Field
 
+from ..data_schemas.hashing import digest, plain
 from ..models.text_encoders import resolve_text_encoder_name
-from ..tasks import training as T
+from ..tasks.training import (
+    CODE_VERSION,
+    STAGE_CHECKPOINTS,
+    AETrainConfig,
+    GRPOTrainConfig,
+    TransformerTrainConfig,
+    finished_result,
+    shard_files,
+    shards_fingerprint,
+    train_ae,
+    train_grpo,
+    train_transformer,
+    with_steps,
+)
 
 STAGES = ("ae", "transformer", "grpo")
 
@@ -40,40 +52,36 @@ class TrainParams(BaseModel):
     device: str = "auto"
     text_encoder: str = "auto"
     seed: int = 0
+    unseen_creatures: int = Field(
+        0, description="Whole creatures (categories) held out of training and evaluated apart"
+    )
 
 
 def stage_configs(params: TrainParams) -> dict[str, object]:
     """The three stage configs for these parameters (defaults plus overrides)."""
-    ae = T.AETrainConfig(seed=params.seed)
-    tf = T.TransformerTrainConfig(seed=params.seed, text_encoder=resolve_text_encoder_name(params.text_encoder))
-    grpo = T.GRPOTrainConfig(seed=params.seed)
+    split = {"seed": params.seed, "unseen_creatures": params.unseen_creatures}
+    ae = AETrainConfig(**split)
+    tf = TransformerTrainConfig(**split, text_encoder=resolve_text_encoder_name(params.text_encoder))
+    grpo = GRPOTrainConfig(**split)
     configs = {"ae": ae, "transformer": tf, "grpo": grpo}
     for stage, steps in params.steps.items():
         if stage not in configs:
             raise ValueError(f"unknown stage {stage!r} in steps; expected one of {STAGES}")
-        configs[stage] = _with_steps(configs[stage], int(steps))
+        configs[stage] = with_steps(configs[stage], int(steps))
     return configs
 
 
-def _with_steps(config, steps: int):
-    """A config with ``steps`` and its evaluation/checkpoint periods kept within the run."""
-    config = replace(config, steps=steps)
-    for name in ("eval_every", "ckpt_every"):
-        if hasattr(config, name) and getattr(config, name) > steps:
-            config = replace(config, **{name: max(steps, 1)})
-    return config
-
-
 def _stage_cache_key(context: TaskRunContext, arguments: dict) -> str:
+    """Prefect cache key of a stage task: shards, config, upstream key, code version, output folder."""
     blob = {
         "stage": context.task.name,
         "shards": arguments["fingerprint"],
-        "config": T._plain(arguments["config"]),
+        "config": plain(arguments["config"]),
         "upstream": (arguments.get("upstream") or {}).get("key", ""),
-        "code": T.CODE_VERSION,
+        "code": CODE_VERSION,
         "out": str(Path(arguments["out_dir"]).resolve()),
     }
-    return "skelgen4d-train-" + hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
+    return "skelgen4d-train-" + digest(blob, length=None)
 
 
 def _logger_fn():
@@ -83,9 +91,10 @@ def _logger_fn():
 
 @task(name="train-ae", cache_key_fn=_stage_cache_key, persist_result=True, result_serializer="json")
 def train_ae_task(
-    shards: str, fingerprint: str, out_dir: str, config: T.AETrainConfig, device: str, upstream: dict | None = None
+    shards: str, fingerprint: str, out_dir: str, config: AETrainConfig, device: str, upstream: dict | None = None
 ) -> dict:
-    result = T.train_ae(shards, out_dir, config, device=device, log=_logger_fn())
+    """Train the skeleton AE (see :func:`~skelgen4d.tasks.training.train_ae`); returns its result."""
+    result = train_ae(shards, out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("ae metrics: %s", json.dumps(result["metrics"]))
     return result
 
@@ -95,20 +104,22 @@ def train_transformer_task(
     shards: str,
     fingerprint: str,
     out_dir: str,
-    config: T.TransformerTrainConfig,
+    config: TransformerTrainConfig,
     device: str,
     upstream: dict | None = None,
 ) -> dict:
-    result = T.train_transformer(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
+    """Train the motion transformer on the upstream AE; returns its result."""
+    result = train_transformer(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("transformer metrics: %s", json.dumps(result["metrics"]))
     return result
 
 
 @task(name="train-grpo", cache_key_fn=_stage_cache_key, persist_result=True, result_serializer="json")
 def train_grpo_task(
-    shards: str, fingerprint: str, out_dir: str, config: T.GRPOTrainConfig, device: str, upstream: dict | None = None
+    shards: str, fingerprint: str, out_dir: str, config: GRPOTrainConfig, device: str, upstream: dict | None = None
 ) -> dict:
-    result = T.train_grpo(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
+    """Fine-tune the upstream transformer with Motion-GRPO; returns its result."""
+    result = train_grpo(shards, upstream["checkpoint"], out_dir, config, device=device, log=_logger_fn())
     get_run_logger().info("grpo metrics: %s", json.dumps(result["metrics"]))
     return result
 
@@ -140,8 +151,8 @@ def train_flow(params: TrainParams) -> dict:
     unknown = set(params.stages) - set(STAGES)
     if unknown:
         raise ValueError(f"unknown stages {sorted(unknown)}; expected a subset of {STAGES}")
-    files = T.shard_files(params.shards)
-    fingerprint = T.shards_fingerprint(files)
+    files = shard_files(params.shards)
+    fingerprint = shards_fingerprint(files)
     configs = stage_configs(params)
     out = Path(params.out_dir)
     storage = (out / ".prefect-results").resolve()
@@ -155,13 +166,13 @@ def train_flow(params: TrainParams) -> dict:
         if stage not in stages:
             # A later stage needs this one's finished checkpoint from an earlier run.
             if any(STAGES.index(s) > STAGES.index(stage) for s in stages):
-                upstream = T.finished_result(out / T.STAGE_CHECKPOINTS[stage])
+                upstream = finished_result(out / STAGE_CHECKPOINTS[stage])
                 if upstream is None:
                     raise FileNotFoundError(
                         f"stage {stage!r} has no finished checkpoint in {out}; include it in the stages"
                     )
             continue
-        ckpt = out / T.STAGE_CHECKPOINTS[stage]
+        ckpt = out / STAGE_CHECKPOINTS[stage]
         runner = _TASKS[stage].with_options(refresh_cache=not ckpt.exists(), result_storage=storage)
         state = runner(
             str(params.shards), fingerprint, str(out), configs[stage], params.device, upstream, return_state=True
@@ -195,12 +206,14 @@ def run_training(
     text_encoder: str = "auto",
     out_dir: str | os.PathLike[str] | None = None,
     seed: int = 0,
+    unseen_creatures: int = 0,
 ) -> dict:
     """Run the ``train`` flow and return the CLI's JSON object.
 
     ``steps``: one number for every stage, a dict per stage, or None for the defaults.
     Returns ``{"checkpoints": {stage: path}, "ae": {...}, "transformer": {...}, "grpo": {...}}``
-    with each stage's validation figures (held-out sequences) plus ``cached`` (served from the
+    with each stage's validation figures (``val_*``: held-out sequences of seen creatures,
+    ``unseen_*``: the ``unseen_creatures`` held-out creatures) plus ``cached`` (served from the
     Prefect cache) and ``loss_curve`` (PNG path).
     """
     per_stage = {s: int(steps) for s in stages} if isinstance(steps, int) else dict(steps or {})
@@ -213,6 +226,7 @@ def run_training(
         device=device,
         text_encoder=text_encoder,
         seed=seed,
+        unseen_creatures=unseen_creatures,
     )
     flow_out = train_flow(params)
     payload: dict = {"checkpoints": {}}

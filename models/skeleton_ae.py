@@ -14,6 +14,15 @@ concatenation, i.e. the sum of the two embeddings, without forcing the 6-vector 
 Padded joints never influence anything: inputs are zeroed by ``torch.where`` before the MLP (so even
 NaN padding is harmless), pooling weights them 0 and the decoder writes 0 there.
 Poses are expected already normalised (the trainer stores the mean/std with the checkpoint).
+
+**Frame changes** (``cond_dim = 6``, the default). The AE reads and writes a frame's change
+``P_t - P_{t-1}`` of every joint (its velocity), and both the encoder and the decoder see an
+anchor pose of the sequence (``P_1`` at generation time) as part of each joint's code. The root's
+horizontal translation is not compressed at all: it is carried beside the latent as a per-frame
+displacement (:func:`root_displacements`), so a walk's travel is not limited to the ranges of
+training. Decoding subtracts the decoder's output for a zero change, so "no change" decodes to
+exactly no change and a generated motion starts at ``P_1`` without a jump. The ablation in the
+README compares this with encoding absolute poses (``cond_dim = 0``).
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import torch.nn.functional as F
 MAX_JOINTS = 96
 POSE_DIM = 6
 CODE_PARTS = 5  # index, depth, parent, child count, joint count
+ROOT_PLANAR = (3, 5)  # the root's x/z translation channels: carried as displacements, outside the AE
 
 
 @dataclass
@@ -41,6 +51,13 @@ class SkeletonAEConfig:
     dec_layers: int = 3
     pos_freqs: int = 16  # sin/cos pairs per structural quantity (index, depth, parent)
     gated: bool = True  # joint-code-gated (FiLM-like) linear paths in the first encoder layer and the read-out
+    cond_dim: int = POSE_DIM  # per-joint anchor-pose channels appended to the joint code (0: absolute poses)
+    slot_dim: int = 4  # per-joint-slot latent channels beside the pooled latent (0: the pooled latent only)
+
+    @property
+    def total_dim(self) -> int:
+        """Size of a frame's latent: the pooled part plus ``slot_dim`` per joint slot."""
+        return self.latent_dim + self.max_joints * self.slot_dim
 
 
 def joint_depths(parents: np.ndarray) -> np.ndarray:
@@ -103,12 +120,14 @@ class SkeletonAE(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        code = CODE_PARTS * 2 * c.pos_freqs
+        code = CODE_PARTS * 2 * c.pos_freqs + c.cond_dim
         self.in_pose = nn.Linear(c.pose_dim, c.hidden)
         self.in_code = nn.Linear(code, c.hidden, bias=False)
         self.enc_mlp = _mlp(c.hidden, c.hidden, c.hidden, c.enc_layers)
         self.proj = nn.Sequential(nn.LayerNorm(c.hidden), nn.Linear(c.hidden, c.latent_dim))
-        self.dec_mlp = _mlp(c.latent_dim + code, c.hidden, c.pose_dim, c.dec_layers)
+        self.dec_mlp = _mlp(c.latent_dim + code + c.slot_dim, c.hidden, c.pose_dim, c.dec_layers)
+        if c.slot_dim:
+            self.slot_proj = nn.Sequential(nn.LayerNorm(c.hidden), nn.Linear(c.hidden, c.slot_dim))
         if c.gated:
             r = c.hidden
             self.enc_gate = nn.Linear(code, r)  # joint-specific first layer: W_out (g(pos) * W_in P)
@@ -118,12 +137,27 @@ class SkeletonAE(nn.Module):
             self.dec_gate_in = nn.Linear(c.latent_dim, r, bias=False)
             self.dec_gate_out = nn.Linear(r, c.pose_dim)
 
-    def code(self, parents: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(..., J) structure -> (..., J, E) joint codes (compute once per skeleton, reuse per frame)."""
-        return joint_code(parents, depth, mask, self.config.pos_freqs)
+    def code(
+        self, parents: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, anchor: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(..., J) structure (+ (..., J, cond_dim) normalised anchor pose) -> (..., J, E) joint codes.
+
+        Computed once per skeleton (and anchor), reused for every frame.
+        """
+        code = joint_code(parents, depth, mask, self.config.pos_freqs)
+        if self.config.cond_dim == 0:
+            return code
+        if anchor is None:
+            raise ValueError("an anchored AE (cond_dim > 0) needs the anchor pose for its joint codes")
+        anchor = torch.where(mask.unsqueeze(-1), anchor, torch.zeros((), dtype=anchor.dtype, device=anchor.device))
+        return torch.cat([code, anchor.to(code.dtype)], dim=-1)
 
     def encode(self, poses: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """poses (..., J, 6), code (..., J, E) and mask (..., J) broadcastable -> z (..., D)."""
+        """poses (..., J, 6), code (..., J, E) and mask (..., J) broadcastable -> z (..., total_dim).
+
+        The latent is the masked mean-pooled projection (D) followed by ``slot_dim`` channels per
+        joint slot (zero for padded slots), so per-joint detail need not squeeze through the pool.
+        """
         m = mask.unsqueeze(-1)  # (..., J, 1)
         poses = torch.where(m, poses, torch.zeros((), dtype=poses.dtype, device=poses.device))
         h = self.in_pose(poses) + self.in_code(code)  # (..., J, H)
@@ -132,15 +166,26 @@ class SkeletonAE(nn.Module):
         h = self.enc_mlp(F.gelu(h))
         h = torch.where(m, h, torch.zeros((), dtype=h.dtype, device=h.device))
         pooled = h.sum(-2) / m.sum(-2).clamp(min=1).to(h.dtype)  # (..., H)
-        return self.proj(pooled)  # (..., D)
+        z = self.proj(pooled)  # (..., D)
+        if not self.config.slot_dim:
+            return z
+        slots = torch.where(m, self.slot_proj(h), torch.zeros((), dtype=h.dtype, device=h.device))  # (..., J, S)
+        pad = self.config.max_joints - slots.shape[-2]
+        slots = F.pad(slots, (0, 0, 0, pad))  # (..., max_joints, S): a fixed size whatever J is
+        return torch.cat([z, slots.flatten(-2)], dim=-1)
 
     def decode(self, z: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """z (..., D), code (..., J, E), mask (..., J) -> poses (..., J, 6), zero at padded joints."""
+        """z (..., total_dim), code (..., J, E), mask (..., J) -> poses (..., J, 6), zero at padded joints."""
+        c = self.config
         J = code.shape[-2]
         lead = torch.broadcast_shapes(z.shape[:-1], code.shape[:-2])
+        z, slots = z[..., : c.latent_dim], z[..., c.latent_dim :]
         zj = z.unsqueeze(-2).expand(lead + (J, z.shape[-1]))
         cj = code.expand(lead + code.shape[-2:])
-        out = self.dec_mlp(torch.cat([zj, cj], dim=-1))  # (..., J, 6)
+        parts = [zj, cj]
+        if c.slot_dim:
+            parts.append(slots.unflatten(-1, (c.max_joints, c.slot_dim))[..., :J, :].expand(lead + (J, c.slot_dim)))
+        out = self.dec_mlp(torch.cat(parts, dim=-1))  # (..., J, 6)
         if self.config.gated:
             out = out + self.dec_gate_out(self.dec_gate(cj) * self.dec_gate_in(z).unsqueeze(-2))
         return torch.where(mask.unsqueeze(-1), out, torch.zeros((), dtype=out.dtype, device=out.device))
@@ -149,3 +194,47 @@ class SkeletonAE(nn.Module):
         """-> (reconstruction (..., J, 6), masked MSE loss)."""
         recon = self.decode(self.encode(poses, code, mask), code, mask)
         return recon, masked_pose_mse(recon, poses, mask)
+
+
+def root_displacements(poses: torch.Tensor) -> torch.Tensor:
+    """(..., T, J, 6) raw poses -> (..., T, 2) the root's horizontal step into each frame (frame 1: 0).
+
+    The root is joint 0 (joints are listed parents first, so joint 0 is always a root).
+    """
+    planar = poses[..., 0, list(ROOT_PLANAR)]  # (..., T, 2)
+    return torch.cat([torch.zeros_like(planar[..., :1, :]), planar[..., 1:, :] - planar[..., :-1, :]], dim=-2)
+
+
+def frame_changes(poses: torch.Tensor) -> torch.Tensor:
+    """(..., T, J, 6) raw poses -> (..., T, J, 6) ``P_t - P_{t-1}`` (frame 1: 0) with the root's horizontal
+    channels zeroed (they travel as :func:`root_displacements`)."""
+    change = torch.cat([torch.zeros_like(poses[..., :1, :, :]), poses[..., 1:, :, :] - poses[..., :-1, :, :]], dim=-3)
+    change[..., 0, list(ROOT_PLANAR)] = 0.0
+    return change
+
+
+def anchor_code_input(anchor: torch.Tensor) -> torch.Tensor:
+    """(..., J, 6) raw anchor -> the same with the root's horizontal position zeroed (the code must not
+    depend on where in the world the creature stands)."""
+    anchor = anchor.clone()
+    anchor[..., 0, list(ROOT_PLANAR)] = 0.0
+    return anchor
+
+
+def assemble_poses(
+    anchor: torch.Tensor, change: torch.Tensor, steps: torch.Tensor, previous: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Inverse of the change representation: raw poses from the anchor, per-frame changes and root steps.
+
+    anchor (..., J, 6) raw ``P_1``; change (..., T, J, 6) raw per-frame changes (root horizontal
+    channels ignored); steps (..., T, 2) root displacements. ``previous`` (..., T, J, 6) gives each
+    frame's previous pose (teacher forcing: the true previous frame); without it the changes are
+    integrated from the anchor (a rollout; frame 1 is the anchor when its change is 0).
+    Returns (..., T, J, 6).
+    """
+    change = change.clone()
+    change[..., 0, ROOT_PLANAR[0]] = steps[..., 0]
+    change[..., 0, ROOT_PLANAR[1]] = steps[..., 1]
+    if previous is not None:
+        return previous + change
+    return anchor.unsqueeze(-3) + torch.cumsum(change, dim=-3)

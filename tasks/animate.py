@@ -40,6 +40,30 @@ def find_generator(checkpoints: str | os.PathLike[str]) -> Path:
     )
 
 
+def animation_quality(vertices: np.ndarray, root: np.ndarray, fps: float) -> dict:
+    """What a person sees first in an animation, as numbers.
+
+    vertices (T, N, 3) the animated mesh (Y up); root (T, 3) the root joint's path. Returns
+    ``max_jump_over_median`` (the largest frame-to-frame mean vertex motion over the median one: a
+    teleport shows as a large ratio), ``ground_drift`` (largest change of the mesh's lowest point
+    from frame 1, in body heights), ``travel_body_lengths`` (the root's horizontal distance from
+    frame 1 to the last frame, in body lengths, the frame-1 mesh's longest horizontal extent) and
+    ``travel_per_4s`` (the same scaled to 4 seconds).
+    """
+    step = np.linalg.norm(np.diff(vertices, axis=0), axis=-1).mean(-1) if len(vertices) > 1 else np.zeros(1)
+    lowest = vertices[..., 1].min(-1)
+    height = max(float(np.ptp(vertices[0, :, 1])), 1e-9)
+    length = max(float(np.ptp(vertices[0][:, [0, 2]], axis=0).max()), 1e-9)
+    travel = float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]]))
+    seconds = max((len(vertices) - 1) / fps, 1e-9)
+    return {
+        "max_jump_over_median": float(step.max() / max(np.median(step), 1e-12)),
+        "ground_drift": float(np.abs(lowest - lowest[0]).max() / height),
+        "travel_body_lengths": travel / length,
+        "travel_per_4s": travel / length * 4.0 / seconds,
+    }
+
+
 def animate_mesh(
     mesh: str | os.PathLike[str],
     prompt: str,
@@ -63,7 +87,7 @@ def animate_mesh(
 
     Returns
     -------
-    dict with the outputs' paths, joints, frames and seconds per step
+    dict with the outputs' paths, :func:`animation_quality` figures, joints, frames and seconds per step
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
@@ -107,18 +131,18 @@ def animate_mesh(
     }
     if bvh:
         outputs["bvh"] = str(write_bvh(bvh, motion))
+    world = motion.world_transforms()
+    skinned = skin_rig(rest_rig, world)  # (T, N, 3)
     if preview:
         from .preview import write_preview
 
-        world = motion.world_transforms()
         outputs["preview"] = str(
-            write_preview(
-                preview, skin_rig(rest_rig, world), sequence.faces, world[..., :3, 3], rest_rig.parents, fps=fps
-            )
+            write_preview(preview, skinned, sequence.faces, world[..., :3, 3], rest_rig.parents, fps=fps)
         )
     timings["export"] = time.perf_counter() - start
     return {
         "outputs": outputs,
+        "quality": animation_quality(skinned, world[:, 0, :3, 3], fps),
         "joints": rest_rig.num_joints,
         "frames": motion.frames,
         "rig": rig,

@@ -23,8 +23,15 @@ from pydantic import BaseModel
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .animate import find_generator
-from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards
-from .training import STAGE_CHECKPOINTS, MotionGenerator, finished_result, positions_from_poses
+from .evaluation import METRICS, ShardCharacter, anytop_metrics, bone_lengths, characters_from_shards
+from .training import (
+    STAGE_CHECKPOINTS,
+    MotionGenerator,
+    finished_result,
+    load_checkpoint,
+    positions_from_poses,
+    unseen_categories,
+)
 
 # Motion-GRPO reward terms (DESIGN.md: smoothness, dynamics, bone-length consistency, their sum) and
 # the KL to the reference policy, each before and after fine-tuning where the stage records both.
@@ -37,6 +44,31 @@ GRPO_GROUND_TRUTH = {
 }  # the fitted data's own rewards
 
 
+# The stage-2 figures the report's table shows, each for seen and unseen creatures.
+STAGE2_ROWS = {
+    "ae": (
+        "ae_floor_pose_error",
+        "repeat_last_pose_error",
+        "const_velocity_pose_error",
+        "mean_pose_pose_error",
+        "floor_over_repeat_last",
+    ),
+    "transformer": (
+        "next_frame_pose_error",
+        "next_frame_repeat_last_pose_error",
+        "next_frame_const_velocity_pose_error",
+        "next_frame_over_best_baseline",
+        "rollout_pose_error",
+        "rollout_repeat_last_pose_error",
+        "rollout_const_velocity_pose_error",
+        "rollout_mean_pose_pose_error",
+        "rollout_over_best_baseline",
+        "next_frame_position_error",
+        "rollout_position_error",
+    ),
+}
+
+
 class EvaluationConfig(BaseModel, frozen=True):
     """How many motions to generate per character and how to score them (AnyTop's defaults)."""
 
@@ -46,6 +78,8 @@ class EvaluationConfig(BaseModel, frozen=True):
     repetitions: int = 10
     seed: int = 0
     raw: bool = False
+    control_samples: int = 2  # generated motions per (character, action) for text control
+    control_frames: int = 60
 
 
 def generate_for_characters(
@@ -78,6 +112,79 @@ def generate_for_characters(
             motions.extend(np.asarray(p, dtype=np.float32) for p in positions)
         out[name] = motions
     return out
+
+
+def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """The motion-feature vector that text control classifies by.
+
+    positions (T, J, 3) global joint positions -> (2 + 2 J,) in units of the skeleton's mean bone
+    length (frame 1): the root's mean horizontal speed per frame, the std of its height, and for
+    every joint the std over time of its root-relative position (how far it swings) and its mean
+    root-relative speed per frame (how fast). Distances between these vectors are Euclidean.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    scale = max(float(np.mean(bone_lengths(x[0], parents))) if len(parents) > 1 else 1.0, 1e-6)
+    root = x[:, 0]
+    rel = x - root[:, None]
+    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1).mean() if len(x) > 1 else 0.0
+    swing = np.sqrt(((rel - rel.mean(0)) ** 2).sum(-1).mean(0))  # (J,)
+    pace = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(0) if len(x) > 1 else np.zeros(x.shape[1])
+    return np.concatenate([[speed, root[:, 1].std()], swing, pace]) / scale
+
+
+def text_control(
+    generator: MotionGenerator, characters: dict[str, ShardCharacter], config: EvaluationConfig
+) -> dict[str, dict]:
+    """For each character and each of its actions (distinct prompts), generate motions from one common
+    first pose (the character's first sequence's ``P_1``, so only the prompt differs) and classify each
+    by the nearest ground-truth sequence of that character (:func:`motion_features`, Euclidean).
+
+    Returns character -> {actions, correct, total, accuracy, chance}; characters with one action are
+    skipped (nothing to tell apart).
+    """
+    out: dict[str, dict] = {}
+    for name, ch in characters.items():
+        actions = sorted(set(ch.prompts))
+        if len(actions) < 2:
+            continue
+        feats = np.stack([motion_features(p, ch.parents) for p in ch.positions])
+        correct = total = 0
+        for k, prompt in enumerate(actions):
+            poses = generator.generate(
+                ch.first_poses[0],
+                ch.parents,
+                prompt,
+                config.control_frames,
+                temperature=config.temperature,
+                seed=config.seed + 1000 + k,
+                samples=config.control_samples,
+            )
+            positions = positions_from_poses(torch.as_tensor(poses), ch.parents).numpy()
+            for motion in positions:
+                nearest = int(np.argmin(np.linalg.norm(feats - motion_features(motion, ch.parents), axis=1)))
+                correct += int(ch.prompts[nearest] == prompt)
+                total += 1
+        out[name] = {
+            "actions": len(actions),
+            "correct": correct,
+            "total": total,
+            "accuracy": correct / max(total, 1),
+            "chance": 1.0 / len(actions),
+        }
+    return out
+
+
+def _pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:
+    rows = [v for k, v in per_character.items() if k in names]
+    total = sum(r["total"] for r in rows)
+    return sum(r["correct"] for r in rows) / total if total else None
+
+
+def held_out_creatures(checkpoints: str | os.PathLike[str], categories: list[str]) -> set[str]:
+    """The categories the training run held out whole (its transformer config's ``unseen_creatures``)."""
+    path = Path(checkpoints) / STAGE_CHECKPOINTS["transformer"]
+    count = int(load_checkpoint(path)["config"].get("unseen_creatures", 0)) if path.exists() else 0
+    return unseen_categories(categories, count)
 
 
 def stage1_figures(data_root: str | os.PathLike[str]) -> dict:
@@ -130,19 +237,43 @@ def evaluation_report(
     characters = characters_from_shards(data_root)
     if not characters:
         raise InputError(data_root, "the shards hold no successful sequence to evaluate against")
-    generated = generate_for_characters(MotionGenerator(generator_path, device=device), characters, config)
-    metrics = anytop_metrics(
-        {c: ch.positions for c, ch in characters.items()},
-        generated,
-        {c: ch.parents for c, ch in characters.items()},
-        raw=config.raw,
-        repetitions=config.repetitions,
-        seed=config.seed,
-    )
-    for name, values in metrics["per_character"].items():
-        values["gt_motions"] = len(characters[name].ids)
-        values["generated_motions"] = len(generated[name])
-    report["anytop"] = {"generator": str(generator_path), **metrics}
+    generator = MotionGenerator(generator_path, device=device)
+    unseen = held_out_creatures(checkpoints, list(characters))
+    generated = generate_for_characters(generator, characters, config)
+    splits = {"all": set(characters)}
+    if unseen:
+        splits.update(seen=set(characters) - unseen, unseen=unseen)
+    anytop: dict = {"generator": str(generator_path)}
+    for split, names in splits.items():
+        if not names:
+            continue
+        metrics = anytop_metrics(
+            {c: characters[c].positions for c in sorted(names)},
+            {c: generated[c] for c in sorted(names)},
+            {c: characters[c].parents for c in sorted(names)},
+            raw=config.raw,
+            repetitions=config.repetitions,
+            seed=config.seed,
+        )
+        for name, values in metrics["per_character"].items():
+            values["gt_motions"] = len(characters[name].ids)
+            values["generated_motions"] = len(generated[name])
+        if split == "all":
+            anytop.update(metrics)  # every character: the top-level figures
+        else:
+            anytop[split] = {m: metrics[m] for m in METRICS} | {f"{m}_std": metrics[f"{m}_std"] for m in METRICS}
+    report["anytop"] = anytop
+    control = text_control(generator, characters, config)
+    chance = [v["chance"] for v in control.values()]
+    report["text_control"] = {
+        "action_accuracy": _pooled_accuracy(control, set(characters) - unseen),
+        "unseen_action_accuracy": _pooled_accuracy(control, unseen),
+        "chance": float(np.mean(chance)) if chance else None,
+        "unseen_creatures": sorted(unseen),
+        "per_character": control,
+        "feature": "root speed and height std, per-joint root-relative swing and speed, in mean bone lengths; "
+        "nearest ground-truth sequence of the same character (Euclidean)",
+    }
     report["seconds"] = time.perf_counter() - start
     return report
 
@@ -156,6 +287,7 @@ def summary(report: dict) -> dict:
         "grpo_reward_before": grpo.get("before"),
         "grpo_reward_after": grpo.get("after"),
         "anytop": {m: report["anytop"][m] for m in METRICS},
+        "text_control": {k: report["text_control"][k] for k in ("action_accuracy", "unseen_action_accuracy", "chance")},
     }
 
 
@@ -164,6 +296,7 @@ def _fmt(value) -> str:
 
 
 def report_markdown(report: dict) -> str:
+    """The report as markdown: stage 1, the stage-2 table (seen/unseen), GRPO terms, AnyTop, text control."""
     s1, s2, at = report["stage1"], report["stage2"], report["anytop"]
     o = s1["overall"]
     lines = [
@@ -172,7 +305,8 @@ def report_markdown(report: dict) -> str:
         "## Stage 1: pseudo-skeleton fitting",
         "",
         f"Dataset run `{s1['run_id']}` (rig {s1['config']['rig']}, solver {s1['config']['solver']}): "
-        f"**{o['succeeded']} / {o['total']} succeeded ({100 * o['success_rate']:.1f}%)**; valid rig {100 * o['valid_rig_rate']:.1f}% (criterion i), "
+        f"**{o['succeeded']} / {o['total']} succeeded ({100 * o['success_rate']:.1f}%)**; "
+        f"valid rig {100 * o['valid_rig_rate']:.1f}% (criterion i), "
         f"MSE below {s1['config']['success_mse']:g}: {100 * o['error_below_threshold_rate']:.1f}% (criterion ii).",
         "",
         "| scope | total | succeeded | success rate | valid rig | error below threshold |",
@@ -180,7 +314,8 @@ def report_markdown(report: dict) -> str:
     ]
     for scope, r in [("overall", o)] + list(s1["per_dataset"].items()) + list(s1["per_category"].items()):
         lines.append(
-            f"| {scope} | {r['total']} | {r['succeeded']} | {100 * r['success_rate']:.1f}% | {100 * r['valid_rig_rate']:.1f}% | {100 * r['error_below_threshold_rate']:.1f}% |"
+            f"| {scope} | {r['total']} | {r['succeeded']} | {100 * r['success_rate']:.1f}% "
+            f"| {100 * r['valid_rig_rate']:.1f}% | {100 * r['error_below_threshold_rate']:.1f}% |"
         )
     if s1["mse_quantiles"]:
         q = s1["mse_quantiles"]
@@ -192,12 +327,22 @@ def report_markdown(report: dict) -> str:
         lines += ["", "| failure reason | count |", "|---|---:|"] + [
             f"| {k} | {v} |" for k, v in s1["failure_reasons"].items()
         ]
-    lines += ["", "## Stage 2: training (held-out sequences)", ""]
-    for stage, metrics in s2["stages"].items():
-        shown = {
-            k: v for k, v in metrics.items() if k.startswith(("val_", "reward_", "kl")) or k in ("steps", "train_loss")
-        }
-        lines.append(f"- **{stage}**: " + ", ".join(f"{k} {_fmt(v)}" for k, v in shown.items()))
+    lines += [
+        "",
+        "## Stage 2: models against the trivial answers",
+        "",
+        "Pose error: MSE in per-channel normalised pose units; seen = held-out sequences of training "
+        "creatures, unseen = creatures held out whole.",
+        "",
+        "| figure | seen | unseen |",
+        "|---|---:|---:|",
+    ]
+    for stage, names in STAGE2_ROWS.items():
+        metrics = s2["stages"].get(stage, {})
+        for name in names:
+            seen, unseen = metrics.get(f"val_{name}"), metrics.get(f"unseen_{name}")
+            if seen is not None or unseen is not None:
+                lines.append(f"| {stage}: {name} | {_fmt(seen)} | {_fmt(unseen)} |")
     if "grpo_rewards" in s2:
         lines += [
             "",
@@ -216,7 +361,8 @@ def report_markdown(report: dict) -> str:
         "",
         "## AnyTop metrics of generated motions",
         "",
-        f"{c['samples']} samples of {c['frames']} frames per character (temperature {c['temperature']:g}), {c['repetitions']} repetitions, "
+        f"{c['samples']} samples of {c['frames']} frames per character (temperature {c['temperature']:g}), "
+        f"{c['repetitions']} repetitions, "
         f"generator `{Path(at['generator']).name}`; ground truth: the character's fitted pseudo-skeletons.",
         "",
         "| character | GT motions | " + " | ".join(METRICS) + " |",
@@ -225,8 +371,34 @@ def report_markdown(report: dict) -> str:
     for name, v in at["per_character"].items():
         lines.append(f"| {name} | {v['gt_motions']} | " + " | ".join(_fmt(v[m]) for m in METRICS) + " |")
     lines.append("| **mean ± std** | | " + " | ".join(f"{at[m]:.4g} ± {at[m + '_std']:.3g}" for m in METRICS) + " |")
+    for split in ("seen", "unseen"):
+        if split in at:
+            lines.append(
+                f"| **{split} creatures** | | "
+                + " | ".join(f"{at[split][m]:.4g} ± {at[split][m + '_std']:.3g}" for m in METRICS)
+                + " |"
+            )
     if at["skipped"]:
         lines += ["", "Skipped: " + "; ".join(f"{k} ({v})" for k, v in at["skipped"].items()) + "."]
+    tc = report.get("text_control")
+    if tc:
+        lines += [
+            "",
+            "## Text control",
+            "",
+            f"Each character's actions generated from one common first pose and classified by the nearest ground-truth "
+            f"sequence of that character ({tc['feature']}): "
+            f"action accuracy {_fmt(tc['action_accuracy'])} on seen creatures, "
+            f"{_fmt(tc['unseen_action_accuracy'])} on unseen ones (chance {_fmt(tc['chance'])}).",
+            "",
+            "| character | actions | correct / total | accuracy |",
+            "|---|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {name}{' (unseen)' if name in tc['unseen_creatures'] else ''} | {v['actions']} "
+            f"| {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} |"
+            for name, v in tc["per_character"].items()
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -35,6 +35,10 @@ def render_frames(
     vertices : (T, N, 3); faces : (F, 3); joints : (T, J, 3) or None; parents : (J,) or None
     frames : indices to draw; up : the vertical axis (1 = Y-up, glTF's)
 
+    Every frame shows the ground (a grid at the first frame's lowest point, where the creature
+    stands) and, with joints, the root's path over the ground up to that frame, so travel and any
+    sinking or floating are visible.
+
     Returns
     -------
     list of (size, size, 3) uint8 images
@@ -48,6 +52,8 @@ def render_frames(
     order = [a for a in (0, 2, 1) if a != up][:2] + [up]  # matplotlib draws its z axis upwards
     v = vertices[..., order]
     centre, half = _view_axes(v)
+    ground = float(v[0, :, 2].min())
+    grid = np.linspace(-1.0, 1.0, 5)
     drawn = faces[:: max(1, len(faces) // MAX_DRAWN_FACES)] if len(faces) else faces
     images = []
     fig = plt.figure(figsize=(size / 80, size / 80), dpi=80)
@@ -62,6 +68,14 @@ def render_frames(
             )
         else:
             ax.scatter(*v[t, :: max(1, v.shape[1] // 2000)].T, s=0.5, alpha=0.4)
+        for g in grid:  # the ground grid over the view's extent
+            x = centre[0] + g * half[0]
+            y = centre[1] + g * half[1]
+            ax.plot([x, x], [centre[1] - half[1], centre[1] + half[1]], [ground, ground], color="0.6", linewidth=0.5)
+            ax.plot([centre[0] - half[0], centre[0] + half[0]], [y, y], [ground, ground], color="0.6", linewidth=0.5)
+        if joints is not None:
+            path = joints[: t + 1, 0][..., order]
+            ax.plot(path[:, 0], path[:, 1], np.full(len(path), ground), color="forestgreen", linewidth=1.5)
         if joints is not None and parents is not None:
             j = joints[t][..., order]
             for child, parent in enumerate(parents):

@@ -22,6 +22,7 @@ more joints (a finer subdivision of its spine, neck or tail) moves the same way.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -80,13 +81,16 @@ class Creature:
 
     @property
     def num_joints(self) -> int:
+        """J, the rig's joint count."""
         return self.rig.num_joints
 
     @property
     def num_vertices(self) -> int:
+        """N, the rest mesh's vertex count."""
         return int(self.rig.rest_vertices.shape[0])
 
     def prompt(self, action: str) -> str:
+        """The Truebones-style prompt of this creature performing ``action``."""
         return truebones_prompt(self.category, action)
 
 
@@ -110,6 +114,7 @@ class Preset:
     shape: dict[str, float] = field(default_factory=dict)
 
     def get(self, key: str) -> float:
+        """The proportion multiplier ``key`` (1 when the preset leaves it out)."""
         return float(self.shape.get(key, 1.0))
 
 
@@ -234,7 +239,7 @@ class _Skeleton:
         parent = self.parents[first]
         if with_parent and parent >= 0 and self.names[parent] != "root":
             out.append((parent, self.positions[parent], self.positions[first]))
-        for a, b in zip(joints[:-1], joints[1:]):
+        for a, b in itertools.pairwise(joints):
             out.append((a, self.positions[a], self.positions[b]))
         last = joints[-1]
         if last in self.tips:
@@ -1503,6 +1508,62 @@ _MOTIONS: dict[str, Callable[[_Skeleton, np.random.Generator], dict[str, Skeleto
 # --------------------------------------------------------------------------------------------
 
 
+LOCOMOTION = {"walk", "run", "fly", "glide", "swim", "dart", "slither"}  # actions whose root travels
+
+
+def travelling_clip(
+    motion: SkeletonMotion, frames: int, turn: float = 0.0, speed_change: float = 0.0
+) -> SkeletonMotion:
+    """A looping motion continued to ``frames`` frames, with the root travelling on.
+
+    Loop ``k`` repeats the joint angles and adds ``k`` strides (the loop's horizontal root
+    displacement) to the root, so a walk keeps walking instead of jumping back. ``turn`` (radians
+    over the clip) curves the path: the root's heading turns at a constant rate and its steps turn
+    with it. ``speed_change`` (a fraction) ramps the step length linearly from ``1 - x`` to
+    ``1 + x`` times the loop's, so one clip holds a speed change. Root height keeps the loop's.
+
+    Returns a new :class:`SkeletonMotion` at the same fps.
+    """
+    T = motion.frames
+    index = np.arange(frames) % T
+    rotations = motion.local_rotations[index].copy()
+    translations = motion.local_translations[index].copy()
+    root = motion.local_translations[:, 0]
+    steps = np.diff(root, axis=0)  # (T-1, 3)
+    wrap = steps.mean(0) if len(steps) else np.zeros(3)  # the step from the last frame back to the first
+    steps = np.concatenate([steps, wrap[None]])[index[:-1]]  # the loop's steps, repeated
+    steps[:, 1] = 0.0  # height is the loop's own, not accumulated
+    ramp = 1.0 + speed_change * np.linspace(-1.0, 1.0, max(frames - 1, 1))
+    heading = turn * np.arange(frames) / max(frames - 1, 1)
+    yaw = axis_rotation(heading, 1)  # (frames, 3, 3)
+    steps = np.einsum("tij,tj->ti", yaw[1:], steps * ramp[:, None])
+    path = root[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+    translations[:, 0, [0, 2]] = path[:, [0, 2]]
+    rotations[:, 0] = yaw @ rotations[:, 0]
+    return SkeletonMotion(
+        joint_names=list(motion.joint_names),
+        parents=motion.parents,
+        offsets=motion.offsets,
+        local_rotations=rotations,
+        local_translations=translations,
+        fps=motion.fps,
+    )
+
+
+def lengthen(motions: dict[str, SkeletonMotion], seconds: float, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
+    """Every clip continued to a seeded length around ``seconds`` (0.6 to 1.4 times, so clip lengths
+    vary); locomotion also gets a seeded turn (up to 90 degrees either way) and speed change (up to
+    +-30%), and an in-place action simply loops."""
+    out = {}
+    for action, motion in motions.items():
+        frames = max(motion.frames, round(seconds * motion.fps * rng.uniform(0.6, 1.4)))
+        moving = action in LOCOMOTION
+        turn = float(rng.uniform(-0.5, 0.5) * math.pi) if moving else 0.0
+        speed = float(rng.uniform(0.0, 0.3)) if moving else 0.0
+        out[action] = travelling_clip(motion, frames, turn, speed)
+    return out
+
+
 def _preset(kind: str, variant: int | str) -> Preset:
     if kind not in PRESETS:
         raise ValueError(f"unknown creature kind {kind!r}; expected one of {KINDS}")
@@ -1522,6 +1583,7 @@ def make_creature(
     joints: int | None = None,
     variant: int | str = 0,
     name: str | None = None,
+    seconds: float | None = None,
 ) -> Creature:
     """Build one creature.
 
@@ -1535,6 +1597,8 @@ def make_creature(
         extra joints subdivide spine, neck and tail and add ears, jaw, fingers, fins
     variant : preset index or name (``Dog``, ``Horse``, ...) giving proportions and defaults
     name : display name (default: the preset's)
+    seconds : continue every clip to about this long (:func:`lengthen`: the root travels on, with
+        turns and speed changes); None keeps the single loops
 
     Returns
     -------
@@ -1566,6 +1630,8 @@ def make_creature(
         extra={"kind": kind, "variant": preset.name, "seed": str(int(seed))},
     )
     motions = _MOTIONS[kind](sk, np.random.default_rng([int(seed), KINDS.index(kind), 7]))
+    if seconds is not None:
+        motions = lengthen(motions, seconds, np.random.default_rng([int(seed), KINDS.index(kind), 11]))
     end_sites = {
         sk.names[j]: tip - sk.positions[j]
         for j, tip in sorted(sk.tips.items())
@@ -1582,8 +1648,11 @@ def make_creature(
     )
 
 
-def make_zoo(seed: int = 0, count: int = 5, vertices: int | None = None) -> list[Creature]:
-    """``count`` creatures cycling through :data:`KINDS` and their presets, with jittered sizes.
+def make_zoo(
+    seed: int = 0, count: int = 5, vertices: int | None = None, seconds: float | None = None
+) -> list[Creature]:
+    """``count`` creatures cycling through :data:`KINDS` and their presets, with jittered sizes
+    (``seconds``: clips continued to about that long, see :func:`make_creature`).
 
     The i-th creature is kind ``KINDS[i % 5]``, preset ``i // 5`` of that kind, joint count the
     preset's default plus a seeded offset; names repeat with a suffix after every preset was used.
@@ -1600,7 +1669,13 @@ def make_zoo(seed: int = 0, count: int = 5, vertices: int | None = None) -> list
         name = preset.name if seen[preset.name] == 1 else f"{preset.name}_{seen[preset.name]}"
         creatures.append(
             make_creature(
-                kind, seed=int(seed) * 1000 + i, vertices=vertices, joints=joints, variant=preset.name, name=name
+                kind,
+                seed=int(seed) * 1000 + i,
+                vertices=vertices,
+                joints=joints,
+                variant=preset.name,
+                name=name,
+                seconds=seconds,
             )
         )
     return creatures
@@ -1651,17 +1726,25 @@ MANIFEST_NAME = "zoo_manifest.json"
 
 def _write_if_changed(path: Path, data: bytes) -> bool:
     """Write ``data`` atomically unless ``path`` already holds exactly these bytes."""
-    if path.is_file() and path.stat().st_size == len(data):
-        if hashlib.sha256(path.read_bytes()).digest() == hashlib.sha256(data).digest():
-            return False
+    if (
+        path.is_file()
+        and path.stat().st_size == len(data)
+        and hashlib.sha256(path.read_bytes()).digest() == hashlib.sha256(data).digest()
+    ):
+        return False
     write_bytes_atomic(path, data)
     return True
 
 
 def write_zoo(
-    out_dir: str | os.PathLike[str], seed: int = 0, count: int = 5, vertices: int | None = None
+    out_dir: str | os.PathLike[str],
+    seed: int = 0,
+    count: int = 5,
+    vertices: int | None = None,
+    seconds: float | None = None,
 ) -> ZooManifest:
-    """Write the zoo's files under ``out_dir``; files already holding the same bytes are kept.
+    """Write the zoo's files under ``out_dir``; files already holding the same bytes are kept
+    (``seconds``: clips continued to about that long, with travel, turns and speed changes).
 
     Layout::
 
@@ -1685,7 +1768,7 @@ def write_zoo(
         return relative
 
     entries = []
-    for creature in make_zoo(seed=seed, count=count, vertices=vertices):
+    for creature in make_zoo(seed=seed, count=count, vertices=vertices, seconds=seconds):
         rig, name = creature.rig, creature.name
         rest = emit(f"truebones/{name}/{name}.glb", build_skinned_glb(rig, creature.faces, None, name=name))
         actions = []
@@ -1731,8 +1814,10 @@ __all__ = [
     "ZooAction",
     "ZooCreature",
     "ZooManifest",
+    "lengthen",
     "make_creature",
     "make_zoo",
     "skin_weights",
+    "travelling_clip",
     "write_zoo",
 ]

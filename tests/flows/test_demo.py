@@ -83,7 +83,10 @@ def test_demo_writes_every_output_and_reruns_from_cache(demo):
     assert all(Path(p).is_file() for p in first["checkpoints"].values())
     for key in ("glb", "bvh", "preview", "evaluation_report", "evaluation_json", "dataset_report", "held_out_mesh"):
         assert Path(first["outputs"][key]).is_file(), key
-    assert first["dataset"]["total"] == first["dataset"]["succeeded"] > 0
+    assert first["dataset"]["total"] >= first["dataset"]["succeeded"] > 0
+    quality = first["held_out"]["quality"]
+    assert set(quality) == {"max_jump_over_median", "ground_drift", "travel_body_lengths", "travel_per_4s"}
+    assert all(np.isfinite(v) for v in quality.values())
     assert {"evaluation-report", "success-rate-report", "training-report"} <= demo["artifacts"]
     # The animated creature was held out: no training sequence shows it.
     name = first["held_out"]["name"]
@@ -124,7 +127,8 @@ def test_animation_exports_validate_round_trip_and_keep_bones(demo, validate_glb
 def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
     first = demo["first"]
     report = json.loads(Path(first["outputs"]["evaluation_json"]).read_text())
-    assert report["stage1"]["overall"]["success_rate"] == 1.0 and report["stage1"]["mse_quantiles"]["max"] < 1e-6
+    # Pseudo-skeletons from the default rigger, as the paper trains on.
+    assert report["stage1"]["config"]["rig"] == "geometric" and report["stage1"]["overall"]["success_rate"] > 0
     rewards = report["stage2"]["grpo_rewards"]
     assert set(rewards) == {"reward", "greedy_reward", "smooth", "dyn", "bone"}
     assert all(np.isfinite(rewards[t]["before"]) and np.isfinite(rewards[t]["after"]) for t in rewards)
@@ -136,7 +140,19 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
     markdown = Path(first["outputs"]["evaluation_report"]).read_text()
     for section in ("## Stage 1", "### Motion-GRPO reward terms", "## AnyTop metrics", "**mean ± std**"):
         assert section in markdown
-    assert first["evaluation"]["success_rate"] == 1.0
+    assert first["evaluation"]["success_rate"] > 0
+    # Every model figure on seen-creature sequences and on the creature held out whole, with the trivial answers.
+    stages = report["stage2"]["stages"]
+    for split in ("val", "unseen"):
+        assert {f"{split}_ae_floor_pose_error", f"{split}_repeat_last_pose_error"} <= set(stages["ae"])
+        assert {f"{split}_next_frame_over_best_baseline", f"{split}_rollout_over_best_baseline"} <= set(
+            stages["transformer"]
+        )
+    control = report["text_control"]
+    assert len(control["unseen_creatures"]) == 1 and 0 < control["chance"] < 1
+    assert control["action_accuracy"] is None or 0 <= control["action_accuracy"] <= 1
+    assert "unseen" in anytop and "seen" in anytop
+    assert "## Text control" in markdown
 
 
 def test_eval_report_cli_prints_json_and_writes_files(demo):

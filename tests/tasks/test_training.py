@@ -29,11 +29,11 @@ from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
 from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
 from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
 from skelgen4d.models.text_encoders import CachedTextEncoder, ClipTextEncoder, HashingTextEncoder, make_text_encoder
-from skelgen4d.tasks import training as T
+from skelgen4d.tasks import training
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
-TINY_AE = SkeletonAEConfig(latent_dim=16, hidden=32, enc_layers=2, dec_layers=2, pos_freqs=4)
+TINY_AE = SkeletonAEConfig(latent_dim=16, hidden=32, enc_layers=2, dec_layers=2, pos_freqs=4, slot_dim=1)
 TINY_TF = MotionTransformerConfig(block_size=32, n_layer=1, n_head=2, n_embd=32)
 
 
@@ -49,19 +49,19 @@ def one_thread():
 @pytest.fixture(scope="module")
 def small_shards(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("small_shards")
-    T.write_zoo_shards(folder, seed=1, count=5, vertices=300, rows_per_file=8)
+    training.write_zoo_shards(folder, seed=1, count=5, vertices=300, rows_per_file=8)
     return folder
 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("shards")
-    T.write_zoo_shards(folder, seed=0, count=10, vertices=300, rows_per_file=8, failed=2)
+    training.write_zoo_shards(folder, seed=0, count=10, vertices=300, rows_per_file=8, failed=2)
     return folder
 
 
-def tiny_ae_config(steps: int = 8, **kw) -> T.AETrainConfig:
-    return T.AETrainConfig(
+def tiny_ae_config(steps: int = 8, **kw) -> training.AETrainConfig:
+    return training.AETrainConfig(
         model=TINY_AE,
         steps=steps,
         batch_size=4,
@@ -74,8 +74,8 @@ def tiny_ae_config(steps: int = 8, **kw) -> T.AETrainConfig:
     )
 
 
-def tiny_tf_config(steps: int = 6, **kw) -> T.TransformerTrainConfig:
-    return T.TransformerTrainConfig(
+def tiny_tf_config(steps: int = 6, **kw) -> training.TransformerTrainConfig:
+    return training.TransformerTrainConfig(
         model=TINY_TF,
         text_encoder="hash",
         steps=steps,
@@ -90,8 +90,8 @@ def tiny_tf_config(steps: int = 6, **kw) -> T.TransformerTrainConfig:
     )
 
 
-def tiny_grpo_config(steps: int = 4, **kw) -> T.GRPOTrainConfig:
-    return T.GRPOTrainConfig(
+def tiny_grpo_config(steps: int = 4, **kw) -> training.GRPOTrainConfig:
+    return training.GRPOTrainConfig(
         grpo=GRPOConfig(group_size=4),
         steps=steps,
         conditions=2,
@@ -112,20 +112,20 @@ quiet = lambda _msg: None  # noqa: E731
 
 
 def test_loader_filters_splits_and_pads(shards: Path) -> None:
-    files = T.shard_files(shards)
+    files = training.shard_files(shards)
     assert len(files) >= 4  # several fragments: streaming crosses files
-    train, val, every = (T.ShardStream(files, s) for s in ("train", "val", "all"))
+    train, val, every = (training.ShardStream(files, s) for s in ("train", "val", "all"))
     train_ids, val_ids, all_ids = set(train.ids()), set(val.ids()), set(every.ids())
     assert train_ids and val_ids and not train_ids & val_ids and train_ids | val_ids == all_ids
     assert not any("failed" in i for i in all_ids)  # success == False rows never appear
-    assert all(T.split_of(i, 0.2) == "val" for i in val_ids)
+    assert all(training.split_of(i, 0.2) == "val" for i in val_ids)
     # The same rows, whatever the order: shuffled epochs are permutations, and a function of (seed, epoch).
     order = [r.id for r in train.sequences(seed=3, epoch=1)]
     assert sorted(order) == sorted(train_ids) and order == [r.id for r in train.sequences(seed=3, epoch=1)]
     assert order != [r.id for r in train.sequences(seed=3, epoch=2)]
 
     recs = list(every.sequences())[:3]
-    batch = T.collate(recs)
+    batch = training.collate(recs)
     B, Tmax = 3, max(r.frames for r in recs)
     assert batch.poses.shape == (B, Tmax, 96, 6) and batch.positions.shape == (B, Tmax, 96, 3)
     for b, r in enumerate(recs):
@@ -134,23 +134,24 @@ def test_loader_filters_splits_and_pads(shards: Path) -> None:
         assert torch.all(batch.parents[b, r.joints :] == -1)
     assert batch.trimmed().poses.shape[2] == max(r.joints for r in recs)
 
-    stats = T.compute_pose_stats(train)
+    stats = training.compute_pose_stats(train)
     assert stats.mean.shape == (6,) and np.all(stats.std > 0) and stats.slot_mean.shape == (96, 6)
 
-    fingerprint = T.shards_fingerprint(files)
-    assert fingerprint == T.shards_fingerprint(list(reversed(files)))
+    fingerprint = training.shards_fingerprint(files)
+    assert fingerprint == training.shards_fingerprint(list(reversed(files)))
     os.utime(files[0], ns=(time.time_ns(), time.time_ns() + 10**9))
-    assert T.shards_fingerprint(files) != fingerprint
+    assert training.shards_fingerprint(files) != fingerprint
 
 
 def test_batch_stream_resume_replays_the_same_batches(shards: Path) -> None:
-    stream = T.ShardStream(T.shard_files(shards), "train")
-    full = [(s, b.ids, b.poses) for _, (s, b) in zip(range(9), T.batch_stream(stream, 5, seed=1, crop=12))]
+    stream = training.ShardStream(training.shard_files(shards), "train")
+    full = [(s, b.ids, b.poses) for _, (s, b) in zip(range(9), training.batch_stream(stream, 5, seed=1, crop=12))]
     resumed = [
-        (s, b.ids, b.poses) for _, (s, b) in zip(range(5), T.batch_stream(stream, 5, seed=1, start_step=4, crop=12))
+        (s, b.ids, b.poses)
+        for _, (s, b) in zip(range(5), training.batch_stream(stream, 5, seed=1, start_step=4, crop=12))
     ]
     assert [s for s, _, _ in full] == list(range(1, 10)) and [s for s, _, _ in resumed] == list(range(5, 10))
-    for (s, ids, poses), (s2, ids2, poses2) in zip(full[4:], resumed):
+    for (_, ids, poses), (_, ids2, poses2) in zip(full[4:], resumed):
         assert ids == ids2 and torch.equal(poses, poses2)  # same rows, same random crops
     assert len({tuple(ids) for _, ids, _ in full}) > 1
 
@@ -161,13 +162,13 @@ def test_batch_stream_resume_replays_the_same_batches(shards: Path) -> None:
 
 def test_padded_joints_and_frames_never_change_outputs(shards: Path) -> None:
     torch.manual_seed(0)
-    recs = list(T.ShardStream(T.shard_files(shards), "all").sequences())[:3]
-    batch = T.collate(recs)
+    recs = list(training.ShardStream(training.shard_files(shards), "all").sequences())[:3]
+    batch = training.collate(recs)
     ae = SkeletonAE(replace(TINY_AE, latent_dim=24)).eval()
     mask = batch.joint_mask[:, None] & batch.time_mask[:, :, None]  # (B, T, J)
 
     def run(poses, parents, depth):
-        code = ae.code(parents, depth, batch.joint_mask)[:, None]
+        code = ae.code(parents, depth, batch.joint_mask, poses[:, 0])[:, None]
         z = ae.encode(poses, code, mask)
         return z, ae.decode(z, code, mask)
 
@@ -189,11 +190,11 @@ def test_padded_joints_and_frames_never_change_outputs(shards: Path) -> None:
     # Trimming the padding to the batch's joint count is exact up to summation order.
     trimmed = batch.trimmed()
     J = trimmed.poses.shape[2]
-    code_t = ae.code(trimmed.parents, trimmed.depth, trimmed.joint_mask)[:, None]
+    code_t = ae.code(trimmed.parents, trimmed.depth, trimmed.joint_mask, trimmed.poses[:, 0])[:, None]
     torch.testing.assert_close(ae.encode(trimmed.poses, code_t, mask[..., :J]), z0, rtol=1e-5, atol=1e-6)
 
     # Time padding: causal attention keeps frames after a sequence's end out of its predictions.
-    tf = MotionTransformer(replace(TINY_TF, latent_dim=24, text_dim=8, block_size=64)).eval()
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=z0.shape[-1], text_dim=8, block_size=64)).eval()
     text = torch.randn(3, 8)
     out0 = tf(text, z0)
     z_pad = torch.where(valid[..., None], z0, torch.randn_like(z0) * 50)
@@ -301,11 +302,13 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
 
     from skelgen4d.data_schemas.shards import rows_to_table
 
-    rows = [r for r in T.zoo_rows(seed=0, count=1, vertices=300) if r["action"] in ("walk", "wag")]  # 2 dog sequences
+    rows = [
+        r for r in training.zoo_rows(seed=0, count=1, vertices=300) if r["action"] in ("walk", "wag")
+    ]  # 2 dog sequences
     pq.write_table(rows_to_table(rows), tmp_path / "part-00000.parquet", compression="zstd")
-    files = T.shard_files(tmp_path)
+    files = training.shard_files(tmp_path)
     model = replace(TINY_AE, hidden=64, latent_dim=32)
-    ae = T.train_ae(
+    ae = training.train_ae(
         files,
         tmp_path / "out",
         replace(
@@ -314,7 +317,6 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
             batch_size=2,
             frames_per_step=64,
             lr=5e-3,
-            root_shift=0.0,
             val_fraction=0.0,
         ),
         device="cpu",
@@ -322,11 +324,11 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
     )
     losses = [r["loss"] for r in json.loads(Path(ae["files"]["json"]).read_text())["history"] if "loss" in r]
     assert np.mean(losses[-5:]) < 0.3 * np.mean(losses[:5])
-    tf = T.train_transformer(
+    tf = training.train_transformer(
         files,
         ae["checkpoint"],
         tmp_path / "out",
-        replace(tiny_tf_config(40), batch_size=2, lr=3e-3, val_fraction=0.0),
+        replace(tiny_tf_config(120), batch_size=2, lr=3e-3, val_fraction=0.0, own_rollout=0.0, input_noise=0.0),
         device="cpu",
         log=quiet,
     )
@@ -340,11 +342,11 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
 def test_an_empty_validation_split_is_a_clear_error(small_shards: Path, tmp_path: Path) -> None:
     from skelgen4d.data_schemas.errors import InputError
 
-    files = T.shard_files(small_shards)
+    files = training.shard_files(small_shards)
     with pytest.raises(InputError, match="no successful sequence falls in the validation split"):
-        T.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1e-12), device="cpu", log=quiet)
+        training.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1e-12), device="cpu", log=quiet)
     with pytest.raises(InputError, match="training split"):
-        T.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1.0), device="cpu", log=quiet)
+        training.train_ae(files, tmp_path, tiny_ae_config(2, val_fraction=1.0), device="cpu", log=quiet)
 
 
 def _same_state(a: dict, b: dict) -> None:
@@ -358,39 +360,46 @@ def _history(state: dict) -> list[dict]:
 
 
 def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path: Path) -> None:
-    files = T.shard_files(shards)
+    files = training.shard_files(shards)
     whole, crashed = tmp_path / "whole", tmp_path / "crashed"
-    a = T.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
-    stopped = T.train_ae(
+    a = training.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
+    stopped = training.train_ae(
         files, crashed, tiny_ae_config(8), device="cpu", stop_after=5, log=quiet
     )  # last checkpoint: step 3
-    assert stopped["stopped_at"] == 5 and T.load_checkpoint(crashed / "ae" / "ae.pt")["step"] == 3
-    b = T.train_ae(files, crashed, tiny_ae_config(8), device="cpu", log=quiet)
-    sa, sb = T.load_checkpoint(a["checkpoint"]), T.load_checkpoint(b["checkpoint"])
+    assert stopped["stopped_at"] == 5 and training.load_checkpoint(crashed / "ae" / "ae.pt")["step"] == 3
+    b = training.train_ae(files, crashed, tiny_ae_config(8), device="cpu", log=quiet)
+    sa, sb = training.load_checkpoint(a["checkpoint"]), training.load_checkpoint(b["checkpoint"])
     _same_state(sa["model"], sb["model"])
-    assert _history(sa) == _history(sb) and a["metrics"]["val_loss"] == b["metrics"]["val_loss"]
+    assert (
+        _history(sa) == _history(sb)
+        and a["metrics"]["val_ae_floor_pose_error"] == b["metrics"]["val_ae_floor_pose_error"]
+    )
     assert sa["optimizer"]["opt"]["state"][0]["step"] == sb["optimizer"]["opt"]["state"][0]["step"]
 
     # The same for the transformer and GRPO (whose sampling noise must replay too), on the same AE.
-    tf_a = T.train_transformer(files, a["checkpoint"], whole, tiny_tf_config(6), device="cpu", log=quiet)
-    T.train_transformer(files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", stop_after=4, log=quiet)
-    tf_b = T.train_transformer(files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", log=quiet)
-    _same_state(T.load_checkpoint(tf_a["checkpoint"])["model"], T.load_checkpoint(tf_b["checkpoint"])["model"])
-    g_a = T.train_grpo(files, tf_a["checkpoint"], whole, tiny_grpo_config(4), device="cpu", log=quiet)
-    T.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", stop_after=3, log=quiet)
-    g_b = T.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", log=quiet)
-    ga, gb = T.load_checkpoint(g_a["checkpoint"]), T.load_checkpoint(g_b["checkpoint"])
+    tf_a = training.train_transformer(files, a["checkpoint"], whole, tiny_tf_config(6), device="cpu", log=quiet)
+    training.train_transformer(
+        files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", stop_after=4, log=quiet
+    )
+    tf_b = training.train_transformer(files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", log=quiet)
+    _same_state(
+        training.load_checkpoint(tf_a["checkpoint"])["model"], training.load_checkpoint(tf_b["checkpoint"])["model"]
+    )
+    g_a = training.train_grpo(files, tf_a["checkpoint"], whole, tiny_grpo_config(4), device="cpu", log=quiet)
+    training.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", stop_after=3, log=quiet)
+    g_b = training.train_grpo(files, tf_a["checkpoint"], crashed, tiny_grpo_config(4), device="cpu", log=quiet)
+    ga, gb = training.load_checkpoint(g_a["checkpoint"]), training.load_checkpoint(g_b["checkpoint"])
     _same_state(ga["model"], gb["model"])
     assert _history(ga) == _history(gb)
     assert g_a["metrics"]["reward_after"] == g_b["metrics"]["reward_after"]
 
     # A finished stage with the same key is returned without training; the checkpoint loads weights-only.
-    again = T.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
+    again = training.train_ae(files, whole, tiny_ae_config(8), device="cpu", log=quiet)
     assert again["trained"] is False and again["metrics"] == a["metrics"]
 
     # Generation: any length (sliding window past block_size), seeded sampling, greedy determinism.
-    gen = T.MotionGenerator(g_a["checkpoint"], device="cpu")
-    rec = next(T.ShardStream(files, "val").sequences())
+    gen = training.MotionGenerator(g_a["checkpoint"], device="cpu")
+    rec = next(training.ShardStream(files, "val").sequences())
     out = gen.generate(
         rec.poses[0], rec.parents, rec.prompt, frames=TINY_TF.block_size + 20, temperature=1.0, seed=7, samples=2
     )
@@ -409,7 +418,81 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path
         ),
     )
     greedy = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=10, samples=2)
-    assert np.array_equal(greedy[0], greedy[1])
+    np.testing.assert_allclose(greedy[0], greedy[1], atol=1e-5)  # equal up to batched float summation order
+
+
+def test_unseen_creatures_are_held_out_whole(shards: Path) -> None:
+    files = training.shard_files(shards)
+    splits = training.split_streams(files, 0.2, unseen_creatures=2)
+    unseen = splits.unseen.unseen
+    assert len(unseen) == 2
+    records = {s: list(getattr(splits, s).sequences()) for s in ("train", "val", "unseen")}
+    assert records["unseen"] and all(r.category in unseen for r in records["unseen"])
+    assert not any(r.category in unseen for r in records["train"] + records["val"])
+    assert {r.category for r in records["val"]} <= {r.category for r in records["train"]}
+
+
+def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(shards: Path) -> None:
+    """The change representation: frame 1 is P_1 exactly; true tokens decoded under teacher forcing
+    give back the frames up to the AE's error; the root's steps are carried exactly."""
+    from skelgen4d.tasks.training.ae import identity_codec
+
+    files = training.shard_files(shards)
+    stream = training.ShardStream(files, "train")
+    ae = SkeletonAE(TINY_AE).eval()
+    codec = identity_codec(ae, training.compute_pose_stats(stream), torch.device("cpu"))
+    batch = training.collate(list(stream.sequences())[:2]).trimmed()
+    tokens, code, _, anchor = codec.batch_tokens(batch)
+    rolled = codec.decode(tokens, code, batch.joint_mask, anchor)
+    assert torch.allclose(rolled[:, 0], anchor, atol=1e-5)  # the anchor frame is the anchor
+    root = batch.poses[:, :, 0][..., [3, 5]]
+    valid = batch.time_mask
+    torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
+
+
+def test_damaged_shards_and_checkpoints_are_clear_errors(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from skelgen4d.data_schemas.errors import InputError
+    from skelgen4d.data_schemas.shards import SHARD_SCHEMA
+
+    rows = training.zoo_rows(seed=0, count=1, vertices=300)
+    good = tmp_path / "shards"
+    training.write_zoo_shards(good, seed=0, count=1, vertices=300)
+    # A shard whose poses hold NaN (written around the row builder, as a damaged file would be).
+    import pyarrow as pa
+
+    damaged = pq.read_table(good / "part-00000.parquet").to_pylist()
+    damaged[0]["poses"][0][0][0] = float("nan")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    pq.write_table(pa.Table.from_pylist(damaged, schema=SHARD_SCHEMA), bad / "part-00000.parquet")
+    with pytest.raises(InputError, match=r"part-00000\.parquet.*non-finite"):
+        training.train_ae(bad, tmp_path / "out-bad", tiny_ae_config(2), device="cpu", log=quiet)
+    assert not (tmp_path / "out-bad" / "ae" / "ae.pt").exists()
+    assert len(rows) > 1
+
+    # Empty and truncated checkpoints name the file.
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty\.pt: the checkpoint file is empty"):
+        training.load_checkpoint(empty)
+    result = training.train_ae(good, tmp_path / "out", tiny_ae_config(2, val_fraction=0.0), device="cpu", log=quiet)
+    data = Path(result["checkpoint"]).read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"truncated\.pt: not a readable checkpoint"):
+        training.load_checkpoint(truncated)
+    with pytest.raises(InputError, match=r"truncated\.pt"):
+        training.MotionGenerator(truncated, device="cpu")
+
+
+def test_a_non_finite_loss_stops_training_without_a_checkpoint(small_shards: Path, tmp_path: Path) -> None:
+    # A learning rate that overflows the weights within a few steps: the loss turns non-finite.
+    config = replace(tiny_ae_config(30), lr=1e30, warmup=0, grad_clip=0.0, ckpt_every=1000)
+    with pytest.raises(training.NonFiniteLossError, match=r"ae step \d+: the loss is (nan|inf)"):
+        training.train_ae(small_shards, tmp_path, config, device="cpu", log=quiet)
+    assert not (tmp_path / "ae" / "ae.pt").exists()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,10 +541,15 @@ def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path
     with prefect_test_harness(server_startup_timeout=120):
         first = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
         assert set(first) == {"checkpoints", "ae", "transformer", "grpo"}
-        assert {"val_loss", "mean_pose_val_loss"} <= set(first["ae"])
-        assert {"val_pose_error", "repeat_last_val_pose_error", "const_velocity_val_pose_error"} <= set(
-            first["transformer"]
+        assert {"val_ae_floor_pose_error", "val_repeat_last_pose_error", "val_floor_over_repeat_last"} <= set(
+            first["ae"]
         )
+        assert {
+            "val_next_frame_pose_error",
+            "val_next_frame_repeat_last_pose_error",
+            "val_next_frame_const_velocity_pose_error",
+            "val_rollout_over_best_baseline",
+        } <= set(first["transformer"])
         assert {
             "reward_before",
             "reward_after",

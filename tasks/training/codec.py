@@ -1,0 +1,152 @@
+"""The frozen skeleton AE as a motion codec: raw poses <-> the transformer's standardised tokens.
+
+A token of frame ``t`` is ``[z_t, s_t]``: the AE latent of the frame's change ``P_t - P_{t-1}``
+(conditioned on the anchor pose ``P_1`` of the sequence or window) and the root's horizontal step
+into the frame, standardised with the training split's statistics. Decoding subtracts the
+decoder's output for a zero change and integrates the changes from the anchor (or adds them to
+given previous poses under teacher forcing), so a generated motion starts exactly at ``P_1``. An AE trained on
+absolute poses (``cond_dim = 0``, the ablation) is served through the same interface.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ...models.kinematics import forward_kinematics, pose_to_local
+from ...models.skeleton_ae import (
+    ROOT_PLANAR,
+    SkeletonAE,
+    SkeletonAEConfig,
+    anchor_code_input,
+    assemble_poses,
+    frame_changes,
+    root_displacements,
+)
+from .data import Batch, PoseStats
+
+
+def positions_from_poses(poses: torch.Tensor, parents) -> torch.Tensor:
+    """(..., J, 6) raw local poses -> (..., J, 3) global joint positions (FK)."""
+    return forward_kinematics(pose_to_local(poses), parents)[..., :3, 3]
+
+
+class MotionCodec:
+    """The frozen AE with its pose statistics and the token standardisation (all on one device)."""
+
+    def __init__(
+        self,
+        ae: SkeletonAE,
+        stats: PoseStats,
+        device: torch.device,
+        token_mean: torch.Tensor | None = None,
+        token_std: torch.Tensor | None = None,
+        freeze: bool = True,
+    ):
+        self.ae = ae.to(device)
+        if freeze:  # the AE stage itself trains through a codec that is not frozen
+            self.ae.eval()
+            for p in self.ae.parameters():
+                p.requires_grad_(False)
+        self.stats, self.device = stats, device
+
+        def t(x):
+            return torch.as_tensor(x, dtype=torch.float32, device=device)
+
+        self.mean, self.std = t(stats.mean), t(stats.std)
+        self.change_std, self.step_std = t(stats.change_std), t(stats.step_std)
+        self.token_mean = token_mean.to(device) if token_mean is not None else None
+        self.token_std = token_std.to(device) if token_std is not None else None
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the AE encodes changes from an anchor pose (else absolute poses)."""
+        return self.ae.config.cond_dim > 0
+
+    @property
+    def token_dim(self) -> int:
+        """D + 2 (anchored: latent and root step) or D."""
+        return self.ae.config.total_dim + (2 if self.anchored else 0)
+
+    @staticmethod
+    def from_state(state: dict, device: torch.device) -> MotionCodec:
+        """The codec stored in a transformer or GRPO checkpoint."""
+        ae = SkeletonAE(SkeletonAEConfig(**state["ae_config"]))
+        ae.load_state_dict(state["ae_model"])
+        return MotionCodec(ae, PoseStats.from_state(state["stats"]), device, state["token_mean"], state["token_std"])
+
+    # ---- poses <-> AE inputs -----------------------------------------------------------------
+
+    def code(self, parents: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, anchor: torch.Tensor):
+        """(..., J) structure and (..., J, 6) raw anchor -> (..., J, E) joint codes."""
+        cond = (anchor_code_input(anchor) - self.mean) / self.std if self.anchored else None
+        return self.ae.code(parents, depth, mask, cond)
+
+    def frames_in(self, poses: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+        """(..., T, J, 6) raw poses -> the AE's per-frame inputs (normalised changes or poses)."""
+        if self.anchored:
+            return frame_changes(poses) / self.change_scale(poses.shape[-2])
+        return (poses - self.mean) / self.std
+
+    def frames_out(self, out: torch.Tensor, anchor_out: torch.Tensor | None = None) -> torch.Tensor:
+        """The AE's per-frame outputs -> raw changes (anchored; minus the anchor's own output) or raw poses."""
+        if not self.anchored:
+            return out * self.std + self.mean
+        change = (out - anchor_out.unsqueeze(-3)) * self.change_scale(out.shape[-2])
+        change[..., 0, list(ROOT_PLANAR)] = 0.0
+        return change
+
+    def change_scale(self, joints: int) -> torch.Tensor:
+        """(J, 6) per-joint scale of frame changes: the root's own, then the other joints'."""
+        return torch.cat([self.change_std[:1], self.change_std[1:].expand(joints - 1, 6)])
+
+    # ---- tokens -------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def raw_tokens(self, poses: torch.Tensor, code: torch.Tensor, mask: torch.Tensor, anchor: torch.Tensor):
+        """(B, T, J, 6) raw poses, (B, J, E) codes, (B, T, J) mask -> (B, T, token_dim) unstandardised."""
+        z = self.ae.encode(self.frames_in(poses, anchor), code.unsqueeze(1), mask)
+        if not self.anchored:
+            return z
+        return torch.cat([z, root_displacements(poses) / self.step_std], dim=-1)
+
+    def standardise(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Raw tokens -> standardised ones (the transformer's space)."""
+        return (tokens - self.token_mean) / self.token_std
+
+    @torch.no_grad()
+    def batch_tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A padded batch -> (standardised tokens (B, T, K), codes (B, J, E), mask (B, T, J), anchors (B, J, 6)).
+
+        The anchor of each sequence is its first frame (of the window).
+        """
+        anchor = batch.poses[:, 0]
+        code = self.code(batch.parents, batch.depth, batch.joint_mask, anchor)
+        mask = batch.joint_mask[:, None] & batch.time_mask[:, :, None]
+        return self.standardise(self.raw_tokens(batch.poses, code, mask, anchor)), code, mask, anchor
+
+    def decode(
+        self,
+        tokens: torch.Tensor,
+        code: torch.Tensor,
+        mask: torch.Tensor,
+        anchor: torch.Tensor,
+        previous: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Standardised tokens (B, T, K) -> raw poses (B, T, J, 6) (gradients flow to ``tokens``).
+
+        code (B, J, E); mask (B, J) valid joints; anchor (B, J, 6) raw; ``previous`` (B, T, J, 6): each
+        frame's previous pose for teacher-forced changes (default: integrate from the anchor).
+        """
+        raw = tokens * self.token_std + self.token_mean
+        D = self.ae.config.total_dim
+        out = self.ae.decode(raw[..., :D], code.unsqueeze(1), mask.unsqueeze(1))
+        if not self.anchored:
+            return self.frames_out(out)
+        zero = torch.zeros_like(anchor)
+        anchor_out = self.ae.decode(self.ae.encode(zero, code, mask), code, mask)  # (B, J, 6)
+        change = self.frames_out(out, anchor_out)
+        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous)
+
+    def normalised(self, poses: torch.Tensor) -> torch.Tensor:
+        """Raw poses -> the per-channel normalised units every pose error is reported in."""
+        return (poses - self.mean) / self.std

@@ -1,0 +1,341 @@
+"""Stage B: the text-conditioned autoregressive transformer on the frozen AE's tokens.
+
+Loss ``l1 * L_feat + l2 * L_recon``: MSE to the frozen encoder's standardised tokens, plus the
+masked pose error of decoded predictions. Trained for its own rollouts: the history it reads is
+noised, and a share of it is replaced by the model's own (detached) predictions of those frames
+(scheduled sampling in one extra pass), so that errors made in a rollout are states it has seen.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ...data_schemas.hashing import plain
+from ...models.device import resolve_device
+from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses
+from ...models.skeleton_ae import masked_pose_mse
+from ...models.text_encoders import make_text_encoder, resolve_text_encoder_name
+from .ae import build_ae
+from .codec import MotionCodec, positions_from_poses
+from .data import (
+    PoseStats,
+    SeqRecord,
+    ShardStream,
+    batch_stream,
+    collate,
+    shard_files,
+    shards_fingerprint,
+    split_streams,
+)
+from .loop import STAGE_CHECKPOINTS, Log, StageRun, autocast, finished_state, look_for, run_stage, seed_all, stage_key
+
+
+@dataclass
+class TransformerTrainConfig:
+    """Transformer training: model (token/text sizes filled in), text encoder, losses, schedule, split."""
+
+    model: MotionTransformerConfig = field(default_factory=MotionTransformerConfig)
+    text_encoder: str = "auto"
+    steps: int = 1000
+    batch_size: int = 16
+    crop: int = 48  # training window (frames); generation slides beyond block_size
+    recon_frames: int = 256  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
+    lambda_feat: float = 1.0  # l1
+    lambda_recon: float = 1.0  # l2
+    input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
+    own_rollout: float = 0.5  # share of history tokens replaced by the model's own predictions
+    rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
+    lr: float = 2e-3
+    min_lr_ratio: float = 0.05
+    warmup: int = 50
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0
+    val_fraction: float = 0.2
+    unseen_creatures: int = 0
+    eval_every: int = 250
+    ckpt_every: int = 200
+    log_every: int = 20
+
+
+@torch.no_grad()
+def token_stats(codec: MotionCodec, stream: ShardStream, batch_size: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean/std per token dimension over all training frames (float64 sums) -> (K,), (K,)."""
+    s1 = s2 = None
+    n = 0
+    for recs in stream.batches(batch_size):
+        batch = collate(recs, stream.max_joints).trimmed().to(codec.device)
+        anchor = batch.poses[:, 0]
+        code = codec.code(batch.parents, batch.depth, batch.joint_mask, anchor)
+        mask = batch.joint_mask[:, None] & batch.time_mask[:, :, None]
+        z = codec.raw_tokens(batch.poses, code, mask, anchor)[batch.time_mask].double()  # (N, K)
+        s1 = z.sum(0) if s1 is None else s1 + z.sum(0)
+        s2 = (z * z).sum(0) if s2 is None else s2 + (z * z).sum(0)
+        n += z.shape[0]
+    mean = s1 / n
+    std = (s2 / n - mean**2).clamp(min=1e-8).sqrt().clamp(min=1e-3)
+    return mean.float().cpu(), std.float().cpu()
+
+
+def _held(seq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Repeat-last and constant-velocity next-frame predictions along ``seq`` (T, ...)."""
+    return torch.cat([seq[:1], seq[:-1]]), torch.cat([seq[:2], 2 * seq[1:-1] - seq[:-2]])
+
+
+def _extrapolated(seq: torch.Tensor, context: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hold frame ``context`` / extrapolate its velocity over all later frames of ``seq`` (T, ...)."""
+    k = (torch.arange(seq.shape[0], device=seq.device, dtype=seq.dtype).clamp(min=context - 1) - (context - 1)).view(
+        -1, *[1] * (seq.dim() - 1)
+    )
+    last, vel = seq[context - 1], seq[context - 1] - seq[context - 2]
+    return last.expand_as(seq), last + k * vel
+
+
+class SequenceCondition:
+    """One sequence ready for the models: anchor (its first frame), codes, tokens, text embedding."""
+
+    def __init__(self, rec: SeqRecord, codec: MotionCodec, text: torch.Tensor, frames: int | None = None):
+        self.rec = rec if frames is None else rec.head(frames)
+        batch = collate([self.rec]).trimmed().to(codec.device)
+        self.tokens, self.code, self.mask, self.anchor = codec.batch_tokens(batch)  # (1, T, K), (1, J, E), ...
+        self.joint_mask = batch.joint_mask
+        self.poses = batch.poses[0]  # (T, J, 6) raw
+        self.text = text.to(codec.device)  # (C,)
+
+
+@torch.no_grad()
+def evaluate_transformer(
+    tf: MotionTransformer,
+    codec: MotionCodec,
+    stream: ShardStream,
+    text_encoder,
+    rollout_frames: int = 120,
+    context: int = 2,
+) -> dict:
+    """Next-frame and rollout errors of the model and of the trivial answers on every sequence of ``stream``.
+
+    Errors: pose MSE in per-channel normalised units (``*_pose_error``) and mean joint-position
+    error after FK (``*_position_error``, unit-cube units), scored against the true raw poses.
+
+    - next frame (teacher forcing, frames 3..T within ``block_size``): the model's prediction,
+      decoded (its change added to the true previous frame), vs ``repeat_last`` P_{t-1} and
+      ``const_velocity`` 2 P_{t-1} - P_{t-2} on the raw poses, and the AE's own floor;
+    - rollout (from the first ``context`` true frames, greedy, up to ``rollout_frames`` frames):
+      the model vs holding frame ``context`` (``repeat_last``), extrapolating its velocity
+      (``const_velocity``) and the training set's mean pose (``mean_pose``).
+
+    ``*_over_best_baseline`` divide the model's pose error by the best trivial answer's.
+    """
+    tf.eval()
+    sums: dict[str, list[float]] = {}
+    evaluated = 0
+    slot = torch.as_tensor(codec.stats.slot_mean, dtype=torch.float32, device=codec.device)
+
+    def add(name: str, pred: torch.Tensor, truth: torch.Tensor, rec: SeqRecord, t0: int) -> None:
+        se = float((codec.normalised(pred[t0:]) - codec.normalised(truth[t0:])).pow(2).sum())
+        x = positions_from_poses(pred[t0:], rec.parents)
+        xt = torch.as_tensor(rec.positions[t0 : pred.shape[0]], device=x.device)
+        acc = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
+        acc[0] += se
+        acc[1] += pred[t0:].numel()
+        acc[2] += float((x - xt).norm(dim=-1).sum())
+        acc[3] += x.shape[0] * x.shape[1]
+
+    for rec in stream.sequences():
+        text = text_encoder.encode([rec.prompt])[0]
+        horizon = min(rec.frames, rollout_frames)
+        if horizon < max(context + 1, 3):
+            continue
+        cond = SequenceCondition(rec, codec, text, horizon)
+        evaluated += 1
+        T = min(horizon, tf.config.block_size)
+        truth = cond.poses[:T]
+        z = cond.tokens[:, :T]
+        previous = torch.cat([truth[:1], truth[:-1]])[None]  # (1, T, J, 6) the true previous frames
+
+        def dec(tokens: torch.Tensor, previous: torch.Tensor | None, cond: SequenceCondition = cond) -> torch.Tensor:
+            return codec.decode(tokens, cond.code, cond.joint_mask, cond.anchor, previous)[0]
+
+        add("next_frame", dec(tf(cond.text[None], z), previous), truth, rec, 2)
+        add("next_frame_ae_floor", dec(z, previous), truth, rec, 2)
+        p_rep, p_cv = _held(truth)
+        add("next_frame_repeat_last", p_rep, truth, rec, 2)
+        add("next_frame_const_velocity", p_cv, truth, rec, 2)
+
+        full = cond.poses  # (horizon, J, 6)
+        zr, _ = tf.rollout(cond.text[None], cond.tokens[:, :context], horizon - context)
+        add("rollout", dec(zr, None), full, rec, context)
+        p_hold, p_ext = _extrapolated(full, context)
+        add("rollout_repeat_last", p_hold, full, rec, context)
+        add("rollout_const_velocity", p_ext, full, rec, context)
+        add("rollout_mean_pose", slot[: rec.joints].expand_as(full), full, rec, context)
+
+    out: dict[str, float] = {}
+    for name, (se, n, pe, pn) in sums.items():
+        out[f"{name}_pose_error"] = se / max(n, 1)
+        out[f"{name}_position_error"] = pe / max(pn, 1)
+    for kind, baselines in (
+        ("next_frame", ("repeat_last", "const_velocity")),
+        ("rollout", ("repeat_last", "const_velocity", "mean_pose")),
+    ):
+        if f"{kind}_pose_error" in out:
+            best = min(out[f"{kind}_{b}_pose_error"] for b in baselines)
+            out[f"{kind}_over_best_baseline"] = out[f"{kind}_pose_error"] / max(best, 1e-12)
+    out["sequences"] = evaluated
+    return out
+
+
+@torch.no_grad()
+def policy_sigma(
+    tf: MotionTransformer, codec: MotionCodec, stream: ShardStream, text_encoder, batch_size: int = 16
+) -> float:
+    """RMS one-step token residual on the training split: the MLE of a shared Gaussian std."""
+    tf.eval()
+    se, n = 0.0, 0
+    for recs in stream.batches(batch_size):
+        batch = collate([r.head(tf.config.block_size) for r in recs]).trimmed().to(codec.device)
+        z, _, _, _ = codec.batch_tokens(batch)
+        z_hat = tf(text_encoder.encode(batch.prompts).to(codec.device), z)
+        w = batch.time_mask[:, 1:].unsqueeze(-1).float()  # skip frame 1 (the anchor, predicted from text alone)
+        se += float(((z_hat - z)[:, 1:].pow(2) * w).sum())
+        n += float(w.sum()) * z.shape[-1]
+    return math.sqrt(se / max(n, 1))
+
+
+class _TransformerTrainer:
+    """The transformer stage for :func:`~skelgen4d.tasks.training.loop.run_stage`."""
+
+    def __init__(self, config, codec: MotionCodec, splits, text_encoder, ae_state: dict, device):
+        self.config, self.codec, self.splits, self.text_encoder = config, codec, splits, text_encoder
+        self.ae_state, self.device = ae_state, device
+        self.model = MotionTransformer(config.model).to(device)
+        self.crop = min(config.crop, config.model.block_size)
+        self.sigma: float | None = None
+
+    def batches(self, start: int):
+        return batch_stream(self.splits.train, self.config.batch_size, self.config.seed, start, crop=self.crop)
+
+    def losses(self, step: int, batch):
+        c, codec, dev = self.config, self.codec, self.device
+        batch = batch.trimmed().to(dev)
+        z, code, _, anchor = codec.batch_tokens(batch)  # (B, T, K) targets from the frozen encoder
+        text = self.text_encoder.encode(batch.prompts).to(dev)
+        gen = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
+        z_in = z
+        if c.own_rollout > 0:
+            with torch.no_grad():
+                own = self.model(text, z)  # the model's own prediction of each frame
+            swap = (torch.rand(z.shape[:2], generator=gen) < c.own_rollout).to(dev)
+            swap[:, 0] = False  # the anchor frame is always given
+            z_in = torch.where(swap.unsqueeze(-1), own, z)
+        if c.input_noise > 0:
+            z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
+        with autocast(dev):
+            z_hat, l_feat = latent_losses(self.model, text, z, batch.time_mask, z_in)
+            b_idx, t_idx = torch.nonzero(batch.time_mask, as_tuple=True)
+            pick = torch.randperm(b_idx.numel(), generator=gen)[: c.recon_frames].to(dev)
+            b_idx, t_idx = b_idx[pick], t_idx[pick]
+            previous = batch.poses[b_idx, (t_idx - 1).clamp(min=0)]  # (N, J, 6) the true previous frames
+            pred = codec.decode(
+                z_hat[b_idx, t_idx][:, None].float(),
+                code[b_idx],
+                batch.joint_mask[b_idx],
+                anchor[b_idx],
+                previous[:, None],
+            )[:, 0]
+            truth = batch.poses[b_idx, t_idx]
+            l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])
+            loss = c.lambda_feat * l_feat + c.lambda_recon * l_recon
+        yield loss, {"feat": float(l_feat.detach()), "recon": float(l_recon.detach())}
+
+    def validate(self) -> dict:
+        out = {}
+        for name, stream in self.splits.evaluation().items():
+            ev = evaluate_transformer(self.model, self.codec, stream, self.text_encoder, self.config.rollout_frames)
+            out[f"{name}_next_frame_over_best_baseline"] = ev.get("next_frame_over_best_baseline", float("nan"))
+            out[f"{name}_rollout_over_best_baseline"] = ev.get("rollout_over_best_baseline", float("nan"))
+        return out
+
+    def final(self) -> dict:
+        figures: dict = {}
+        for name, stream in self.splits.evaluation().items():
+            ev = evaluate_transformer(self.model, self.codec, stream, self.text_encoder, self.config.rollout_frames)
+            figures.update({f"{name}_{k}": v for k, v in ev.items()})
+        self.sigma = policy_sigma(self.model, self.codec, self.splits.train, self.text_encoder)
+        figures.update(policy_sigma=self.sigma, text_encoder=self.text_encoder.name)
+        return figures
+
+    def state(self) -> dict:
+        return {
+            "stats": self.codec.stats.to_state(),
+            "token_mean": self.codec.token_mean.cpu(),
+            "token_std": self.codec.token_std.cpu(),
+            "sigma": self.sigma,
+            "ae_model": self.codec.ae.state_dict(),
+            "ae_config": plain(self.codec.ae.config),
+            "ae_key": self.ae_state["key"],
+            "text_encoder_id": self.text_encoder.name,
+        }
+
+
+def train_transformer(
+    shards,
+    ae_ckpt: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: TransformerTrainConfig = TransformerTrainConfig(),
+    device: str = "auto",
+    resume: bool = True,
+    stop_after: int | None = None,
+    log: Log = print,
+) -> dict:
+    """Train the transformer with l1 L_feat + l2 L_recon against the frozen AE of ``ae_ckpt``.
+
+    Returns checkpoint, key, metrics (``val_*`` seen creatures, ``unseen_*`` held-out creatures)
+    and files; a finished checkpoint with the same key is returned as is (``trained: False``).
+    """
+    files = shard_files(shards) if not isinstance(shards, list) else shards
+    fingerprint = shards_fingerprint(files)
+    ae_state = finished_state(ae_ckpt, "AE")
+    ae, stats = build_ae(ae_state), PoseStats.from_state(ae_state["stats"])
+    encoder_name = resolve_text_encoder_name(config.text_encoder)
+    text_encoder = make_text_encoder(encoder_name, Path(out_dir) / "text_embeddings.npz")
+    config = copy.deepcopy(config)
+    config.text_encoder = encoder_name
+    dev = resolve_device(device)
+    codec = MotionCodec(ae, stats, dev)
+    config.model.latent_dim, config.model.text_dim = codec.token_dim, text_encoder.dim
+    run = StageRun(
+        "transformer",
+        Path(out_dir) / STAGE_CHECKPOINTS["transformer"],
+        stage_key("transformer", fingerprint, config, ae_state["key"]),
+        fingerprint,
+        config,
+        "motion transformer",
+        ("loss", "feat", "recon", "val_next_frame_over_best_baseline", "val_rollout_over_best_baseline"),
+    )
+    prior, finished = look_for(run, resume, log)
+    if finished is not None:
+        return {**finished, "trained": False}
+    seed_all(config.seed)
+    splits = split_streams(files, config.val_fraction, config.unseen_creatures)
+    if prior:
+        codec.token_mean, codec.token_std = prior["token_mean"].to(dev), prior["token_std"].to(dev)
+    else:
+        mean, std = token_stats(codec, splits.train)
+        codec.token_mean, codec.token_std = mean.to(dev), std.to(dev)
+    trainer = _TransformerTrainer(config, codec, splits, text_encoder, ae_state, dev)
+    result = run_stage(run, trainer, prior, dev, log, stop_after)
+    if "metrics" in result:
+        m = result["metrics"]
+        log(
+            "transformer done: next frame / best trivial "
+            f"{m.get('val_next_frame_over_best_baseline', float('nan')):.3f}, "
+            f"rollout / best trivial {m.get('val_rollout_over_best_baseline', float('nan')):.3f} (seen creatures)"
+        )
+    return result
