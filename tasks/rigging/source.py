@@ -175,20 +175,28 @@ def _subset(rig: Rig, keep: np.ndarray, parents: np.ndarray, extra: dict[str, st
     remap = -np.ones(rig.num_joints, dtype=np.int64)
     remap[index] = np.arange(len(index))
     new_parents = np.where(parents[index] >= 0, remap[np.maximum(parents[index], 0)], -1)
-    live = rig.weights > 0
-    weight_indices = np.where(live, remap[np.clip(rig.weight_indices, 0, rig.num_joints - 1)], 0)
     return _parents_first(
         Rig(
             [rig.joint_names[j] for j in index],
             new_parents,
             rig.bind_matrices[index],
             rig.rest_vertices,
-            weight_indices,
-            np.where(live, rig.weights, 0.0),
+            _remapped_indices(rig, remap),
+            rig.weights,
             method=rig.method,
             extra=extra,
         )
     )
+
+
+def _remapped_indices(rig: Rig, remap: np.ndarray) -> np.ndarray:
+    """(N, K) weight indices through ``remap`` (old joint -> new, -1: gone). Unused slots (weight 0)
+    point at joint 0; an index that was out of range, or a weight that is not zero on a joint that is
+    gone, becomes -1 so that :func:`validate_rig` still names it (nothing bad is mended in silence)."""
+    idx = rig.weight_indices.astype(np.int64)
+    inside = (idx >= 0) & (idx < rig.num_joints)
+    mapped = np.where(inside, remap[np.where(inside, idx, 0)], -1)
+    return np.where(rig.weights == 0, 0, mapped)
 
 
 def _parents_first(rig: Rig) -> Rig:
@@ -215,13 +223,12 @@ def _parents_first(rig: Rig) -> Rig:
     remap = np.empty(count, dtype=np.int64)
     remap[order_arr] = np.arange(count)
     new_parents = np.where((parents[order_arr] >= 0) & (parents[order_arr] < count), remap[parents[order_arr]], -1)
-    live = rig.weights > 0
     return Rig(
         [rig.joint_names[j] for j in order_arr],
         new_parents,
         rig.bind_matrices[order_arr],
         rig.rest_vertices,
-        np.where(live, remap[np.clip(rig.weight_indices, 0, count - 1)], 0),
+        _remapped_indices(rig, remap),
         rig.weights,
         method=rig.method,
         extra=dict(rig.extra),

@@ -185,3 +185,16 @@ def test_source_rig_errors():
         source_rig(empty)
     with pytest.raises(ValueError, match="do not fit"):
         carry_poses(raw, clean_source_rig(raw), np.zeros((2, 3, 4, 4)))
+
+
+def test_cleaning_mends_nothing_in_silence():
+    """A NaN weight, a weight on a joint index out of range and a negative weight survive cleaning
+    (renumbered), so validate_rig still names them."""
+    raw = toy_rig()
+    weights, indices = raw.weights.copy(), raw.weight_indices.copy()
+    weights[20, 0] = np.nan
+    indices[21, 1] = 99
+    weights[22, 1] = -0.5
+    broken = Rig(raw.joint_names, raw.parents, raw.bind_matrices, raw.rest_vertices, indices, weights)
+    problems = validate_rig(clean_source_rig(broken))
+    assert {"nan", "weight_index_out_of_range", "negative_weight"} <= set(problems)
