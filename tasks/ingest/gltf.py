@@ -150,7 +150,9 @@ class _Sampler:
     interpolation: str
 
 
-def _read_sampler(doc: GltfDocument, anim: dict, anim_index: int, sampler_index: object) -> _Sampler:
+def _read_sampler(
+    doc: GltfDocument, anim: dict, anim_index: int, sampler_index: object, with_values: bool = True
+) -> _Sampler:
     samplers = get_list(doc, anim, "samplers", f"animations[{anim_index}]", [])
     where = f"animations[{anim_index}].samplers[{sampler_index}]"
     if not isinstance(sampler_index, int) or isinstance(sampler_index, bool) or not 0 <= sampler_index < len(samplers):
@@ -166,19 +168,20 @@ def _read_sampler(doc: GltfDocument, anim: dict, anim_index: int, sampler_index:
     interpolation = get_str(doc, sampler, "interpolation", where, "LINEAR")
     if interpolation not in ("STEP", "LINEAR", "CUBICSPLINE"):
         raise doc.fail(f"{where}.interpolation {interpolation!r} is not STEP, LINEAR or CUBICSPLINE")
-    values = read_accessor(doc, get_int(doc, sampler, "output", where))
+    output = get_int(doc, sampler, "output", where)
+    values = read_accessor(doc, output) if with_values else np.zeros((0, 1))
     return _Sampler(key_times, values, interpolation)
 
 
 def clip_end(doc: GltfDocument, index: int) -> float:
     """Last key time (seconds) of animation ``index``; clips start at 0 s (glTF key times are >= 0).
 
-    Decodes the samplers' key times only (outputs are read but not interpolated).
+    Decodes the samplers' key times only.
     """
     anim = doc.item("animations", index)
     end = 0.0
     for j in range(len(get_list(doc, anim, "samplers", f"animations[{index}]", []))):
-        key_times = _read_sampler(doc, anim, index, j).key_times
+        key_times = _read_sampler(doc, anim, index, j, with_values=False).key_times
         if key_times[0] < 0:
             raise doc.fail(f"animations[{index}].samplers[{j}] has a negative key time ({key_times[0]:g} s)")
         end = max(end, float(key_times[-1]))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,11 +59,13 @@ class GltfDocument:
     path : the ``.glb`` / ``.gltf`` file
     json : the top-level JSON object
     buffers : bytes of each buffer (exactly ``byteLength`` long, or the GLB chunk)
+    decoded : accessors decoded so far (read-only arrays, see :func:`read_accessor`)
     """
 
     path: Path
     json: dict
     buffers: list[bytes]
+    decoded: dict[int, np.ndarray] = field(default_factory=dict)  # accessor -> read-only decoded values
 
     def fail(self, problem: str) -> InputError:
         """An :class:`InputError` naming this file."""
@@ -320,8 +322,18 @@ def read_accessor(doc: GltfDocument, index: object) -> np.ndarray:
 
     Handles byte strides, accessors without a buffer view (zeros), sparse substitution and
     normalised integers. Every range is checked before any view is made; float values must be
-    finite and within ``MAX_ABS_VALUE``.
+    finite and within ``MAX_ABS_VALUE``. Each accessor is decoded once per document (samplers share
+    key times); the array returned is read-only.
     """
+    if isinstance(index, int) and index in doc.decoded:
+        return doc.decoded[index]
+    values = _decode_accessor(doc, index)
+    values.flags.writeable = False
+    doc.decoded[index] = values
+    return values
+
+
+def _decode_accessor(doc: GltfDocument, index: object) -> np.ndarray:
     acc = doc.item("accessors", index)
     where = f"accessors[{index}]"
     component = get_int(doc, acc, "componentType", where)
