@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -190,13 +191,18 @@ def _parse_hierarchy(path: Path, head: str) -> tuple[list[str], list[int], list[
 def _parse_motion(path: Path, body: str, n_channels: int, max_frames: int | None) -> tuple[int, float, np.ndarray]:
     frames, frame_time, start = _motion_header(path, body)
     guard_allocation(str(path), frames, max(n_channels, 1) * 8, "frame")
-    data = body[start:]
-    try:
-        values = np.array(data.split(), dtype=np.float64)
-    except ValueError as exc:
-        raise InputError(path, "MOTION data holds a value that is not a number") from exc
     if n_channels == 0:
         raise InputError(path, "no CHANNELS in HIERARCHY")
+    # parsed in C (a token list would cost ~60 bytes a value); numpy signals a token that is no number
+    # with a warning (a ValueError in later versions): both mean the same here
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        try:
+            text = body[start:]
+            # numpy parses text of only whitespace as [-1.0]: no values is no values
+            values = np.fromstring(text, dtype=np.float64, sep=" ") if text.strip() else np.zeros(0)
+        except (ValueError, DeprecationWarning) as exc:
+            raise InputError(path, "MOTION data holds a value that is not a number") from exc
     if values.size < frames * n_channels:
         raise InputError(
             path,

@@ -138,3 +138,19 @@ def test_absurd_values_and_damage_are_named_in_words(tmp_path, text, problem):
         read_bvh(path)
     assert info.value.source == str(path) and problem in info.value.problem, info.value.problem
     assert "ValueError" not in info.value.problem and "could not convert" not in info.value.problem
+
+
+def test_motion_of_only_whitespace_is_truncated_not_minus_one(tmp_path):
+    """numpy's text parser turns whitespace alone into [-1.0]; the reader must not."""
+    path = tmp_path / "empty_motion.bvh"
+    path.write_text(GOOD.replace("0 0 0 0 0 0\n0 0 0 0 0 0", " \n "))
+    with pytest.raises(InputError, match="MOTION data holds 0 values"):
+        read_bvh(path)
+
+
+def test_cmu_parses_the_same_values_as_a_token_split(shared_file):
+    path = shared_file("bvh/cmu/01_01.bvh")
+    motion = read_bvh(path)
+    body = path.read_text().split("MOTION", 1)[1]
+    values = np.array(body.split("Frame Time:", 1)[1].split()[1:], dtype=np.float64).reshape(motion.frames, -1)
+    np.testing.assert_allclose(motion.local_translations[:, 0], values[:, :3])  # the root's position channels
