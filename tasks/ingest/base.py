@@ -14,6 +14,7 @@ from ...data_schemas.sequence import MeshSequence
 
 # Refuse inputs whose decoded arrays would exceed this many bytes, before allocating them.
 MAX_DECODED_BYTES = 4 << 30
+MAX_FRAMES = 10_000_000  # frame counts beyond this are absurd whatever a frame costs
 # Refuse animations whose keys or clip range lie beyond this many seconds from zero: no real clip is
 # longer than an hour, and a bogus key time of 1e5 s would otherwise ask for millions of frames.
 MAX_CLIP_SECONDS = 3600.0
@@ -146,9 +147,6 @@ def sample_times(start: float, end: float, spec: SampleSpec) -> np.ndarray:
     check_fps(spec.fps)
     first, count = window_range(clip_frame_count(start, end, spec.fps), spec)
     return start + (first + np.arange(count, dtype=np.float64)) / spec.fps
-
-
-MAX_FRAMES = 10_000_000  # frame counts beyond this are absurd whatever a frame costs
 
 
 def guard_allocation(source: str, count: int, bytes_per_item: int, what: str) -> None:
