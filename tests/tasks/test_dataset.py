@@ -131,16 +131,16 @@ def test_verdict_needs_the_fit_to_explain_the_motion():
 
 
 def test_skeleton_only_bvh_gives_ground_truth_rows(shared_file, tmp_path):
-    report, rows = _run(shared_file("bvh/cmu/01_01.bvh"), tmp_path / "data", _config(frames=12, windows="all"))
-    assert report["overall"]["skeleton_motion"] == 58 and report["overall"]["failed"] == 0
-    assert report["failure_reasons"] == {} and len(rows) == 58
+    report, rows = _run(shared_file("bvh/cmu/01_01.bvh"), tmp_path / "data", _config(frames=100, windows="all"))
+    assert report["overall"]["skeleton_motion"] == 7 and report["overall"]["failed"] == 0
+    assert report["failure_reasons"] == {} and len(rows) == 7
     row = rows[0]
-    assert row["kind"] == "skeleton" and row["success"] and row["joints"] == 31 and row["frames"] == 12
+    assert row["kind"] == "skeleton" and row["success"] and row["joints"] == 31 and row["frames"] == 100
     arrays = row_arrays(row)
-    assert arrays["poses"].shape == (12, 31, 6) and np.isfinite(arrays["global_positions"]).all()
+    assert arrays["poses"].shape == (100, 31, 6) and np.isfinite(arrays["global_positions"]).all()
     # Normalised by frame 0's joints: their bounding box fits the unit cube.
     assert np.ptp(arrays["global_positions"][0], axis=0).max() == pytest.approx(1.0, abs=1e-5)
-    assert rows[-1]["frames"] == 688 - 57 * 12 and row["frames_available"] == 688
+    assert rows[-1]["frames"] == 688 - 600 and row["frames_available"] == 688 and rows[-1]["window"] == 6
 
 
 # ----------------------------------------------------------------------------------------------
