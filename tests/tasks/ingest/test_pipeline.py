@@ -185,8 +185,8 @@ def test_truebones_folder_matches_the_glb_animation(small_zoo, tmp_path):
     tb = by_id[f"{creature.name}__{action.name}"]
     assert tb.dataset == "truebones" and tb.category == creature.name
     assert (
-        tb.prompt
-        == f"This model represents a {creature.name} creature or object. This animation shows the {creature.name} performing the action {action.name.replace('_', ' ')}."
+        tb.prompt == f"This model represents a {creature.name} creature or object. "
+        f"This animation shows the {creature.name} performing the action {action.name.replace('_', ' ')}."
     )
     glb = by_id[f"{creature.name}_{action.name}"]
     seq_tb, _ = load_sequence(tb.path)
