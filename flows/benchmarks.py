@@ -107,7 +107,12 @@ def bench_dataset(
         per_creature = 7  # about 3.6 actions, each as a GLB and as a Truebones BVH
         manifest = write_zoo(tmp / "zoo", seed=0, count=max(1, round(sequences / per_creature)), vertices=vertices)
         params = DatasetRunParams(
-            source=str(tmp / "zoo"), data_root=str(tmp / "loop"), frames=frames, workers=workers, rig=rig
+            source=str(tmp / "zoo"),
+            data_root=str(tmp / "loop"),
+            frames=frames,
+            windows="first",  # one sequence per zoo clip: the sequence count stays what was asked for
+            workers=workers,
+            rig=rig,
         )
         config = params.stage_config()
         items = dataset.discover_items(params.source, params.kind, config).items

@@ -11,6 +11,7 @@ looking at the files; shards, manifest and report follow.
 
 from __future__ import annotations
 
+import errno
 import os
 import time
 import uuid
@@ -250,10 +251,25 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
     )
 
 
+# Errors that mean the data root cannot take writes: one clear error, not a traceback.
+UNWRITABLE = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EACCES, errno.EPERM}
+
+
 def run_dataset(params: DatasetRunParams) -> RunSummary:
-    """Run the flow with the task runner the parameters ask for."""
+    """Run the flow with the task runner the parameters ask for.
+
+    Raises
+    ------
+    InputError naming the data root when it cannot be written (full disk, read-only, no permission);
+    what was written before stays complete (atomic writes), and a re-run continues from it.
+    """
     if params.runner != "threads" and params.workers > 1:
         # Workers share the cores: keep each one's BLAS/torch to one thread (no oversubscription).
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
-    return process_dataset.with_options(task_runner=task_runner_for(params))(params)
+    try:
+        return process_dataset.with_options(task_runner=task_runner_for(params))(params)
+    except OSError as exc:
+        if exc.errno not in UNWRITABLE:
+            raise
+        raise InputError(params.data_root, f"cannot write the data root ({exc.strerror or exc})") from exc

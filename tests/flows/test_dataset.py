@@ -208,6 +208,23 @@ def test_a_persistent_error_fails_only_its_sequence(prefect_server, zoo_dir, tmp
     assert report["overall"]["succeeded"] == 2 and any(r.startswith("crash:") for r in report["failure_reasons"])
 
 
+def test_a_full_disk_is_one_clear_error(prefect_server, zoo_dir, tmp_path, monkeypatch):
+    """ENOSPC while writing completion records (inside the tasks and in the flow): one InputError
+    naming the data root, no traceback, nothing partial left."""
+    import errno
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    folder, _ = _three_good_files(zoo_dir, tmp_path)
+    monkeypatch.setattr(process, "write_outcome", full)
+    data = tmp_path / "data"
+    with pytest.raises(InputError, match="cannot write the data root") as caught:
+        _run(source=str(folder), data_root=str(data), batch_size=3)
+    assert str(data) in str(caught.value) and "No space left" in str(caught.value)
+    _no_partial_files(data)
+
+
 def test_batches_balance_workers_and_cap_their_size():
     items = [SourceItem(source=f"/x/{i}.glb", kind="gltf") for i in range(1000)]
     batches = dataset.plan_batches(items, workers=2)
