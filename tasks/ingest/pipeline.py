@@ -236,43 +236,26 @@ def sequence_id(item: SourceItem) -> str:
     return base + (f"__w{item.window:03d}" if item.windows > 1 else "")
 
 
-def referenced_files(path: Path) -> list[Path]:
-    """The files a ``.gltf`` names (external buffers and images) that lie inside its folder.
-
-    References the reader refuses (outside the folder, not regular files) are left out: reading the
-    model fails on them anyway. Other formats reference nothing here.
-    """
-    if path.suffix.lower() != ".gltf" or not path.is_file():
-        return []
-    from .resources import resolve_reference
+@functools.lru_cache(maxsize=1 << 12)
+def _references(path: str, size: int, mtime_ns: int) -> tuple[Path, ...]:
+    """:func:`~.resources.referenced_files` of one file version (each window asks again)."""
+    from .resources import referenced_files
 
     try:
-        doc = json.loads(path.read_bytes())
-    except (ValueError, RecursionError, OSError):
-        return []  # not JSON: the reader names the problem
-    files = []
-    for key in ("buffers", "images"):
-        entries = doc.get(key) if isinstance(doc, dict) else None
-        for i, entry in enumerate(entries if isinstance(entries, list) else []):
-            uri = entry.get("uri") if isinstance(entry, dict) else None
-            if not isinstance(uri, str) or uri.startswith("data:"):
-                continue
-            try:
-                target = resolve_reference(path, uri, f"{key}[{i}]")
-            except InputError:
-                continue
-            if target.is_file():
-                files.append(target)
-    return files
+        return tuple(referenced_files(path))
+    except InputError:
+        return ()  # a reference the reader refuses: reading the model fails on it anyway
 
 
 def source_hash(item: SourceItem) -> str:
-    """The content hash of an item: its source file (or folder), the files a ``.gltf`` references,
-    and its Truebones mesh (with that mesh's references)."""
+    """The content hash of an item: its source file (or folder), every file it references (a glTF's
+    external buffers and images, an FBX's vertex caches, a PC2's rest mesh: READERS'
+    ``referenced_files``), and its Truebones mesh (with that mesh's references)."""
     parts = []
     for path in [Path(item.source)] + ([Path(item.mesh)] if item.mesh else []):
         parts.append(file_sha256(path))
-        parts += [file_sha256(ref) for ref in referenced_files(path)]
+        if path.is_file():
+            parts += [file_sha256(ref) for ref in _references(*_identity(path))]
     if len(parts) == 1:
         return parts[0]
     return hashlib.sha256("".join(parts).encode()).hexdigest()
