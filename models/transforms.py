@@ -8,6 +8,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 
+# Forward kinematics that the records themselves need lives with the schemas; re-exported here
+# with the rest of the transform maths.
+from ..data_schemas.kinematics import chain_world_transforms, compose_trs  # noqa: F401 (re-exported)
+
 EULER_AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
@@ -133,33 +137,9 @@ def axis_rotation(angle_rad: np.ndarray, axis: int) -> np.ndarray:
     return out
 
 
-def compose_trs(translation: np.ndarray, rotation: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
-    """(..., 3) translation, (..., 3, 3) rotation, optional (..., 3) scale -> (..., 4, 4) T R S."""
-    rotation = np.asarray(rotation, dtype=np.float64)
-    shape = np.broadcast_shapes(np.shape(translation)[:-1], rotation.shape[:-2])
-    out = np.zeros(shape + (4, 4))
-    linear = rotation if scale is None else rotation * np.asarray(scale, dtype=np.float64)[..., None, :]
-    out[..., :3, :3] = linear
-    out[..., :3, 3] = translation
-    out[..., 3, 3] = 1
-    return out
-
-
 def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply (..., 4, 4) affine transforms to (..., N, 3) points."""
     return points @ np.swapaxes(matrix[..., :3, :3], -1, -2) + matrix[..., None, :3, 3]
-
-
-def chain_world_transforms(local: np.ndarray, parents: np.ndarray) -> np.ndarray:
-    """Forward kinematics: (..., J, 4, 4) local transforms and (J,) parents -> world transforms.
-
-    ``parents`` must list every parent before its children (any joint order that a depth-first or
-    breadth-first walk of the tree gives).
-    """
-    world = np.empty_like(local)
-    for j, p in enumerate(np.asarray(parents)):
-        world[..., j, :, :] = local[..., j, :, :] if p < 0 else world[..., p, :, :] @ local[..., j, :, :]
-    return world
 
 
 def linear_blend_skinning(
