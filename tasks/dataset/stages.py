@@ -186,15 +186,7 @@ def fitted_row(
     offset, scale = sequence.normalization()
     return build_row(
         {
-            "id": seq_id,
-            "kind": "fitted",
-            "dataset": meta.dataset,
-            "category": meta.category,
-            "action": meta.action,
-            "prompt": meta.prompt,
-            "clip": meta.clip or "",
-            "window": window,
-            "fps": meta.fps,
+            **sequence_columns(seq_id, "fitted", meta, window),
             "frames": track.frames,
             "frames_available": frames_available,
             "joints": rig.num_joints,
@@ -214,6 +206,21 @@ def fitted_row(
         },
         seq_id,
     )
+
+
+def sequence_columns(seq_id: str, kind: str, meta: SequenceMeta, window: int) -> dict:
+    """The shard columns that say which sequence a row is (shared by fitted and skeleton rows)."""
+    return {
+        "id": seq_id,
+        "kind": kind,
+        "dataset": meta.dataset,
+        "category": meta.category,
+        "action": meta.action,
+        "prompt": meta.prompt,
+        "clip": meta.clip or "",
+        "window": window,
+        "fps": meta.fps,
+    }
 
 
 def verdict_columns(verdict: Verdict) -> dict:
@@ -257,15 +264,7 @@ def skeleton_row(
     frames = motion.frames
     return build_row(
         {
-            "id": seq_id,
-            "kind": "skeleton",
-            "dataset": meta.dataset,
-            "category": meta.category,
-            "action": meta.action,
-            "prompt": meta.prompt,
-            "clip": meta.clip or "",
-            "window": window,
-            "fps": meta.fps,
+            **sequence_columns(seq_id, "skeleton", meta, window),
             "frames": frames,
             "frames_available": frames_available,
             "joints": motion.num_joints,
