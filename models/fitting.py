@@ -26,8 +26,8 @@ Solvers (one interface: ``fit(problem, config) -> PoseTrack``):
 from __future__ import annotations
 
 import functools
-import math
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -36,18 +36,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
-import torch
 
 from ..data_schemas.errors import InputError
 from ..data_schemas.pose import PoseTrack
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import MeshSequence
 from . import fitting_kernels as kernels
-from .device import resolve_device
-from .kinematics import depth_levels, forward_kinematics, pose_to_local, skin
-from .rotations import matrix_to_axis_angle
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
-from .transforms import chain_world_transforms, linear_blend_skinning, nearest_rotation
+from .transforms import chain_world_transforms, linear_blend_skinning, matrix_to_axis_angle, nearest_rotation
 
 SOLVERS = ("fast", "adam-paper", "lstsq", "anneal")
 
@@ -175,6 +171,13 @@ def _forget_pool() -> None:
 os.register_at_fork(after_in_child=_forget_pool)
 
 
+def compute_threads() -> int:
+    """Threads the solver may use: torch's intra-op count once torch is loaded (the dataset flow sets it
+    to one per worker thread), else the CPUs this process may run on, as torch would start with."""
+    torch = sys.modules.get("torch")
+    return torch.get_num_threads() if torch is not None else len(os.sched_getaffinity(0))
+
+
 def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
     """Run ``fn(chunk)`` (a tuple of per-frame arrays) on slices of at most FRAME_CHUNK frames, in
     threads, and concatenate each array of the results along frames."""
@@ -182,7 +185,7 @@ def over_frame_chunks(fn, frames: int) -> tuple[np.ndarray, ...]:
     chunks = [slice(first, min(first + FRAME_CHUNK, frames)) for first in range(0, frames, FRAME_CHUNK)] or [
         slice(0, 0)
     ]
-    threads = min(torch.get_num_threads(), len(chunks))
+    threads = min(compute_threads(), len(chunks))
     if threads <= 1 or threading.current_thread().name.startswith(_POOL_PREFIX):  # nested: no new threads
         parts = [fn(chunk) for chunk in chunks]
     else:
@@ -206,7 +209,7 @@ def world_to_poses(world: np.ndarray, parents: np.ndarray) -> np.ndarray:
     """(T, J, 4, 4) rigid world transforms -> (T, J, 6) local (axis-angle, translation)."""
     parent_world = np.where((parents < 0)[None, :, None, None], np.eye(4), world[:, np.maximum(parents, 0)])
     local = _rigid_inverse(parent_world) @ world
-    rotvec = matrix_to_axis_angle(torch.from_numpy(nearest_rotation(local[..., :3, :3]))).numpy()
+    rotvec = matrix_to_axis_angle(nearest_rotation(local[..., :3, :3]))
     return np.concatenate([rotvec, local[..., :3, 3]], axis=-1)
 
 
@@ -638,113 +641,22 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     )
 
 
-# ----------------------------------------------------------------------------------------------
-# torch solvers: adam-paper, lstsq, anneal
-
-
-class _TorchProblem:
-    def __init__(self, problem: FitProblem, device: torch.device, dtype=torch.float32):
-        self.parents = problem.parents
-        self.levels = depth_levels(problem.parents)
-        self.rest = torch.as_tensor(problem.rest, dtype=dtype, device=device)
-        self.bind_inv = torch.as_tensor(_rigid_inverse(problem.bind), dtype=dtype, device=device)
-        self.idx = torch.as_tensor(problem.weight_indices, dtype=torch.long, device=device)
-        self.w = torch.as_tensor(problem.weights, dtype=dtype, device=device)
-        self.targets = torch.as_tensor(problem.targets, dtype=dtype, device=device)
-        parent_bind = np.where(
-            (problem.parents < 0)[:, None, None], np.eye(4), problem.bind[np.maximum(problem.parents, 0)]
-        )
-        rest_local = _rigid_inverse(parent_bind) @ problem.bind
-        rest_pose = np.concatenate(
-            [matrix_to_axis_angle(torch.from_numpy(rest_local[:, :3, :3])).numpy(), rest_local[:, :3, 3]], axis=-1
-        )
-        self.rest_pose = torch.as_tensor(rest_pose, dtype=dtype, device=device)
-
-    def vertices(self, pose: torch.Tensor) -> torch.Tensor:
-        """(..., J, 6) -> (..., N, 3)."""
-        world = forward_kinematics(pose_to_local(pose), self.parents, self.levels)
-        return skin(self.rest, world @ self.bind_inv, self.idx, self.w)
-
-    def loss(self, pose: torch.Tensor, frame: int) -> torch.Tensor:
-        return ((self.vertices(pose) - self.targets[frame]) ** 2).sum(-1).mean(-1)
-
-
-def _poses_track(problem: FitProblem, poses: np.ndarray, solver: str, iterations: int, seconds: float) -> PoseTrack:
-    world = poses_to_world(poses.astype(np.float64), problem.parents)
-    return _track(problem, world, solver, iterations, seconds)
-
-
-def solve_adam_paper(problem: FitProblem, config: FitConfig) -> PoseTrack:
-    start = time.perf_counter()
-    tp = _TorchProblem(problem, resolve_device(config.device))
-    pose = tp.rest_pose.clone()
-    out = []
-    for t in range(problem.frames):
-        pose = pose.detach().requires_grad_(True)  # warm start from the previous frame
-        optim = torch.optim.Adam([pose], lr=config.adam_lr)
-        for _ in range(config.adam_steps):
-            optim.zero_grad(set_to_none=True)
-            loss = tp.loss(pose, t)
-            loss.backward()
-            optim.step()
-        out.append(pose.detach().cpu().numpy().copy())
-    return _poses_track(
-        problem, np.stack(out), "adam-paper", config.adam_steps * problem.frames, time.perf_counter() - start
-    )
-
-
-def solve_lstsq(problem: FitProblem, config: FitConfig) -> PoseTrack:
-    """One Gauss-Newton (linearised least-squares) solve per frame around the rest pose."""
-    start = time.perf_counter()
-    tp = _TorchProblem(problem, resolve_device(config.device), dtype=torch.float64)
-    x0 = tp.rest_pose
-    jac = torch.func.jacrev(lambda p: tp.vertices(p).reshape(-1))(x0).reshape(-1, x0.numel())  # (3N, 6J)
-    base = tp.vertices(x0).reshape(-1)
-    rhs = (tp.targets.reshape(problem.frames, -1) - base).T  # (3N, T)
-    delta = torch.linalg.lstsq(jac, rhs, driver="gelsd" if jac.device.type == "cpu" else None).solution.T  # (T, 6J)
-    poses = (x0.reshape(1, -1) + delta).reshape(problem.frames, problem.joints, 6)
-    return _poses_track(problem, poses.cpu().numpy(), "lstsq", problem.frames, time.perf_counter() - start)
-
-
-def solve_anneal(problem: FitProblem, config: FitConfig) -> PoseTrack:
-    """Simulated annealing per frame: one joint's 6 numbers perturbed per proposal (Metropolis)."""
-    start = time.perf_counter()
-    tp = _TorchProblem(problem, resolve_device(config.device))
-    gen = torch.Generator(device="cpu").manual_seed(config.seed)
-    pose = tp.rest_pose.clone()
-    out = []
-    with torch.no_grad():
-        for t in range(problem.frames):
-            energy = tp.loss(pose, t).item()
-            best, best_energy = pose, energy
-            temp0 = 0.01 * max(energy, 1e-10)
-            for i in range(config.anneal_proposals):
-                frac = 1 - i / config.anneal_proposals
-                temperature = temp0 * frac**3 + 1e-15
-                j = int(torch.randint(problem.joints, (1,), generator=gen))
-                cand = pose.clone()
-                cand[j] += torch.randn(6, generator=gen).to(pose) * config.anneal_step * max(frac, 0.05)
-                e = tp.loss(cand, t).item()
-                if e < energy or torch.rand(1, generator=gen).item() < math.exp(-(e - energy) / temperature):
-                    pose, energy = cand, e
-                    if e < best_energy:
-                        best, best_energy = cand, e
-            pose = best  # the next frame starts from this frame's best pose
-            out.append(best.cpu().numpy().copy())
-    return _poses_track(
-        problem, np.stack(out), "anneal", config.anneal_proposals * problem.frames, time.perf_counter() - start
-    )
-
-
 def solver_device(config: FitConfig) -> str:
     """Where the configured solver runs: ``fast`` on the CPU whatever ``device`` asks (its
     compiled kernels are CPU code), the torch solvers on ``device``."""
-    return "cpu" if config.solver == "fast" else str(resolve_device(config.device))
+    if config.solver == "fast":
+        return "cpu"
+    from .device import resolve_device  # torch: only for the torch solvers
+
+    return str(resolve_device(config.device))
 
 
 def fit(problem: FitProblem, config: FitConfig = FitConfig()) -> PoseTrack:
     """Fit per-frame poses with the configured solver."""
-    solvers = {"fast": solve_fast, "adam-paper": solve_adam_paper, "lstsq": solve_lstsq, "anneal": solve_anneal}
-    if config.solver not in solvers:
+    if config.solver not in SOLVERS:
         raise ValueError(f"unknown solver {config.solver!r} (choose from {', '.join(SOLVERS)})")
-    return solvers[config.solver](problem, config)
+    if config.solver == "fast":
+        return solve_fast(problem, config)
+    from . import fitting_torch  # torch is imported only when a torch solver is asked for
+
+    return fitting_torch.SOLVERS[config.solver](problem, config)

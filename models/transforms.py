@@ -13,6 +13,8 @@ import scipy.sparse
 from ..data_schemas.kinematics import chain_world_transforms, compose_trs  # noqa: F401 (re-exported)
 
 EULER_AXES = {"X": 0, "Y": 1, "Z": 2}
+# Below this angle (radians) rotation-vector conversions use their Taylor forms.
+SMALL_ANGLE = 1e-4
 
 
 def quaternion_to_matrix(quaternion: np.ndarray) -> np.ndarray:
@@ -78,6 +80,30 @@ def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
     q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def quaternion_to_axis_angle(quaternion: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw quaternions (normalised here) -> (..., 3) rotation vectors, angle in [0, pi].
+
+    The numpy twin of :func:`skelgen4d.models.rotations.quaternion_to_axis_angle` (same branches), so
+    the fast solver turns its matrices into poses without importing torch.
+    """
+    q = np.asarray(quaternion, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(q[..., 3:4] < 0, -q, q)
+    xyz, w = q[..., :3], q[..., 3:]
+    sin2 = (xyz * xyz).sum(-1, keepdims=True)
+    small = sin2 < SMALL_ANGLE**2
+    sin = np.sqrt(np.where(small, 1.0, sin2))
+    # angle / sin(angle / 2) with angle = 2 atan2(sin, w); its Taylor form 2/w (1 - sin^2/(3 w^2)) near 0.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(small, 2 / w * (1 - sin2 / (3 * w * w)), 2 * np.arctan2(sin, w) / sin)
+    return xyz * scale
+
+
+def matrix_to_axis_angle(matrix: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors (angle in [0, pi])."""
+    return quaternion_to_axis_angle(matrix_to_quaternion(matrix))
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:

@@ -15,23 +15,43 @@ the poses. One interface, :func:`rig_mesh`, and one function per method:
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ...data_schemas.errors import InputError
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence
 from .config import METHODS, RigConfig, assemble_rig, joint_names
-from .geometric import check_mesh, geometric_skeleton, rig_geometric
-from .motion import rig_motion
 from .source import join_roots, source_rig
-from .unirig import (
-    find_unirig,
-    parse_unirig,
-    rig_unirig,
-    unirig_normalization,
-    write_static_glb,
-)
 from .validate import PROBLEMS, validate_rig
+
+if TYPE_CHECKING:
+    from .geometric import check_mesh, geometric_skeleton, rig_geometric
+    from .motion import rig_motion
+    from .unirig import find_unirig, parse_unirig, rig_unirig, unirig_normalization, write_static_glb
+
+# The riggers pull in scipy's spatial, graph and clustering modules (about a second of start-up):
+# they load on first use, so `rig --method source` and `fit` on a file's own rig start quickly.
+_LAZY_NAMES = {
+    "check_mesh": ".geometric",
+    "geometric_skeleton": ".geometric",
+    "rig_geometric": ".geometric",
+    "rig_motion": ".motion",
+    "find_unirig": ".unirig",
+    "parse_unirig": ".unirig",
+    "rig_unirig": ".unirig",
+    "unirig_normalization": ".unirig",
+    "write_static_glb": ".unirig",
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY_NAMES.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(module, __name__), name)
 
 
 def rig_mesh(
@@ -79,10 +99,17 @@ def rig_mesh(
         first = sequence.vertices[0].astype(np.float64)
         if not np.allclose(v0, first, rtol=0.0, atol=1e-5 * (np.ptp(first, axis=0).max() or 1.0)):
             raise InputError("rig", "the motion rig's rest mesh is the sequence's frame 0; vertices0 differs from it")
+        from .motion import rig_motion
+
         return rig_motion(sequence, config)
     if method == "unirig":
+        from .geometric import check_mesh
+        from .unirig import rig_unirig
+
         v, f = check_mesh(vertices0, faces)
         return rig_unirig(v, f, config)
+    from .geometric import rig_geometric
+
     return rig_geometric(vertices0, faces, config)
 
 

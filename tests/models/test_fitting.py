@@ -10,7 +10,7 @@ import torch
 from skelgen4d.data_schemas.errors import InputError
 from skelgen4d.data_schemas.rig import Rig
 from skelgen4d.data_schemas.sequence import MeshSequence
-from skelgen4d.models import fitting as F
+from skelgen4d.models import fitting
 from skelgen4d.models import fitting_kernels as kernels
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local, skin
 from skelgen4d.tasks.export.gltf_writer import write_skinned_glb
@@ -25,7 +25,7 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     offsets = np.zeros((joints, 3))
     offsets[1:] = rng.normal(size=(joints - 1, 3)) * 0.3 + [0, 0.5, 0]
     bind_pose = np.concatenate([np.zeros((joints, 3)), offsets], axis=1)
-    bind = F.poses_to_world(bind_pose[None], parents)[0]
+    bind = fitting.poses_to_world(bind_pose[None], parents)[0]
     heads = bind[:, :3, 3]
     tails = heads + np.concatenate([offsets[1:], [[0, 0.4, 0]]])[np.arange(joints)]
     u = rng.uniform(size=(joints, per_bone, 1))
@@ -42,16 +42,16 @@ def synthetic(frames: int = 6, joints: int = 5, per_bone: int = 40, amplitude: f
     poses = np.repeat(bind_pose[None], frames, axis=0)
     poses[..., :3] += rng.normal(size=(frames, joints, 3)) * amplitude
     poses[..., 3:] += rng.normal(size=(frames, joints, 3)) * 0.05
-    world = F.poses_to_world(poses, parents)
-    problem_like = F.FitProblem(np.zeros((frames, len(rest), 3)), rest, parents, bind, idx, w)
-    targets = F.skin_problem(problem_like, world @ np.linalg.inv(bind))
+    world = fitting.poses_to_world(poses, parents)
+    problem_like = fitting.FitProblem(np.zeros((frames, len(rest), 3)), rest, parents, bind, idx, w)
+    targets = fitting.skin_problem(problem_like, world @ np.linalg.inv(bind))
     return MeshSequence(targets, np.zeros((0, 3)), np.arange(frames) / 30), rig, poses
 
 
 def random_bone_transforms(frames: int, joints: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Rotations near the identity (T, J, 3, 3) and small translations (T, J, 3)."""
     rng = np.random.default_rng(seed)
-    rot = F.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(frames, joints, 3, 3)))
+    rot = fitting.nearest_rotation(np.eye(3) + 0.3 * rng.normal(size=(frames, joints, 3, 3)))
     return rot, rng.normal(size=(frames, joints, 3)) * 0.1
 
 
@@ -66,7 +66,9 @@ def dense_weights(problem) -> np.ndarray:
 def test_fast_recovers_exact_lbs(sweeps):
     """With the default sweep budget the sweeps alone converge; with 2, LM finishes every frame."""
     sequence, rig, _ = synthetic()
-    track = F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="fast", sweeps=sweeps))
+    track = fitting.fit(
+        fitting.FitProblem.from_sequence(sequence, rig), fitting.FitConfig(solver="fast", sweeps=sweeps)
+    )
     # The moment energy cancels near 1e-16 of sum |x|^2, which bounds how far either can see.
     assert track.mse < 1e-14 and track.max_vertex_error < 1e-6
     assert track.poses.shape == (6, 5, 6) and track.global_positions.shape == (6, 5, 3)
@@ -76,8 +78,8 @@ def test_fast_recovers_exact_lbs(sweeps):
 def test_fast_poses_reproduce_the_skin_through_torch_fk():
     """The returned local poses, pushed through the torch FK + LBS, give back the targets."""
     sequence, rig, _ = synthetic(amplitude=1.0)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    track = F.fit(problem, F.FitConfig(solver="fast"))
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    track = fitting.fit(problem, fitting.FitConfig(solver="fast"))
     world = forward_kinematics(pose_to_local(torch.tensor(track.poses, dtype=torch.float64)), problem.parents)
     verts = skin(
         torch.tensor(problem.rest),
@@ -91,26 +93,25 @@ def test_fast_poses_reproduce_the_skin_through_torch_fk():
 @pytest.mark.parametrize("solver, bound", [("adam-paper", 1e-4), ("lstsq", 1e-2), ("anneal", 1e-2)])
 def test_other_solvers_reach_their_expected_error(solver, bound):
     sequence, rig, _ = synthetic(frames=3, amplitude=0.15)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    start = F.frame_errors(
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    start = fitting.frame_errors(
         problem,
-        F.poses_to_world(
-            np.repeat(F._TorchProblem(problem, torch.device("cpu")).rest_pose.numpy()[None], 3, 0).astype(np.float64),
-            problem.parents,
+        fitting.poses_to_world(
+            np.repeat(fitting.world_to_poses(problem.bind[None], problem.parents), 3, 0), problem.parents
         ),
     )[0].mean()
-    config = F.FitConfig(solver=solver, adam_steps=150, anneal_proposals=600)
-    track = F.fit(problem, config)
+    config = fitting.FitConfig(solver=solver, adam_steps=150, anneal_proposals=600)
+    track = fitting.fit(problem, config)
     assert track.mse < bound and track.mse < start / 5, (track.mse, start)
 
 
 def test_moment_normal_equations_match_a_dense_jacobian():
     """The moment-based A and g equal J^T J and J^T e from an explicit per-vertex Jacobian."""
     sequence, rig, _ = synthetic(frames=2, joints=4, per_bone=10)
-    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
     rot, trans = random_bone_transforms(2, 4, seed=3)
-    moments = F.BoneMoments(problem)
-    a, g, energy = F.normal_equations(moments, rot, trans)
+    moments = fitting.BoneMoments(problem)
+    a, g, energy = fitting.normal_equations(moments, rot, trans)
     n = problem.rest.shape[0]
     for t in range(2):
         jac = np.zeros((n, 3, 4, 6))
@@ -120,7 +121,7 @@ def test_moment_normal_equations_match_a_dense_jacobian():
             wk = problem.weights[:, k]
             p = np.einsum("nij,nj->ni", rot[t, bone], problem.rest) + trans[t, bone]
             pred += wk[:, None] * p
-            skew = F._skew_np(p)
+            skew = fitting._skew_np(p)
             np.add.at(
                 jac,
                 (np.arange(n), slice(None), bone),
@@ -135,8 +136,8 @@ def test_moment_normal_equations_match_a_dense_jacobian():
 
 def test_compiled_moments_match_dense_sums():
     sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    moments = F.BoneMoments(problem)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    moments = fitting.BoneMoments(problem)
     w, r, x = dense_weights(problem), problem.rest, problem.targets
     for p, (a, b) in enumerate(zip(moments.pair_a, moments.pair_b)):
         ww = w[:, a] * w[:, b]
@@ -166,7 +167,7 @@ def test_compiled_moments_match_dense_sums():
         assert energy == pytest.approx(np.sum((pred[t] - x[t]) ** 2), rel=1e-9)
     skin = np.zeros((3, 4, 4, 4))
     skin[..., :3, :3], skin[..., :3, 3], skin[..., 3, 3] = rot, trans, 1
-    mse, worst = F.frame_errors(problem, skin @ problem.bind)
+    mse, worst = fitting.frame_errors(problem, skin @ problem.bind)
     dist = np.linalg.norm(pred - x, axis=-1)
     np.testing.assert_allclose(mse, (dist**2).mean(axis=1), rtol=1e-9)
     np.testing.assert_allclose(worst, dist.max(axis=1), rtol=1e-9)
@@ -188,7 +189,7 @@ def test_rotation_step_finds_the_kabsch_rotation(spread):
             )
         u, _, vt = np.linalg.svd(cross)
         best = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
-        start = F.axis_angle_to_matrix_np(rng.normal(size=3) * spread / np.sqrt(3)) @ best
+        start = fitting.axis_angle_to_matrix_np(rng.normal(size=3) * spread / np.sqrt(3)) @ best
         kernels._rotation_step(np.ascontiguousarray(cross), start, out)
         np.testing.assert_allclose(out @ out.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(out) == pytest.approx(1.0)
@@ -219,8 +220,8 @@ def reference_sweep(problem, rot, trans):
 
 def test_kabsch_sweeps_match_the_per_vertex_twin():
     sequence, rig, _ = synthetic(frames=3, joints=5, per_bone=20, amplitude=0.3)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    moments = F.BoneMoments(problem)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    moments = fitting.BoneMoments(problem)
     rot, trans = np.broadcast_to(np.eye(3), (3, 5, 3, 3)).copy(), np.zeros((3, 5, 3))
     twin_rot, twin_trans = rot.copy(), trans.copy()
     for _ in range(2):
@@ -247,13 +248,13 @@ def test_kabsch_sweeps_match_the_per_vertex_twin():
 
 def test_fast_does_not_depend_on_the_thread_count():
     sequence, rig, _ = synthetic(frames=40, amplitude=0.5)
-    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = F.fit(problem, F.FitConfig(solver="fast"))
+        one = fitting.fit(problem, fitting.FitConfig(solver="fast"))
         torch.set_num_threads(2)
-        two = F.fit(problem, F.FitConfig(solver="fast"))
+        two = fitting.fit(problem, fitting.FitConfig(solver="fast"))
     finally:
         torch.set_num_threads(previous)
     np.testing.assert_array_equal(one.poses, two.poses)
@@ -263,10 +264,10 @@ def test_fast_does_not_depend_on_the_thread_count():
 def test_temporal_terms_match_a_dense_twin():
     """The smoothness Hessian, gradient and energy from moments equal the per-vertex sums."""
     sequence, rig, _ = synthetic(frames=3, joints=4, per_bone=10)
-    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
     rot, trans = random_bone_transforms(3, 4, seed=5)
-    moments = F.BoneMoments(problem)
-    hess, grad, energy = F.temporal_terms(moments, rot, trans, np.array([1]))
+    moments = fitting.BoneMoments(problem)
+    hess, grad, energy = fitting.temporal_terms(moments, rot, trans, np.array([1]))
     weight = dense_weights(problem)
     p = np.einsum("jik,nk->jni", rot[1], problem.rest) + trans[1][:, None]  # (J, N, 3)
     e_total, g_total, h_total = 0.0, np.zeros((4, 6)), np.zeros((4, 6, 6))
@@ -277,7 +278,7 @@ def test_temporal_terms_match_a_dense_twin():
         g_total += np.concatenate(
             [np.einsum("nj,jni->ji", weight, np.cross(p, d)), np.einsum("nj,jni->ji", weight, d)], -1
         )
-        jac = np.concatenate([-F._skew_np(p), np.broadcast_to(np.eye(3), p.shape + (3,))], -1)  # (J, N, 3, 6)
+        jac = np.concatenate([-fitting._skew_np(p), np.broadcast_to(np.eye(3), p.shape + (3,))], -1)  # (J, N, 3, 6)
         h_total += np.einsum("nj,jnki,jnkl->jil", weight, jac, jac)
     np.testing.assert_allclose(hess[0], h_total, atol=1e-10)
     np.testing.assert_allclose(grad[0], g_total, atol=1e-10)
@@ -291,10 +292,10 @@ def test_temporal_weight_trades_error_for_smoothness():
         sequence.faces,
         sequence.times,
     )
-    problem = F.FitProblem.from_sequence(noisy, rig)
-    plain = F.fit(problem, F.FitConfig(solver="fast"))
+    problem = fitting.FitProblem.from_sequence(noisy, rig)
+    plain = fitting.fit(problem, fitting.FitConfig(solver="fast"))
     weight = 0.1
-    smooth = F.fit(problem, F.FitConfig(solver="fast", temporal_weight=weight))
+    smooth = fitting.fit(problem, fitting.FitConfig(solver="fast", temporal_weight=weight))
     assert plain.extra["temporal_weight"] == 0.0 and smooth.extra["temporal_weight"] == weight
     # Smoother bone motion at a higher reconstruction error: the trade the weight asks for, and
     # the weighted objective is lower than at the unsmoothed solution (the solver optimises it).
@@ -332,7 +333,7 @@ def test_linear_blend_skinning_matches_a_per_vertex_twin():
 
 def test_fk_and_skinning_gradcheck():
     sequence, rig, poses = synthetic(frames=1, joints=3, per_bone=4)
-    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
     rest = torch.tensor(problem.rest)
     bind_inv = torch.tensor(np.linalg.inv(problem.bind))
     idx, w = torch.tensor(problem.weight_indices), torch.tensor(problem.weights)
@@ -348,7 +349,7 @@ def test_bad_inputs_give_clear_errors():
     bad = MeshSequence(sequence.vertices.copy(), sequence.faces, sequence.times)
     bad.vertices[1, 3, 0] = np.nan
     with pytest.raises(InputError, match="non-finite"):
-        F.FitProblem.from_sequence(bad, rig, "seq.npz")
+        fitting.FitProblem.from_sequence(bad, rig, "seq.npz")
     degenerate = Rig(
         rig.joint_names,
         rig.parents,
@@ -358,14 +359,14 @@ def test_bad_inputs_give_clear_errors():
         rig.weights,
     )
     with pytest.raises(InputError, match="degenerate"):
-        F.FitProblem.from_sequence(sequence, degenerate, "seq.npz")
+        fitting.FitProblem.from_sequence(sequence, degenerate, "seq.npz")
     short = Rig(
         rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices[:5], rig.weight_indices[:5], rig.weights[:5]
     )
     with pytest.raises(InputError, match="rig has 5 vertices"):
-        F.FitProblem.from_sequence(sequence, short, "seq.npz")
+        fitting.FitProblem.from_sequence(sequence, short, "seq.npz")
     with pytest.raises(ValueError, match="unknown solver"):
-        F.fit(F.FitProblem.from_sequence(sequence, rig), F.FitConfig(solver="magic"))
+        fitting.fit(fitting.FitProblem.from_sequence(sequence, rig), fitting.FitConfig(solver="magic"))
 
 
 def test_fox_source_rig_reaches_1e_10(shared_file):
@@ -374,7 +375,7 @@ def test_fox_source_rig_reaches_1e_10(shared_file):
 
     for clip in ("Survey", "Walk", "Run"):
         result = read_gltf(shared_file("gltf/Fox.glb"), SampleSpec(clip=clip, frames=None))
-        track = F.fit(F.FitProblem.from_sequence(result.sequence, result.rig))
+        track = fitting.fit(fitting.FitProblem.from_sequence(result.sequence, result.rig))
         assert track.mse <= 1e-10, (clip, track.mse)
 
 
@@ -405,7 +406,7 @@ def test_rotation_step_leaves_saddles_and_keeps_silent_bones():
     for diagonal in ([3.0, -2.0, -1.0], [-3.0, -2.0, 1.0]):
         kernels._rotation_step(np.diag(diagonal), np.eye(3), out)
         assert np.trace(out.T @ np.diag(diagonal)) == pytest.approx(6.0)
-    turned = F.axis_angle_to_matrix_np(np.array([0.0, 0.0, np.pi / 2]))
+    turned = fitting.axis_angle_to_matrix_np(np.array([0.0, 0.0, np.pi / 2]))
     kernels._rotation_step(np.zeros((3, 3)), turned, out)
     np.testing.assert_array_equal(out, turned)
 
@@ -415,8 +416,10 @@ def test_fast_fits_a_half_turn_and_stops_at_zero_error():
     a fit asked for zero error: sweeps stop when they stop gaining, well inside their budget."""
     grid = np.stack(np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], indexing="ij"), -1).reshape(-1, 3)
     rest = grid * [1.0, 0.5, 0.25]  # axis-aligned and symmetric: the covariance is diagonal
-    half_turn = F.axis_angle_to_matrix_np(np.array([np.pi, 0.0, 0.0]))
-    targets = np.stack([rest, rest @ half_turn.T, rest @ F.axis_angle_to_matrix_np(np.array([0.0, np.pi, 0.0])).T])
+    half_turn = fitting.axis_angle_to_matrix_np(np.array([np.pi, 0.0, 0.0]))
+    targets = np.stack(
+        [rest, rest @ half_turn.T, rest @ fitting.axis_angle_to_matrix_np(np.array([0.0, np.pi, 0.0])).T]
+    )
     rig = Rig(
         ["root"],
         np.array([-1]),
@@ -425,8 +428,8 @@ def test_fast_fits_a_half_turn_and_stops_at_zero_error():
         np.zeros((len(rest), 1), dtype=np.int64),
         np.ones((len(rest), 1)),
     )
-    problem = F.FitProblem.from_sequence(MeshSequence(targets, np.zeros((0, 3)), np.arange(3) / 30), rig)
-    track = F.fit(problem, F.FitConfig(tolerance=0.0))
+    problem = fitting.FitProblem.from_sequence(MeshSequence(targets, np.zeros((0, 3)), np.arange(3) / 30), rig)
+    track = fitting.fit(problem, fitting.FitConfig(tolerance=0.0))
     assert track.mse < 1e-20 and track.extra["sweeps"] < 20 and track.extra["lm_frames"] == 0
 
 
@@ -435,16 +438,16 @@ def test_frame_chunks_nest_and_report_nan():
     try:
         torch.set_num_threads(2)
         inner = lambda chunk: (np.arange(40)[chunk],)  # noqa: E731
-        outer = F.over_frame_chunks(
-            lambda chunk: (F.over_frame_chunks(inner, 40)[0][chunk],), 40
+        outer = fitting.over_frame_chunks(
+            lambda chunk: (fitting.over_frame_chunks(inner, 40)[0][chunk],), 40
         )  # a nested call runs serially
         np.testing.assert_array_equal(outer[0], np.arange(40))
     finally:
         torch.set_num_threads(previous)
     sequence, rig, _ = synthetic(frames=2)
-    problem = F.FitProblem.from_sequence(sequence, rig)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
     problem.targets[1, 3] = np.nan
-    mse, worst = F.frame_errors(problem, np.repeat(problem.bind[None], 2, axis=0))
+    mse, worst = fitting.frame_errors(problem, np.repeat(problem.bind[None], 2, axis=0))
     assert np.isfinite(mse[0]) and np.isfinite(worst[0]) and np.isnan(mse[1]) and np.isnan(worst[1])
 
 
@@ -490,12 +493,12 @@ def test_rotation_step_keeps_the_spin_of_a_collinear_bone():
     for _ in range(20):
         u1, v1 = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
         cross = 2.0 * np.outer(u1, v1)
-        start = F.axis_angle_to_matrix_np(rng.normal(size=3) * 1.5)
+        start = fitting.axis_angle_to_matrix_np(rng.normal(size=3) * 1.5)
         kernels._rotation_step(cross, start, out)
         np.testing.assert_allclose(out @ v1, u1, atol=1e-9)
         closeness = np.trace(out @ start.T)
         for angle in np.linspace(-np.pi, np.pi, 13):
-            other = F.axis_angle_to_matrix_np(u1 * angle) @ out  # also optimal: spun about the line
+            other = fitting.axis_angle_to_matrix_np(u1 * angle) @ out  # also optimal: spun about the line
             assert closeness >= np.trace(other @ start.T) - 1e-9
 
 
@@ -507,11 +510,11 @@ def test_block_system_solves_the_dense_system():
     weights[rig.weight_indices == 5] = 0.0  # joint 5 moves nothing
     weights /= weights.sum(axis=1, keepdims=True)
     rig = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices, rig.weight_indices, weights)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    moments = F.BoneMoments(problem)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    moments = fitting.BoneMoments(problem)
     rot, trans = random_bone_transforms(3, 6, seed=4)
-    blocks, g, _ = F.normal_blocks(moments, rot, trans)
-    system = F.BlockSystem(moments)
+    blocks, g, _ = fitting.normal_blocks(moments, rot, trans)
+    system = fitting.BlockSystem(moments)
     assert list(system.bones) == [0, 1, 2, 3, 4]
     six = np.arange(6)
     blocks[:, system.self_pair[:, None], six, six] += 1e-3
@@ -528,11 +531,11 @@ def test_fit_budget_is_capped_and_reported():
     """Too small a budget ends frames at the cap, says so in ``extra``, and still lowers the error;
     the work is bounded by sweeps + LM steps whatever the mesh."""
     sequence, rig, _ = synthetic(frames=6, joints=7, per_bone=4, amplitude=0.8)
-    problem = F.FitProblem.from_sequence(sequence, rig)
-    capped = F.fit(problem, F.FitConfig(sweeps=1, max_lm_steps=1))
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    capped = fitting.fit(problem, fitting.FitConfig(sweeps=1, max_lm_steps=1))
     assert capped.extra["capped"] == 1.0 and capped.extra["capped_frames"] >= 1
     assert capped.iterations <= 2
-    full = F.fit(problem, F.FitConfig())
+    full = fitting.fit(problem, fitting.FitConfig())
     assert full.extra["capped"] == 0.0 and full.mse < 1e-12 < capped.mse
 
 
@@ -547,9 +550,9 @@ def test_flamingo_and_parrot_geometric_fits_are_bounded(shared_file):
     for name in ("real/Flamingo.glb", "real/Parrot.glb"):
         sequence = read_gltf(shared_file(name), SampleSpec(frames=24)).sequence
         rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric")
-        problem = F.FitProblem.from_sequence(sequence, rig)
-        full = F.fit(problem, F.FitConfig())
-        short = F.fit(problem, F.FitConfig(sweeps=50))
+        problem = fitting.FitProblem.from_sequence(sequence, rig)
+        full = fitting.fit(problem, fitting.FitConfig())
+        short = fitting.fit(problem, fitting.FitConfig(sweeps=50))
         assert short.extra["lm_frames"] >= 12, name
-        assert short.iterations <= 50 + F.FitConfig().max_lm_steps
+        assert short.iterations <= 50 + fitting.FitConfig().max_lm_steps
         assert short.mse <= 1.01 * full.mse, name
