@@ -198,7 +198,18 @@ def dem_bones_transforms(problem, target_mse: float, max_sweeps: int = 400, repe
     return {"seconds": best, "mse": mse_of(dem), "sweeps": sweeps}
 
 
-def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_vertex_error: float | None) -> dict:
+def _fit_row(
+    label: str,
+    solver: str,
+    problem,
+    seconds: float,
+    mse: float,
+    max_vertex_error: float | None,
+    extra: dict | None = None,
+) -> dict:
+    """One bench row; ``extra`` is the track's solver counters (``fast``: frames finished by LM and
+    frames that ended on the sweep + LM budget)."""
+    extra = extra or {}
     return {
         "input": label,
         "solver": solver,
@@ -209,6 +220,8 @@ def _fit_row(label: str, solver: str, problem, seconds: float, mse: float, max_v
         "frames_per_second": round(problem.frames / seconds, 2),
         "mse": mse,
         "max_vertex_error": max_vertex_error,
+        "lm_frames": extra.get("lm_frames"),
+        "capped_frames": extra.get("capped_frames"),
     }
 
 
@@ -254,7 +267,9 @@ def bench_fit(
                 if large and label == inputs[-1][0] and solver != "fast":
                     continue  # the per-frame solvers would take hours at this size
                 track = timed(problem, FitConfig(solver=solver, device=device))
-                per_input.append(_fit_row(label, solver, problem, track.seconds, track.mse, track.max_vertex_error))
+                per_input.append(
+                    _fit_row(label, solver, problem, track.seconds, track.mse, track.max_vertex_error, track.extra)
+                )
             fast = next((r for r in per_input if r["solver"] == "fast"), None)
             target = max(fast["mse"], 1e-10) if fast else 1e-10
             dem = (
@@ -271,7 +286,15 @@ def bench_fit(
                 # The same stopping rule for ours: done once the MSE is below Dem Bones' target.
                 track = timed(problem, FitConfig(solver="fast", device=device, tolerance=target))
                 per_input.append(
-                    _fit_row(label, f"fast(to {target:.0e})", problem, track.seconds, track.mse, track.max_vertex_error)
+                    _fit_row(
+                        label,
+                        f"fast(to {target:.0e})",
+                        problem,
+                        track.seconds,
+                        track.mse,
+                        track.max_vertex_error,
+                        track.extra,
+                    )
                 )
             reference = next((r for r in per_input if r["solver"] == "adam-paper"), None)
             for row in per_input:
