@@ -25,14 +25,15 @@ from .dataset import DatasetRunParams, run_dataset
 from .evaluate import EvaluateParams, evaluate_flow
 from .train import TrainParams, train_flow
 
-DEMO_STEPS = {"ae": 800, "transformer": 1000, "grpo": 60}
+DEMO_STEPS = {"ae": 300, "transformer": 250, "grpo": 20}
 
 
 class DemoParams(BaseModel):
     """Parameters of the demo (the form the Prefect UI shows)."""
 
     out: str = Field("skelgen4d-data/demo", description="Everything the demo writes goes under here")
-    creatures: int = Field(5, description="Zoo creatures to train on (one more is held out and animated)")
+    creatures: int = Field(10, description="Zoo creatures to train on (one more is held out and animated)")
+    seconds: float = Field(4.0, description="Zoo clips are continued to about this long (travel, turns, speed changes)")
     vertices: int = 1500
     steps: dict[str, int] = Field(default_factory=lambda: dict(DEMO_STEPS), description="Training steps per stage")
     frames: int = Field(120, description="Frames of the generated animation")
@@ -46,7 +47,7 @@ class DemoParams(BaseModel):
 @task(name="demo-data", cache_policy=NO_CACHE)
 def demo_data_task(params: DemoParams) -> DemoData:
     """Write the zoo and the held-out mesh (see :func:`~skelgen4d.tasks.demo.prepare_demo_data`)."""
-    return prepare_demo_data(params.out, params.creatures, params.vertices, params.seed)
+    return prepare_demo_data(params.out, params.creatures, params.vertices, params.seed, seconds=params.seconds)
 
 
 @task(name="animate", cache_policy=NO_CACHE)

@@ -7,8 +7,10 @@ with a causal mask,
     z' = FFN(LN(f)) + f
 
 and the output at position ``t`` predicts ``z_{t+1}`` (position 0, the text token, predicts
-``z_1``). The head predicts a change: ``z^_{t+1} = z_t + head(h_t)`` (``residual=True``), the
-same function class, but the untrained model already starts at "repeat the last frame".
+``z_1``). The head predicts the next token itself (``residual=False``, the default) or a change
+``z^_{t+1} = z_t + head(h_t)`` (``residual=True``). With the AE's frame-change tokens, repeating the
+last token is constant velocity, which drifts without bound in a rollout; predicting the token
+itself starts an untrained model at the mean change (holding still) instead.
 
 Latents are the frozen AE's ``z_t`` standardised with the training set's mean/std (stored with
 the checkpoint), so one shared ``sigma`` is meaningful across dimensions: the Gaussian policy of
@@ -37,7 +39,7 @@ class MotionTransformerConfig:
     n_head: int = 4
     n_embd: int = 128
     dropout: float = 0.0
-    residual: bool = True
+    residual: bool = False
 
 
 class CausalSelfAttention(nn.Module):
@@ -84,7 +86,7 @@ class MotionTransformer(nn.Module):
         for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
             if name.endswith("attn.proj.weight") or name.endswith("ffn.2.weight"):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
-        nn.init.zeros_(self.head.weight)  # start exactly at "repeat the last latent"
+        nn.init.zeros_(self.head.weight)  # start at the mean token (or, residual, at repeating the last one)
         nn.init.zeros_(self.head.bias)
 
     @staticmethod
@@ -102,7 +104,7 @@ class MotionTransformer(nn.Module):
         text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T
         returns z_hat : (B, T, D), z_hat[:, t] predicts z[:, t] from text and z[:, :t]
         """
-        B, T, D = z.shape
+        T = z.shape[1]
         if self.config.block_size < T:
             raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
         tokens = torch.cat([self.psi(text).unsqueeze(1), self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)

@@ -8,6 +8,7 @@ expansions where a ratio would divide by ~0). Quaternions are ``(x, y, z, w)``, 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 _SMALL_ANGLE = 1e-4
@@ -140,3 +141,22 @@ def rotation_6d_to_matrix(rotation_6d: torch.Tensor) -> torch.Tensor:
 def matrix_to_rotation_6d(matrix: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (..., 6): the first two columns."""
     return torch.cat([matrix[..., :, 0], matrix[..., :, 1]], dim=-1)
+
+
+def unwrap_axis_angle(rotvec: np.ndarray) -> np.ndarray:
+    """(T, ..., 3) axis-angle rotations over time -> the same rotations, continuous in time.
+
+    ``r`` and ``r - 2 pi r / |r|`` are the same rotation; a joint turning through 180 degrees jumps
+    from one to the other between frames, which reads as a huge change in pose space. Frame by frame
+    (vectorised over joints) the representative among ``r + 2 pi k r / |r|``, ``k in {-1, 0, 1}``,
+    nearest to the previous frame's is kept, so frame-to-frame changes are the true small ones.
+    """
+    out = np.array(rotvec, dtype=np.float64, copy=True)
+    for t in range(1, out.shape[0]):
+        r = out[t]
+        angle = np.linalg.norm(r, axis=-1, keepdims=True)
+        axis = np.where(angle > 1e-8, r / np.maximum(angle, 1e-12), 0.0)
+        candidates = np.stack([r - 2 * np.pi * axis, r, r + 2 * np.pi * axis])  # (3, ..., 3)
+        best = np.linalg.norm(candidates - out[t - 1], axis=-1).argmin(0)  # (...)
+        out[t] = np.take_along_axis(candidates, best[None, ..., None], axis=0)[0]
+    return out

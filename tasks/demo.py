@@ -23,16 +23,22 @@ class DemoData(BaseModel):
 
 
 def prepare_demo_data(
-    out_dir: str | os.PathLike[str], creatures: int = 5, vertices: int = 1500, seed: int = 0, action: str = "walk"
+    out_dir: str | os.PathLike[str],
+    creatures: int = 5,
+    vertices: int = 1500,
+    seed: int = 0,
+    action: str = "walk",
+    seconds: float | None = None,
 ) -> DemoData:
-    """Write a ``creatures``-strong zoo under ``out_dir/zoo`` and the rest mesh of the next zoo
-    creature (which no training sequence shows) as ``out_dir/held_out/<Name>.glb``.
+    """Write a ``creatures``-strong zoo under ``out_dir/zoo`` (clips continued to about ``seconds``
+    with travel, turns and speed changes) and the rest mesh of the next zoo creature (which no
+    training sequence shows) as ``out_dir/held_out/<Name>.glb``.
 
     The prompt follows the training prompts' template for the held-out creature and ``action``.
     Files that already hold the same bytes are kept, so a re-run writes nothing.
     """
     out = Path(out_dir)
-    write_zoo(out / "zoo", seed=seed, count=creatures, vertices=vertices)
+    write_zoo(out / "zoo", seed=seed, count=creatures, vertices=vertices, seconds=seconds)
     held_out = make_zoo(seed=seed, count=creatures + 1, vertices=vertices)[-1]
     mesh = out / "held_out" / f"{held_out.name}.glb"
     data = build_skinned_glb(held_out.rig, held_out.faces, None, name=held_out.name)

@@ -131,21 +131,26 @@ class MotionCodec:
         mask: torch.Tensor,
         anchor: torch.Tensor,
         previous: torch.Tensor | None = None,
+        zero_out: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Standardised tokens (B, T, K) -> raw poses (B, T, J, 6) (gradients flow to ``tokens``).
 
         code (B, J, E); mask (B, J) valid joints; anchor (B, J, 6) raw; ``previous`` (B, T, J, 6): each
-        frame's previous pose for teacher-forced changes (default: integrate from the anchor).
+        frame's previous pose for teacher-forced changes (default: integrate from the anchor);
+        ``zero_out`` (B, J, 6): :meth:`zero_change_output` when the caller has it already.
         """
         raw = tokens * self.token_std + self.token_mean
         D = self.ae.config.total_dim
         out = self.ae.decode(raw[..., :D], code.unsqueeze(1), mask.unsqueeze(1))
         if not self.anchored:
             return self.frames_out(out)
-        zero = torch.zeros_like(anchor)
-        anchor_out = self.ae.decode(self.ae.encode(zero, code, mask), code, mask)  # (B, J, 6)
-        change = self.frames_out(out, anchor_out)
+        change = self.frames_out(out, self.zero_change_output(code, mask) if zero_out is None else zero_out)
         return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous)
+
+    def zero_change_output(self, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The decoder's output (B, J, 6) for a zero change, given codes (B, J, E) and mask (B, J)."""
+        zero = torch.zeros(code.shape[:-1] + (6,), dtype=code.dtype, device=code.device)
+        return self.ae.decode(self.ae.encode(zero, code, mask), code, mask)
 
     def normalised(self, poses: torch.Tensor) -> torch.Tensor:
         """Raw poses -> the per-channel normalised units every pose error is reported in."""

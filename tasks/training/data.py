@@ -28,6 +28,7 @@ from ...data_schemas.errors import InputError
 from ...data_schemas.hashing import digest
 from ...data_schemas.shards import SHARD_SCHEMA_VERSION, row_arrays, rows_to_table
 from ...data_schemas.shards import shard_files as current_shard_files
+from ...models.rotations import unwrap_axis_angle
 from ...models.skeleton_ae import MAX_JOINTS, joint_depths
 
 SPLITS = ("train", "val", "unseen", "all")
@@ -245,11 +246,13 @@ def _decode(path: Path) -> list[SeqRecord]:
         for name in ("poses", "global_positions"):
             if not np.isfinite(arrays[name]).all():
                 raise InputError(path, f"row {row['id']!r}: non-finite values in {name}")
+        poses = arrays["poses"].copy()
+        poses[..., :3] = unwrap_axis_angle(poses[..., :3])  # the same rotations, continuous in time
         out.append(
             SeqRecord(
                 id=row["id"],
                 prompt=row["prompt"] or "",
-                poses=arrays["poses"],
+                poses=poses,
                 positions=arrays["global_positions"],
                 parents=arrays["parents"].astype(np.int64),
                 category=row["category"] or "",

@@ -45,7 +45,7 @@ class TransformerTrainConfig:
     steps: int = 1000
     batch_size: int = 16
     crop: int = 48  # training window (frames); generation slides beyond block_size
-    recon_frames: int = 256  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
+    recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
@@ -242,12 +242,15 @@ class _TransformerTrainer:
             pick = torch.randperm(b_idx.numel(), generator=gen)[: c.recon_frames].to(dev)
             b_idx, t_idx = b_idx[pick], t_idx[pick]
             previous = batch.poses[b_idx, (t_idx - 1).clamp(min=0)]  # (N, J, 6) the true previous frames
+            with torch.no_grad():
+                zero_out = codec.zero_change_output(code, batch.joint_mask)  # (B, J, 6), once per sequence
             pred = codec.decode(
                 z_hat[b_idx, t_idx][:, None].float(),
                 code[b_idx],
                 batch.joint_mask[b_idx],
                 anchor[b_idx],
                 previous[:, None],
+                zero_out[b_idx],
             )[:, 0]
             truth = batch.poses[b_idx, t_idx]
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])

@@ -42,7 +42,9 @@ def demo(tmp_path_factory):
     from skelgen4d.flows.demo import DemoParams, demo_flow
 
     out = tmp_path_factory.mktemp("demo")
-    params = DemoParams(out=str(out), creatures=4, vertices=400, steps=TINY_STEPS, frames=FRAMES, samples=2)
+    params = DemoParams(
+        out=str(out), creatures=6, vertices=400, seconds=2.0, steps=TINY_STEPS, frames=FRAMES, samples=2
+    )
     with prefect_test_harness(server_startup_timeout=120):
         state = demo_flow(params, return_state=True)
         first = state.result()
