@@ -178,3 +178,21 @@ def test_write_zoo_layout_and_idempotence(tmp_path: Path) -> None:
     victim.write_text("garbage")
     fixed = write_zoo(out, seed=0, count=5, vertices=600)
     assert fixed.written == [manifest.creatures[0].actions[0].bvh]
+
+
+def test_lengthened_clips_travel_on_turn_and_vary_in_length() -> None:
+    import math
+
+    from skelgen4d.tasks.zoo import make_creature, travelling_clip
+
+    dog = make_creature("quadruped", seed=3, vertices=300)
+    walk = dog.motions["walk"]
+    long = travelling_clip(walk, 3 * walk.frames)
+    root = long.world_transforms()[:, 0, :3, 3]
+    stride = root[walk.frames, 2] - root[0, 2]
+    assert stride > 0 and abs((root[2 * walk.frames, 2] - root[walk.frames, 2]) - stride) < 1e-6  # walks on
+    np.testing.assert_allclose(long.local_rotations[: walk.frames], walk.local_rotations)  # loop 1 is the clip
+    turned = travelling_clip(walk, 3 * walk.frames, turn=math.pi / 2).world_transforms()[:, 0, :3, 3]
+    assert abs(turned[-1, 0]) > 0.3 * abs(turned[-1, 2] - turned[0, 2])  # the path curves sideways
+    lengths = {m.frames for m in make_creature("quadruped", seed=3, vertices=300, seconds=3.0).motions.values()}
+    assert len(lengths) > 1 and min(lengths) >= 30  # variable clip lengths around 3 s
