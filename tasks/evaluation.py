@@ -771,19 +771,10 @@ class ShardCharacter:
     first_poses: list[np.ndarray]
 
 
-def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, ShardCharacter]:
-    """Successful rows of pseudo-skeleton shards, one character per ``category``.
-
-    Reads the files named by ``_index.json`` (else every ``*.parquet``, sorted); a data root with a
-    ``shards/`` folder or a single file also works. Rows are taken in sorted ``id`` order within a
-    category. Our rigs are per sequence, so one category may hold several skeletons: the most
-    common ``parents`` array (ties: the first in id order) is the category's skeleton and rows on
-    other skeletons are left out, with a warning.
-
-    Returns
-    -------
-    category -> :class:`ShardCharacter`, categories in sorted order.
-    """
+def successful_rows(
+    shards_dir: str | os.PathLike[str],
+) -> list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]]:
+    """Every successful shard row as (category, id, prompt, positions (T, J, 3), first pose (J, 6), parents)."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -805,6 +796,23 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
                     tuple(int(p) for p in rec["parents"]),
                 )
             )
+    return rows
+
+
+def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, ShardCharacter]:
+    """Successful rows of pseudo-skeleton shards, one character per ``category``.
+
+    Reads the files named by ``_index.json`` (else every ``*.parquet``, sorted); a data root with a
+    ``shards/`` folder or a single file also works. Rows are taken in sorted ``id`` order within a
+    category. Our rigs are per sequence, so one category may hold several skeletons: the most
+    common ``parents`` array (ties: the first in id order) is the category's skeleton and rows on
+    other skeletons are left out, with a warning.
+
+    Returns
+    -------
+    category -> :class:`ShardCharacter`, categories in sorted order.
+    """
+    rows = successful_rows(shards_dir)
     rows.sort(key=lambda r: (r[0], r[1]))
     characters: dict[str, ShardCharacter] = {}
     for category in sorted({r[0] for r in rows}):
@@ -871,4 +879,5 @@ __all__ = [
     "perwindow_nn",
     "prepare_character",
     "root_invariant_positions",
+    "successful_rows",
 ]

@@ -23,7 +23,7 @@ from pydantic import BaseModel
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .animate import find_generator
-from .evaluation import METRICS, ShardCharacter, anytop_metrics, bone_lengths, characters_from_shards
+from .evaluation import METRICS, ShardCharacter, anytop_metrics, bone_lengths, characters_from_shards, successful_rows
 from .training import (
     STAGE_CHECKPOINTS,
     MotionGenerator,
@@ -115,54 +115,58 @@ def generate_for_characters(
 
 
 def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
-    """The motion-feature vector that text control classifies by.
+    """The motion-feature vector that text control classifies by, comparable across skeletons.
 
-    positions (T, J, 3) global joint positions -> (2 + 2 J,) in units of the skeleton's mean bone
-    length (frame 1): the root's mean horizontal speed per frame, the std of its height, and for
-    every joint the std over time of its root-relative position (how far it swings) and its mean
-    root-relative speed per frame (how fast). Distances between these vectors are Euclidean.
+    positions (T, J, 3) global joint positions -> (10,) in units of the skeleton's mean bone length
+    (frame 1): the root's mean horizontal speed per frame and the std of its height, then the
+    quartiles and maximum over joints of each joint's swing (std over time of its root-relative
+    position) and of its pace (mean root-relative speed per frame). Distances are Euclidean.
     """
     x = np.asarray(positions, dtype=np.float64)
+    parents = np.asarray(parents)
     scale = max(float(np.mean(bone_lengths(x[0], parents))) if len(parents) > 1 else 1.0, 1e-6)
     root = x[:, 0]
     rel = x - root[:, None]
-    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1).mean() if len(x) > 1 else 0.0
+    moving = len(x) > 1
+    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1).mean() if moving else 0.0
     swing = np.sqrt(((rel - rel.mean(0)) ** 2).sum(-1).mean(0))  # (J,)
-    pace = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(0) if len(x) > 1 else np.zeros(x.shape[1])
-    return np.concatenate([[speed, root[:, 1].std()], swing, pace]) / scale
+    pace = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(0) if moving else np.zeros(x.shape[1])
+    q = (25, 50, 75, 100)
+    return np.concatenate([[speed, root[:, 1].std()], np.percentile(swing, q), np.percentile(pace, q)]) / scale
 
 
-def text_control(
-    generator: MotionGenerator, characters: dict[str, ShardCharacter], config: EvaluationConfig
-) -> dict[str, dict]:
+def text_control(generator: MotionGenerator, rows: list, config: EvaluationConfig) -> dict[str, dict]:
     """For each character and each of its actions (distinct prompts), generate motions from one common
-    first pose (the character's first sequence's ``P_1``, so only the prompt differs) and classify each
-    by the nearest ground-truth sequence of that character (:func:`motion_features`, Euclidean).
+    first pose and skeleton (the character's first sequence's, so only the prompt differs) and
+    classify each by the nearest ground-truth sequence of that character, on whatever skeleton that
+    sequence was fitted with (:func:`motion_features`, Euclidean).
 
-    Returns character -> {actions, correct, total, accuracy, chance}; characters with one action are
-    skipped (nothing to tell apart).
+    rows : :func:`~skelgen4d.tasks.evaluation.successful_rows`. Returns character -> {actions,
+    correct, total, accuracy, chance}; characters with one action are skipped (nothing to tell apart).
     """
     out: dict[str, dict] = {}
-    for name, ch in characters.items():
-        actions = sorted(set(ch.prompts))
+    for name in sorted({r[0] for r in rows}):
+        mine = sorted((r for r in rows if r[0] == name), key=lambda r: r[1])
+        actions = sorted({r[2] for r in mine})
         if len(actions) < 2:
             continue
-        feats = np.stack([motion_features(p, ch.parents) for p in ch.positions])
+        feats = np.stack([motion_features(r[3], np.asarray(r[5])) for r in mine])
+        parents, first = np.asarray(mine[0][5]), mine[0][4]
         correct = total = 0
         for k, prompt in enumerate(actions):
             poses = generator.generate(
-                ch.first_poses[0],
-                ch.parents,
+                first,
+                parents,
                 prompt,
                 config.control_frames,
                 temperature=config.temperature,
                 seed=config.seed + 1000 + k,
                 samples=config.control_samples,
             )
-            positions = positions_from_poses(torch.as_tensor(poses), ch.parents).numpy()
+            positions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
             for motion in positions:
-                nearest = int(np.argmin(np.linalg.norm(feats - motion_features(motion, ch.parents), axis=1)))
-                correct += int(ch.prompts[nearest] == prompt)
+                nearest = int(np.argmin(np.linalg.norm(feats - motion_features(motion, parents), axis=1)))
+                correct += int(mine[nearest][2] == prompt)
                 total += 1
         out[name] = {
             "actions": len(actions),
@@ -263,7 +267,7 @@ def evaluation_report(
         else:
             anytop[split] = {m: metrics[m] for m in METRICS} | {f"{m}_std": metrics[f"{m}_std"] for m in METRICS}
     report["anytop"] = anytop
-    control = text_control(generator, characters, config)
+    control = text_control(generator, successful_rows(data_root), config)
     chance = [v["chance"] for v in control.values()]
     report["text_control"] = {
         "action_accuracy": _pooled_accuracy(control, set(characters) - unseen),
@@ -271,8 +275,8 @@ def evaluation_report(
         "chance": float(np.mean(chance)) if chance else None,
         "unseen_creatures": sorted(unseen),
         "per_character": control,
-        "feature": "root speed and height std, per-joint root-relative swing and speed, in mean bone lengths; "
-        "nearest ground-truth sequence of the same character (Euclidean)",
+        "feature": "root speed and height std, quartiles and maximum of the joints' root-relative swing and "
+        "speed, in mean bone lengths; nearest ground-truth sequence of the same character (Euclidean)",
     }
     report["seconds"] = time.perf_counter() - start
     return report
