@@ -110,8 +110,8 @@ def ref_nn_dp(gc: np.ndarray, tmin: int) -> float:
     G[0] = 0
     for i in range(tmin, L + 1):
         for k in range(nt):
-            for l in range(i - tmin + 1):
-                v = G[l] + gc[l, i, k]
+            for start in range(i - tmin + 1):
+                v = G[start] + gc[start, i, k]
                 if v < G[i]:
                     G[i] = v
     return G[L] / L
