@@ -10,6 +10,10 @@ Layout::
     shards/part-*.parquet + shards/_index.json      the pseudo-skeleton shards
     manifest.parquet                                one row per sequence and stage
     reports/report.json, reports/report.md          success-rate report
+
+Every path that the root records about itself (completion records, sidecars, the shard index, the
+manifest) is relative to the root, so a copied, moved or differently addressed root (relative or
+absolute, from another working directory) is served from its own files, never another root's.
 """
 
 from __future__ import annotations
@@ -23,11 +27,47 @@ from pathlib import Path
 from .errors import InputError
 
 LOCK_NAME = ".lock"
+# The folders that hold stage outputs: every recorded output is ``<folder>/<file>`` under the root.
+OUTPUT_DIRS = ("sequences", "rigs", "fits", "shards")
 
 
 def record_path(data_root: str | os.PathLike[str], seq_id: str) -> Path:
     """``<data_root>/records/<seq_id>.json``, a sequence's completion record."""
     return Path(data_root) / "records" / f"{seq_id}.json"
+
+
+def root_relative(data_root: str | os.PathLike[str], path: str | os.PathLike[str]) -> str:
+    """``path`` (a file under ``data_root``) as the root records it: relative to the root, POSIX.
+
+    Raises
+    ------
+    ValueError when ``path`` is not under ``data_root`` (nothing outside the root is recorded).
+    """
+    root, target = Path(data_root), Path(path)
+    try:
+        return target.relative_to(root).as_posix()
+    except ValueError:
+        return target.resolve().relative_to(root.resolve()).as_posix()
+
+
+def in_root(data_root: str | os.PathLike[str], recorded: str) -> Path:
+    """A root-relative recorded path resolved against the root as this run addresses it."""
+    return Path(data_root) / recorded
+
+
+def legacy_root_relative(recorded: str) -> str:
+    """A path that the previous record layout stored with the root as typed (``r7/rigs/x.npz``,
+    ``/abs/root/fits/x.parquet``), relative to its root: the layout puts every output at
+    ``<folder>/<file>``, so its last two parts are the root-relative path.
+
+    Raises
+    ------
+    ValueError when the path is not an output of the layout (the record is then rebuilt).
+    """
+    parts = Path(recorded).parts
+    if len(parts) < 2 or parts[-2] not in OUTPUT_DIRS:
+        raise ValueError(f"{recorded} is not a data-root output path")
+    return f"{parts[-2]}/{parts[-1]}"
 
 
 @contextlib.contextmanager

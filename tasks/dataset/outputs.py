@@ -16,14 +16,26 @@ from ...data_schemas.hashing import digest
 from ...data_schemas.ingest import SkippedEntry
 from ...data_schemas.shards import SHARD_SCHEMA_VERSION, read_shard, rows_to_table
 from ..ingest.pipeline import output_sha256, verify_outputs
-from .records import STAGES, SequenceOutcome, StageRecord, load_outcomes
+from .records import STAGES, SequenceOutcome, StageRecord, load_outcomes, write_outcome
 from .stages import StageConfig
 
 
-def _row_output(outcome: SequenceOutcome) -> dict[str, str]:
-    """``fit_row path -> sha256`` as recorded (fit stage, or the skeleton row)."""
+def _row_problem(outcome: SequenceOutcome) -> str:
+    """Why the recorded row file of ``outcome`` cannot go into a shard (``""``: it verifies)."""
     output = outcome.outputs.get("fit") or outcome.outputs.get("row")
-    return dict(output.files) if output and outcome.fit_row in output.files else {}
+    if output is None or outcome.fit_row not in output.files:
+        return "its row file is not among the recorded fit outputs"
+    return verify_outputs({outcome.fit_row: output.files[outcome.fit_row]})
+
+
+def _unverified_row(data_root: str | os.PathLike[str], outcome: SequenceOutcome, problem: str) -> None:
+    """Mark ``outcome`` (in place, and in its record) failed because its row file does not verify:
+    it is reported with the reason, never dropped in silence, and the next run rebuilds it."""
+    reason = f"{outcome.fit_row}: shard row not verified ({problem}); run again to rebuild it"
+    outcome.status, outcome.failed_stage, outcome.reason, outcome.success = "failed", "fit", reason, False
+    if "fit" in outcome.stages:
+        outcome.stages["fit"] = outcome.stages["fit"].model_copy(update={"status": "failed", "reason": reason})
+    write_outcome(data_root, outcome)
 
 
 def _verdict_of(outcome: SequenceOutcome) -> dict:
@@ -40,9 +52,10 @@ def write_shards(
 ) -> list[str]:
     """Gather the rows of ``outcomes`` (sorted by id) into zstd shards of about ``target_bytes``.
 
-    Every row comes from its recorded fit (or skeleton) file, verified against the recorded hash
-    (a file that does not verify is left out: its sequence was not processed in this run), with
-    the run's verdict. New shard files get run-unique names; ``shards/_index.json`` (written last,
+    Every row comes from its recorded fit (or skeleton) file, verified against the recorded hash,
+    with the run's verdict; a sequence whose row file does not verify is marked failed with the
+    reason (in ``outcomes`` and its record, so the report and manifest say so) and the next run
+    rebuilds it. New shard files get run-unique names; ``shards/_index.json`` (written last,
     atomically) names the current set with each file's hash, and files outside it are removed, so a
     kill at any point leaves either the old or the new complete set listed. When the rows and
     verdicts are the ones the current set was made from and its files verify, it is kept as it is.
@@ -56,9 +69,12 @@ def write_shards(
     shard_dir.mkdir(parents=True, exist_ok=True)
     chosen = []
     for outcome in sorted(outcomes, key=lambda o: o.id):
-        files = _row_output(outcome)
-        if files and not verify_outputs(files):
-            chosen.append((outcome, files[outcome.fit_row]))
+        if not outcome.fit_row:
+            continue  # failed before its fit, or static: no row (the manifest and report say why)
+        if problem := _row_problem(outcome):
+            _unverified_row(root, outcome, problem)
+            continue
+        chosen.append((outcome, (outcome.outputs.get("fit") or outcome.outputs["row"]).files[outcome.fit_row]))
     inputs = digest(
         [(o.id, sha, _verdict_of(o)) for o, sha in chosen] + [target_bytes, SHARD_SCHEMA_VERSION], length=None
     )

@@ -27,7 +27,7 @@ from ...data_schemas.sequence import MeshSequence, SequenceMeta, load_sequence, 
 from ...data_schemas.shards import read_shard, rows_to_table
 from ..ingest.pipeline import ingest_item, output_sha256, sequence_id, verify_outputs
 from ..ingest.sources import Discovery, SourceItem, discover_source
-from .records import SequenceOutcome, StageOutput, StageRecord, read_outcome, write_outcome
+from .records import SequenceOutcome, StageOutput, StageRecord, read_outcome, read_record, write_outcome
 from .stages import StageConfig, fit_stage, fitted_row, judge_fit, max_displacement, rig_stage, skeleton_row
 
 
@@ -82,9 +82,14 @@ def remove_stale_temporaries(data_root: str | os.PathLike[str]) -> int:
     return count
 
 
-def _served(previous: SequenceOutcome | None, stage: str, key: str) -> tuple[StageOutput | None, str]:
+def _served(
+    previous: SequenceOutcome | None, stage: str, key: str, damaged: str = ""
+) -> tuple[StageOutput | None, str]:
     """The recorded output of ``stage`` when its key is ``key`` and every file verifies; else None and
-    why a recorded output with that key could not be served ("" when there was none)."""
+    why a recorded output with that key could not be served ("" when there was none). ``damaged``:
+    why the completion record could not be read (every stage it would have served is rebuilt)."""
+    if previous is None and damaged:
+        return None, damaged
     output = previous.outputs.get(stage) if previous else None
     if output is None or output.key != key:
         return None, ""
@@ -133,12 +138,13 @@ def _skeleton(
     config: StageConfig,
     outcome: SequenceOutcome,
     previous: SequenceOutcome | None,
+    damaged: str = "",
 ) -> SequenceOutcome:
     """A BVH without a mesh: its ground-truth motion becomes a ``skeleton`` row (no rig, no fit)."""
     for stage in ("rig", "fit"):
         outcome.stages[stage] = StageRecord(status="skipped", reason="skeleton-only motion (no mesh to rig or fit)")
     key = digest({"inputs": sorted(outcome.outputs["ingest"].files.values()), "config": config, "kind": "skeleton"})
-    served, rebuilt = _served(previous, "row", key)
+    served, rebuilt = _served(previous, "row", key, damaged)
     path = root / "fits" / f"{outcome.id}.{key}.parquet"
     if served is None:
         _, meta = load_sequence_meta(record)
@@ -190,13 +196,13 @@ def process_item(
     """
     root = Path(data_root)
     seq_id = sequence_id(item)
-    previous = read_outcome(root, seq_id)
+    previous, damaged = read_record(root, seq_id)
     outcome = _new_outcome(item, seq_id, config, run_id, attempt)
     stage = "ingest"
     try:
         record = _ingest(item, root, config, outcome)
         if record.kind != "mesh":
-            outcome = _skeleton(record, root, config, outcome, previous)
+            outcome = _skeleton(record, root, config, outcome, previous, damaged)
             write_outcome(root, outcome)
             return outcome
         stage = "rig"
@@ -214,7 +220,7 @@ def process_item(
         ingest_files = outcome.outputs["ingest"].files
         rig_key = config.rig_key(ingest_files)
         rig_path = root / "rigs" / f"{seq_id}.{rig_key}.npz"
-        served, rebuilt = _served(previous, "rig", rig_key)
+        served, rebuilt = _served(previous, "rig", rig_key, damaged)
         rig_cached = served is not None
         if rig_cached:
             rig = Rig.load(rig_path)
@@ -242,7 +248,7 @@ def process_item(
         start = time.perf_counter()
         fit_key = config.fit_key({**ingest_files, **served.files})
         fit_path = root / "fits" / f"{seq_id}.{fit_key}.parquet"
-        fit_served, rebuilt = _served(previous, "fit", fit_key)
+        fit_served, rebuilt = _served(previous, "fit", fit_key, damaged)
         fit_cached = fit_served is not None
         if fit_cached:
             row = read_shard(fit_path)[0]

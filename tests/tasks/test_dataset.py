@@ -228,9 +228,81 @@ def test_damaged_records_and_sequences_never_stop_a_rerun(fitted_root):
     records[0].write_text(records[0].read_text()[:40])  # truncated completion record
     npz = sorted(p for p in (root / "sequences").glob("*.npz") if p.name.count(".") == 1)[1]
     npz.write_bytes(npz.read_bytes()[:200])  # truncated canonical sequence
-    report = _check_rerun(folder, root, rows, rebuilt_outputs=1)  # the sequence; the record is just rewritten
+    # The sequence, and the rig and fit that the unreadable record can no longer vouch for.
+    report = _check_rerun(folder, root, rows, rebuilt_outputs=3)
+    damaged = report["rebuilt"]["details"][records[0].stem]
+    assert damaged == dict.fromkeys(["rig", "fit"], f"records/{records[0].name} is damaged (not a readable record)")
     assert report["overall"]["succeeded"] == 3
     assert all(dataset.read_outcome(root, r["id"]) is not None for r in rows)
+
+
+def _assert_served_whole(folder, root: Path, rows_before: list[dict]) -> None:
+    """A re-run on ``root`` serves every stage from its cache and keeps every shard row."""
+    (shard_before,) = dataset.current_shards(root)
+    report = _check_rerun(folder, root, rows_before, rebuilt_outputs=0)
+    assert report["overall"]["succeeded"] == 3
+    assert dataset.current_shards(root) == [shard_before]  # the same set, kept as it was
+    outcomes = dataset.load_outcomes(root).values()
+    assert all(rec.cached for o in outcomes for rec in o.stages.values()), [o.stages for o in outcomes]
+    fits = [r for r in pq.read_table(root / "manifest.parquet").to_pylist() if r["stage"] == "fit"]
+    assert {r["shard"] for r in fits} == {shard_before.name}
+    for record in (root / "records").glob("*.json"):  # every recorded path is relative to the root
+        data = json.loads(record.read_text())
+        paths = [data[name] for name in ("fit_row", "rig_path", "sequence_path")]
+        paths += [path for stage in data["outputs"].values() for path in stage["files"]]
+        assert all(path.split("/")[0] in ("sequences", "rigs", "fits") for path in paths), paths
+
+
+def test_a_copied_data_root_is_served_from_its_cache_with_every_shard(fitted_root, tmp_path):
+    folder, root, rows = fitted_root
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    _assert_served_whole(folder, copy, rows)
+    _assert_served_whole(folder, root, rows)  # the original is untouched by the copy's run
+
+
+def test_a_moved_data_root_is_served_from_its_cache_with_every_shard(fitted_root, tmp_path):
+    folder, root, rows = fitted_root
+    moved = tmp_path / "elsewhere" / "moved"
+    moved.parent.mkdir()
+    shutil.move(root, moved)
+    _assert_served_whole(folder, moved, rows)
+
+
+def test_a_relative_data_root_from_another_cwd_is_served_from_its_cache(fitted_root, monkeypatch):
+    folder, root, rows = fitted_root
+    monkeypatch.chdir(root.parent)
+    _assert_served_whole(folder, Path(root.name), rows)
+    monkeypatch.chdir(folder)
+    _assert_served_whole(folder, Path("..") / root.name, rows)
+
+
+def test_records_of_the_previous_layout_are_still_served(fitted_root):
+    folder, root, rows = fitted_root
+    for record in (root / "records").glob("*.json"):  # the old layout: paths with the root as typed
+        data = json.loads(record.read_text())
+        del data["record_version"]
+        for stage in data["outputs"].values():
+            stage["files"] = {str(root / path): sha for path, sha in stage["files"].items()}
+        for name in ("fit_row", "rig_path", "sequence_path"):
+            data[name] = str(root / data[name])
+        record.write_text(json.dumps(data))
+    _assert_served_whole(folder, root, rows)
+
+
+def test_a_row_that_does_not_verify_is_a_failure_with_a_reason_never_a_silent_drop(fitted_root):
+    folder, root, rows = fitted_root
+    outcomes = list(dataset.load_outcomes(root).values())
+    damaged = outcomes[0]
+    Path(damaged.fit_row).write_bytes(Path(damaged.fit_row).read_bytes()[:-20])
+    dataset.write_shards(root, outcomes, "later")
+    kept = [r["id"] for shard in dataset.current_shards(root) for r in read_shard(shard)]
+    assert sorted(kept) == sorted(o.id for o in outcomes[1:])
+    report = dataset.build_report(outcomes, _config(), 1.0, "later")
+    assert report["overall"]["failed"] == 1
+    record = dataset.read_outcome(root, damaged.id)
+    assert record.status == "failed" and "shard row not verified" in record.reason
+    _check_rerun(folder, root, rows, rebuilt_outputs=1)  # the next run rebuilds it, and says so
 
 
 def test_changed_frames_and_threshold_reach_the_shards(fitted_root):
