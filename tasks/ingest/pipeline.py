@@ -238,19 +238,23 @@ def sequence_id(item: SourceItem) -> str:
 
 @functools.lru_cache(maxsize=1 << 12)
 def _references(path: str, size: int, mtime_ns: int) -> tuple[Path, ...]:
-    """:func:`~.resources.referenced_files` of one file version (each window asks again)."""
+    """:func:`~.resources.referenced_files` of one file version (each window asks again).
+
+    A reference the confinement rules refuse (leading outside the model's folder, not a regular file)
+    raises that InputError: the item is a named failure, never a key without its buffers."""
     from .resources import referenced_files
 
-    try:
-        return tuple(referenced_files(path))
-    except InputError:
-        return ()  # a reference the reader refuses: reading the model fails on it anyway
+    return tuple(referenced_files(path))
 
 
 def source_hash(item: SourceItem) -> str:
     """The content hash of an item: its source file (or folder), every file it references (a glTF's
     external buffers and images, an FBX's vertex caches, a PC2's rest mesh: READERS'
-    ``referenced_files``), and its Truebones mesh (with that mesh's references)."""
+    ``referenced_files``), and its Truebones mesh (with that mesh's references).
+
+    Raises
+    ------
+    InputError when a reference breaks the confinement rules of :mod:`.resources`."""
     parts = []
     for path in [Path(item.source)] + ([Path(item.mesh)] if item.mesh else []):
         parts.append(file_sha256(path))

@@ -81,9 +81,35 @@ def _is_frame_folder(path: Path) -> bool:
     return frames >= 2 and not any(p.suffix.lower() in MESH_EXTENSIONS for p in files)
 
 
+def has_skin(mesh: Path) -> bool:
+    """Whether a GLB/glTF/FBX carries a skin (a glTF node with a mesh and a skin, an FBX skin deformer):
+    only a skinned mesh can be driven by a BVH. Read from the JSON or node tree, no vertices decoded;
+    an unreadable file has none (its reader names the problem when it is ingested)."""
+    try:
+        if mesh.suffix.lower() == ".fbx":
+            from .fbx_nodes import parse_fbx_nodes
+            from .fbx_scene import FbxScene
+
+            return bool(FbxScene(parse_fbx_nodes(mesh)[1], str(mesh)).of_kind("Deformer", "Skin"))
+        from .gltf import load_gltf_document
+
+        nodes = load_gltf_document(mesh).items("nodes")
+        return any(isinstance(n, dict) and "mesh" in n and "skin" in n for n in nodes)
+    except InputError:
+        return False
+
+
+def _creature_mesh(folder: Path) -> Path | None:
+    """A Truebones creature's mesh: the one named like its folder, else the first (sorted) with a skin."""
+    meshes = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS)
+    named = [m for m in meshes if m.stem.lower() == folder.name.lower()]
+    return named[0] if named else next((m for m in meshes if has_skin(m)), None)
+
+
 def _looks_like_truebones(path: Path) -> bool:
-    """``<Creature>/<action>.bvh`` folders, at least one with its rigged mesh, and no loose animation
-    files at the top; or one creature folder: BVHs and a single mesh named like the folder."""
+    """``<Creature>/<action>.bvh`` folders, at least one with a skinned creature mesh, and no loose
+    animation files at the top; or one creature folder: BVHs and a single skinned mesh named like the
+    folder. A creature mesh without a skin cannot be driven by the BVHs: such a folder is generic."""
     files = [p for p in path.iterdir() if p.is_file()]
     if any(p.suffix.lower() in MESH_EXTENSIONS for p in files):
         meshes = [p for p in files if p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS]
@@ -93,9 +119,10 @@ def _looks_like_truebones(path: Path) -> bool:
             and meshes == others
             and meshes[0].stem.lower() == path.name.lower()
             and any(p.suffix.lower() == ".bvh" for p in files)
+            and has_skin(meshes[0])
         )
     creatures = [d for d in path.iterdir() if d.is_dir() and any(d.glob("*.bvh"))]
-    return any(any(p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS for p in d.iterdir()) for d in creatures)
+    return any((mesh := _creature_mesh(d)) is not None and has_skin(mesh) for d in creatures)
 
 
 def detect_kind(path: Path) -> str:
@@ -174,10 +201,10 @@ def discover_source(
         else:
             return _discover_tree(path, clip, fps, frames, windows)
     if kind == "truebones":
-        items = discover_truebones(path)
-    elif kind == "zoo":
-        items = discover_zoo(path)
-    elif kind == "diffusion4d":
+        return discover_truebones(path, clip, fps, frames, windows)
+    if kind == "zoo":
+        return discover_zoo(path, clip, fps, frames, windows)
+    if kind == "diffusion4d":
         items = discover_diffusion4d(path, objaverse_cache, captions, download)
     elif kind in ("gltf", "fbx", "bvh", "meshseq", "mesh"):
         return _discover_file(path, kind, clip, fps, frames, windows)
@@ -201,25 +228,36 @@ def _discover_tree(root: Path, clip: str | int | None, fps: float, frames: int |
             ]
             subdirs.clear()
             continue
-        frame_files = [f for f in files if Path(f).suffix.lower() in FRAME_EXTENSIONS]
-        for name in sorted(files):
-            entry = here / name
-            suffix = entry.suffix.lower()
-            if suffix in MESH_EXTENSIONS:
-                part = _discover_file(entry, MESH_EXTENSIONS[suffix], clip, fps, frames, windows)
-                found.items += part.items
-                found.skipped += part.skipped
-            elif suffix in FRAME_EXTENSIONS:
-                reason = (
-                    "a single OBJ/PLY is a static mesh, not a sequence (a folder of frames is one)"
-                    if len(frame_files) == 1
-                    else f"OBJ/PLY frames next to animation files: put them in a folder of their own ({here})"
-                )
-                found.skipped.append(SkippedEntry(path=str(entry), reason=reason))
-            else:
-                found.skipped.append(
-                    SkippedEntry(path=str(entry), reason=f"not an animation format ({suffix or 'no extension'})")
-                )
+        part = _discover_files(here, files, clip, fps, frames, windows)
+        found.items += part.items
+        found.skipped += part.skipped
+    return found
+
+
+def _discover_files(
+    here: Path, names: list[str], clip: str | int | None, fps: float, frames: int | None, windows: str
+) -> Discovery:
+    """The files ``names`` of the folder ``here`` as generic items (sorted); the rest skipped with reasons."""
+    found = Discovery(items=[])
+    frame_files = [f for f in names if Path(f).suffix.lower() in FRAME_EXTENSIONS]
+    for name in sorted(names):
+        entry = here / name
+        suffix = entry.suffix.lower()
+        if suffix in MESH_EXTENSIONS:
+            part = _discover_file(entry, MESH_EXTENSIONS[suffix], clip, fps, frames, windows)
+            found.items += part.items
+            found.skipped += part.skipped
+        elif suffix in FRAME_EXTENSIONS:
+            reason = (
+                "a single OBJ/PLY is a static mesh, not a sequence (a folder of frames is one)"
+                if len(frame_files) == 1
+                else f"OBJ/PLY frames next to animation files: put them in a folder of their own ({here})"
+            )
+            found.skipped.append(SkippedEntry(path=str(entry), reason=reason))
+        else:
+            found.skipped.append(
+                SkippedEntry(path=str(entry), reason=f"not an animation format ({suffix or 'no extension'})")
+            )
     return found
 
 
@@ -283,33 +321,71 @@ def _windows_of(item: SourceItem, fps: float, frames: int | None, windows: str) 
     return [item.model_copy(update={"window": k, "windows": count}) for k in range(count)]
 
 
-def discover_truebones(root: Path) -> list[SourceItem]:
-    """``<Creature>/<action>.bvh`` (+ the creature's rigged mesh); a lone creature folder works too."""
+def discover_truebones(
+    root: Path, clip: str | int | None = None, fps: float = 30.0, frames: int | None = None, windows: str = "first"
+) -> Discovery:
+    """``<Creature>/<action>.bvh`` (+ the creature's mesh, see :func:`_creature_mesh`); a lone creature
+    folder works too. Every other entry (another mesh, a loose file, a folder without BVHs) is taken as
+    a generic item when it is animated content, else listed in ``skipped`` with its reason."""
     creatures = sorted(d for d in root.iterdir() if d.is_dir() and any(d.glob("*.bvh")))
     if not creatures and any(root.glob("*.bvh")):
         creatures = [root]
-    items = []
+    found = Discovery(items=[])
     for folder in creatures:
         category = folder.name
-        meshes = sorted(p for p in folder.iterdir() if p.suffix.lower() in TRUEBONES_MESH_EXTENSIONS)
-        preferred = [m for m in meshes if m.stem.lower() == category.lower()] or meshes
-        for bvh in sorted(folder.glob("*.bvh")):
-            action = bvh.stem
-            items.append(
-                SourceItem(
-                    source=str(bvh),
-                    kind="truebones",
-                    dataset="truebones",
-                    category=category,
-                    action=action,
-                    prompt=truebones_prompt(category, action.replace("_", " ")),
-                    mesh=str(preferred[0]) if preferred else None,
-                )
+        mesh = _creature_mesh(folder)
+        actions = sorted(folder.glob("*.bvh"))
+        for bvh in actions:
+            item = SourceItem(
+                source=str(bvh),
+                kind="truebones",
+                dataset="truebones",
+                category=category,
+                action=bvh.stem,
+                prompt=truebones_prompt(category, bvh.stem.replace("_", " ")),
+                mesh=str(mesh) if mesh else None,
             )
-    return items
+            found.items += _windows_of(item, fps, frames, windows)
+        taken = set(actions) | {mesh}
+        part = _discover_others(folder, taken, set(creatures), clip, fps, frames, windows)
+        found.items += part.items
+        found.skipped += part.skipped
+    if creatures != [root]:
+        part = _discover_others(root, set(), set(creatures), clip, fps, frames, windows)
+        found.items += part.items
+        found.skipped += part.skipped
+    return found
 
 
-def discover_zoo(root: Path) -> list[SourceItem]:
+def _discover_others(
+    folder: Path,
+    taken: set[Path | None],
+    creatures: set[Path],
+    clip: str | int | None,
+    fps: float,
+    frames: int | None,
+    windows: str,
+) -> Discovery:
+    """The entries of ``folder`` that are neither ``taken`` nor creature folders, discovered as generic."""
+    found = Discovery(items=[])
+    loose = [p.name for p in folder.iterdir() if p.is_file() and p not in taken]
+    part = _discover_files(folder, loose, clip, fps, frames, windows)
+    found.items += part.items
+    found.skipped += part.skipped
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and p not in creatures):
+        part = (
+            _discover_file(sub, "meshseq", clip, fps, frames, windows)
+            if _is_frame_folder(sub)
+            else _discover_tree(sub, clip, fps, frames, windows)
+        )
+        found.items += part.items
+        found.skipped += part.skipped
+    return found
+
+
+def discover_zoo(
+    root: Path, clip: str | int | None = None, fps: float = 30.0, frames: int | None = None, windows: str = "first"
+) -> Discovery:
     """A procedural zoo folder: its animated GLBs (dataset ``zoo``, category and prompt from the
     zoo manifest, so each creature is one character) and its Truebones-style part."""
     from ..zoo import MANIFEST_NAME, ZooManifest
@@ -330,8 +406,13 @@ def discover_zoo(root: Path) -> list[SourceItem]:
         for creature in manifest.creatures
         for action in creature.actions
     ]
+    found = Discovery(items=[w for item in items for w in _windows_of(item, fps, frames, windows)])
     truebones = root / "truebones"
-    return items + (discover_truebones(truebones) if truebones.is_dir() else [])
+    if truebones.is_dir():
+        part = discover_truebones(truebones, clip, fps, frames, windows)
+        found.items += part.items
+        found.skipped += part.skipped
+    return found
 
 
 def read_uid_list(path: Path) -> list[str]:

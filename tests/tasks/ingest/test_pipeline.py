@@ -232,3 +232,56 @@ def test_zoo_gltf_folder_ingests(small_zoo, tmp_path):
     assert result.exit_code == 0
     payload = json.loads(result.stdout)
     assert len(payload["sequences"]) == sum(len(c.actions) for c in manifest.creatures) and not payload["failures"]
+
+
+def test_an_unskinned_creature_folder_ingests_every_file(shared_file, tmp_path):
+    """Parrot/{Parrot.glb, Flamingo.glb, walk.bvh}: morph-only meshes cannot be driven by the BVH, so
+    auto discovery is generic and every file becomes a sequence (none is dropped, none fails)."""
+    folder = tmp_path / "in" / "Parrot"
+    folder.mkdir(parents=True)
+    for name in ("Parrot", "Flamingo"):
+        shutil.copy(shared_file(f"real/{name}.glb"), folder / f"{name}.glb")
+    shutil.copy(shared_file("bvh/cmu/01_01.bvh"), folder / "walk.bvh")
+    report = ingest_sources([str(folder.parent)], tmp_path / "data", spec=SampleSpec(fps=10, frames=8))
+    assert sorted(s.id for s in report.sequences) == ["Flamingo", "Parrot", "walk"]
+    assert report.failures == [] and report.skipped == []
+
+
+def test_a_reference_outside_the_folder_is_a_named_failure_never_a_stale_key(tmp_path):
+    """A .gltf with an external .bin and an unused image ``../outside.png``: the reader never opens the
+    image, but the model breaks the confinement rule, so it fails with that rule's words; changing
+    its .bin never serves the old vertices."""
+    from .test_gltf import TRIANGLE, tiny_gltf
+
+    model = tmp_path / "model"
+    model.mkdir()
+    (tmp_path / "outside.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    (model / "inside.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    doc, blob = tiny_gltf(TRIANGLE, external="tri.bin")
+    (model / "tri.bin").write_bytes(blob)
+    path = model / "tri.gltf"
+    root, spec = tmp_path / "data", SampleSpec(fps=2, frames=3)
+
+    doc["images"] = [{"uri": "inside.png"}]
+    path.write_text(json.dumps(doc))
+    first = ingest_sources([str(path)], root, spec=spec)
+    assert [s.id for s in first.sequences] == ["tri"] and first.failures == []
+    before = load_sequence(first.sequences[0].path)[0].vertices
+
+    doc["images"] = [{"uri": "../outside.png"}]
+    path.write_text(json.dumps(doc))
+    positions = np.frombuffer(blob[: TRIANGLE.size * 4], np.float32) * 2
+    (model / "tri.bin").write_bytes(positions.tobytes() + blob[positions.nbytes :])
+    for _ in range(2):  # twice: a refused model is never cached either
+        report = ingest_sources([str(path)], root, spec=spec)
+        assert report.sequences == []
+        [failure] = report.failures
+        assert str(path) in failure.error
+        assert "images[0] uri '../outside.png' leads outside the model's folder" in failure.error
+
+    doc["images"] = [{"uri": "inside.png"}]
+    path.write_text(json.dumps(doc))
+    again = ingest_sources([str(path)], root, spec=spec)
+    assert [s.cached for s in again.sequences] == [False]
+    # doubled rest positions: each frame moves by the rest positions once more
+    np.testing.assert_allclose(load_sequence(again.sequences[0].path)[0].vertices, before + TRIANGLE, atol=1e-6)
