@@ -40,9 +40,13 @@ def discover_items(
 ) -> Discovery:
     """A run's work items (every clip; every window with ``config.windows == "all"``) and the
     entries not taken, with reasons. ``kind="generic"``: every readable file and frame folder,
-    recursively. Raises :class:`InputError` when the source itself cannot be expanded."""
+    recursively. Raises :class:`InputError` when the source itself cannot be expanded.
+
+    The source is resolved to an absolute path first: each item's ingest key holds its source path,
+    so the same files reached from another working directory (``../in`` vs ``in``) share their cache.
+    """
     return discover_source(
-        source, kind, None, objaverse_cache, captions, False, config.fps, config.frames, config.windows
+        Path(source).resolve(), kind, None, objaverse_cache, captions, False, config.fps, config.frames, config.windows
     )
 
 

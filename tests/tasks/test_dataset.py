@@ -273,8 +273,8 @@ def test_a_relative_data_root_from_another_cwd_is_served_from_its_cache(fitted_r
     folder, root, rows = fitted_root
     monkeypatch.chdir(root.parent)
     _assert_served_whole(folder, Path(root.name), rows)
-    monkeypatch.chdir(folder)
-    _assert_served_whole(folder, Path("..") / root.name, rows)
+    monkeypatch.chdir(folder)  # a relative source too: the ingest key holds the resolved path
+    _assert_served_whole(Path("."), Path("..") / root.name, rows)
 
 
 def test_records_of_the_previous_layout_are_still_served(fitted_root):
