@@ -532,6 +532,7 @@ def test_minilm_encoder_offline() -> None:
 # The Prefect flow
 
 
+@pytest.mark.slow  # a Prefect server (the test harness)
 def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path: Path) -> None:
     from prefect.testing.utilities import prefect_test_harness
 
