@@ -32,6 +32,15 @@ def _clip_option(value: str | None) -> str | int | None:
     return int(value) if value is not None and value.isdigit() else value
 
 
+def _flow_server():
+    """The Prefect API a flow command talks to: ``PREFECT_API_URL`` when set, else an ephemeral API
+    server that this process starts and owns, so it stops with the command, even after ``kill -9``
+    (Prefect's own ephemeral server outlived 3 of 3 killed runs)."""
+    from .server import ephemeral_server
+
+    return ephemeral_server()
+
+
 def _emit(payload: dict, as_json: bool, human: str) -> None:
     if as_json:
         click.echo(json.dumps(payload))
@@ -244,9 +253,10 @@ def bench_dataset_command(sources, sequences, workers, frames, rig, windows, rep
         return
     from .benchmarks import bench_dataset
 
-    figures = bench_dataset(
-        sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat, rig=rig or "source"
-    )
+    with _flow_server():
+        figures = bench_dataset(
+            sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat, rig=rig or "source"
+        )
     _emit(figures, as_json, json.dumps(figures, indent=1))
 
 
@@ -560,7 +570,8 @@ def dataset_run(
         captions=captions,
         wait_for_lock=wait,
     )
-    summary = run_dataset(params)
+    with _flow_server():
+        summary = run_dataset(params)
     payload = summary.model_dump(exclude={"seconds"})
     _emit(
         payload,
@@ -615,14 +626,29 @@ def export_command(sequence_id, data_root, glb, bvh, as_json) -> None:
 )
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False))
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--unseen-creatures",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Whole creatures (categories) held out of training; every figure is also reported on them.",
+)
 @click.option("--json", "as_json", is_flag=True)
-def train_command(data_root, stages, steps, device, text_encoder, out_dir, seed, as_json) -> None:
+def train_command(data_root, stages, steps, device, text_encoder, out_dir, seed, unseen_creatures, as_json) -> None:
     """Train the skeleton AE, the text-conditioned motion transformer and Motion-GRPO (a Prefect flow)."""
     from .train import run_training
 
-    result = run_training(
-        data_root, [s.strip() for s in stages.split(",") if s.strip()], steps, device, text_encoder, out_dir, seed
-    )
+    with _flow_server():
+        result = run_training(
+            data_root,
+            [s.strip() for s in stages.split(",") if s.strip()],
+            steps,
+            device,
+            text_encoder,
+            out_dir,
+            seed,
+            unseen_creatures=unseen_creatures,
+        )
     _emit(result, as_json, json.dumps(result, indent=1))
 
 
@@ -734,16 +760,17 @@ def eval_report(data_root, checkpoints, out_dir, samples, frames, repetitions, s
     """One report: stage-1 figures, training figures with GRPO reward terms, AnyTop's metrics (a Prefect flow)."""
     from .evaluate import run_evaluation
 
-    result = run_evaluation(
-        data_root,
-        checkpoints,
-        out_dir=out_dir,
-        samples=samples,
-        frames=frames,
-        repetitions=repetitions,
-        seed=seed,
-        device=device,
-    )
+    with _flow_server():
+        result = run_evaluation(
+            data_root,
+            checkpoints,
+            out_dir=out_dir,
+            samples=samples,
+            frames=frames,
+            repetitions=repetitions,
+            seed=seed,
+            device=device,
+        )
     _emit(result, as_json, Path(result["markdown"]).read_text())
 
 
@@ -752,9 +779,9 @@ def eval_report(data_root, checkpoints, out_dir, samples, frames, repetitions, s
 @click.option(
     "--creatures",
     type=int,
-    default=5,
+    default=10,
     show_default=True,
-    help="Zoo creatures to train on (one more is held out and animated).",
+    help="Zoo creatures to train on (one more is held out and animated; one of them is held out of training).",
 )
 @click.option(
     "--steps", type=int, default=None, help="Training steps for every stage (default: the demo's small budget)."
@@ -768,12 +795,15 @@ def demo_command(out, creatures, steps, seed, as_json) -> None:
     params = DemoParams(
         out=out, creatures=creatures, seed=seed, steps={k: steps for k in DEMO_STEPS} if steps else dict(DEMO_STEPS)
     )
-    result = run_demo(params)
+    with _flow_server():
+        result = run_demo(params)
     human = "\n".join(
         [
-            f"demo finished in {result['seconds']:.0f} s ({result['dataset']['succeeded']}/{result['dataset']['total']} sequences fitted; "
+            f"demo finished in {result['seconds']:.0f} s "
+            f"({result['dataset']['succeeded']}/{result['dataset']['total']} sequences fitted; "
             f"animated {result['held_out']['name']}: {result['held_out']['prompt']!r})"
         ]
+        + [f"  {k}: {v:.3g}" for k, v in result["held_out"]["quality"].items()]
         + [f"  {k}: {v}" for k, v in result["outputs"].items()]
     )
     _emit(result, as_json, human)
@@ -843,11 +873,19 @@ def edit_freeze(motion, joints, frame, source, out, as_json) -> None:
 
 
 def run() -> None:
-    """Entry point that turns an uncaught InputError into one clear line and exit code 2."""
+    """Entry point: a command that could not run (bad input it cannot report per file, a locked or
+    unwritable data root, a damaged checkpoint) exits 2 with one clear line on stderr and, with
+    ``--json``, one JSON object ``{"error": ...}`` on stdout, never a traceback."""
     try:
         main(standalone_mode=True)
-    except InputError as exc:
-        click.echo(f"error: {exc}", err=True)
+    except (InputError, OSError) as exc:
+        if isinstance(exc, InputError):
+            message = str(exc)
+        else:  # a file-system refusal outside the checked paths: name the file and the reason
+            message = f"{exc.filename or 'skelgen4d'}: {exc.strerror or exc}"
+        if "--json" in sys.argv[1:]:
+            click.echo(json.dumps({"error": message}))
+        click.echo(f"error: {message}", err=True)
         sys.exit(2)
 
 

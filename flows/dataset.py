@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import errno
 import os
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -252,7 +253,24 @@ def process_dataset(params: DatasetRunParams) -> RunSummary:
 
 
 # Errors that mean the data root cannot take writes: one clear error, not a traceback.
-UNWRITABLE = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EACCES, errno.EPERM}
+UNWRITABLE = {errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EEXIST, errno.ENOTDIR}
+
+
+def check_writable_root(root: Path) -> None:
+    """Create ``root`` and write (then remove) a probe file in it, before any flow starts.
+
+    A root that cannot be written (read-only, full, not a folder, a file where a folder must be) is
+    then one :class:`InputError` naming it, not a failed flow run with Prefect's tracebacks.
+    """
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for name in ("records", "sequences", "shards"):
+            if (root / name).exists() and not (root / name).is_dir():
+                raise InputError(root / name, "is a file where the data root needs a folder")
+        with tempfile.NamedTemporaryFile(dir=root, prefix=".write-probe-"):
+            pass
+    except OSError as exc:
+        raise InputError(root, f"cannot write the data root ({exc.strerror or exc})") from exc
 
 
 def run_dataset(params: DatasetRunParams) -> RunSummary:
@@ -268,6 +286,7 @@ def run_dataset(params: DatasetRunParams) -> RunSummary:
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
     try:
+        check_writable_root(Path(params.data_root))
         return process_dataset.with_options(task_runner=task_runner_for(params))(params)
     except OSError as exc:
         if exc.errno not in UNWRITABLE:

@@ -240,6 +240,21 @@ class ServerProcess:
         except OSError:
             return ""
 
+    def listens(self) -> bool:
+        """Whether this server's process (or a child of it) holds the listening socket on its port."""
+        import psutil
+
+        try:
+            root = psutil.Process(self.process.pid)
+            processes = [root, *root.children(recursive=True)]
+            return any(
+                conn.status == psutil.CONN_LISTEN and conn.laddr and conn.laddr.port == self.port
+                for process in processes
+                for conn in process.net_connections(kind="inet")
+            )
+        except psutil.Error:
+            return False
+
     def wait_healthy(self, timeout: float = 120.0) -> None:
         """Return when the API answers its health check; RuntimeError (with the log) when the
         server exits first or is not healthy after ``timeout`` seconds (it is stopped then)."""
@@ -250,7 +265,10 @@ class ServerProcess:
                     f"the Prefect server exited with code {self.process.returncode} before it was healthy; "
                     f"log {self.log_path}:\n{self.log_tail()}"
                 )
-            if health(self.url):
+            # Healthy only when the answer comes from this server: a port taken between free_port()
+            # and the bind would otherwise pass another server's health check, and the run would
+            # lose its API when that one stops.
+            if health(self.url) and self.listens():
                 return
             time.sleep(0.25)
         self.stop()

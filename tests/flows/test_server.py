@@ -90,3 +90,76 @@ def test_watched_child_refuses_an_orphaned_start():
     """A child whose parent is already gone when it starts stops at once (exit 1)."""
     done = subprocess.run(watched_command("http.server", "0", parent=1), capture_output=True, timeout=60)
     assert done.returncode == 1
+
+
+def watched_children(parent: int) -> list[int]:
+    """Pids of the live processes started under the watchdog of ``parent``."""
+    marker = f"\0--watch-parent\0{parent}\0"
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = "\0" + (entry / "cmdline").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            if marker in cmdline and alive(int(entry.name)):
+                pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_sigkill_of_the_dataset_command_leaves_no_server(prefect_env, tmp_path):
+    """`skelgen4d dataset run` owns its API server: killing the command stops the server too."""
+    from skelgen4d.tasks.zoo import write_zoo
+
+    source = tmp_path / "zoo"
+    write_zoo(source, count=2, seed=3)
+    command = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(source)]
+    command += ["--data-root", str(tmp_path / "root"), "--frames", "4", "--json"]
+    run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=prefect_env)
+    servers: list[int] = []
+    try:
+        deadline = time.monotonic() + 180
+        while not servers and run.poll() is None and time.monotonic() < deadline:
+            servers = watched_children(run.pid)
+            time.sleep(0.2)
+        assert servers, f"no server started under the command (rc {run.poll()}): {run.stderr.read()[-3000:]}"
+    finally:
+        run.send_signal(signal.SIGKILL)
+        run.wait()
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in servers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [pid for pid in servers if alive(pid)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"the server(s) {left} outlived the SIGKILLed dataset command"
+
+
+def test_a_port_taken_by_another_server_is_not_mistaken_for_ours(tmp_path):
+    """The health check must come from our server: another one on the port does not count."""
+    from skelgen4d.flows.server import ServerProcess, free_port
+
+    port = free_port()
+    (tmp_path / "api").mkdir()
+    (tmp_path / "api" / "health").write_text("true")  # what Prefect's health endpoint answers
+    other = subprocess.Popen(
+        [sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=tmp_path,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not health(f"http://127.0.0.1:{port}/api", timeout=0.5):
+            time.sleep(0.1)
+        assert health(f"http://127.0.0.1:{port}/api"), "the stand-in server did not answer"
+        # a command that never listens: the other server answers on the port, ours does not
+        sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+        ours = ServerProcess("127.0.0.1", port, dict(os.environ), tmp_path / "server.log", sleeper)
+        assert not ours.listens()
+        with pytest.raises(RuntimeError, match="not healthy"):
+            ours.wait_healthy(timeout=3)
+    finally:
+        other.kill()
+        other.wait()

@@ -1,0 +1,54 @@
+"""The CLI's promise when a command cannot run: exit 2, one clear line, and with ``--json`` one JSON
+object on stdout, never a traceback (through the real entry point, ``python -m skelgen4d``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+
+def skelgen4d(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "skelgen4d", *args], capture_output=True, text=True, timeout=300, check=False
+    )
+
+
+def assert_one_clear_error(out: subprocess.CompletedProcess, *words: str) -> dict:
+    assert out.returncode == 2, out.stderr[-2000:]
+    payload = json.loads(out.stdout)
+    assert set(payload) == {"error"}
+    assert all(word in payload["error"] for word in words), payload
+    assert "Traceback" not in out.stderr, out.stderr[-3000:]
+    assert f"error: {payload['error']}" in out.stderr
+    return payload
+
+
+def test_a_data_root_holding_a_file_where_a_folder_goes(tmp_path, shared_file):
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "records").write_text("not a folder")
+    out = skelgen4d(
+        "dataset", "run", "--source", str(shared_file("real/Flamingo.glb")), "--data-root", str(root), "--json"
+    )
+    assert_one_clear_error(out, str(root / "records"), "folder")
+
+
+def test_a_data_root_that_cannot_be_created(tmp_path, shared_file):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    root = blocker / "root"  # under a regular file: no folder can be made there
+    out = skelgen4d(
+        "dataset", "run", "--source", str(shared_file("real/Flamingo.glb")), "--data-root", str(root), "--json"
+    )
+    assert_one_clear_error(out, str(root), "cannot write the data root")
+    assert not Path(root).exists()
+
+
+def test_export_of_an_unknown_sequence(tmp_path):
+    root = tmp_path / "root"
+    root.mkdir()
+    out = skelgen4d("export", "nothing-here", "--data-root", str(root), "--glb", str(tmp_path / "x.glb"), "--json")
+    assert_one_clear_error(out, "nothing-here")
+    assert not (tmp_path / "x.glb").exists()
