@@ -32,12 +32,31 @@ def _clip_option(value: str | None) -> str | int | None:
     return int(value) if value is not None and value.isdigit() else value
 
 
+class _InputErrorsInWords(logging.Filter):
+    """Prefect logs a failed run's exception with its traceback; bad input is said once, in words."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and isinstance(record.exc_info[1], InputError):
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
 def _flow_server():
     """The Prefect API a flow command talks to: ``PREFECT_API_URL`` when set, else an ephemeral API
     server that this process starts and owns, so it stops with the command, even after ``kill -9``
-    (Prefect's own ephemeral server outlived 3 of 3 killed runs)."""
+    (Prefect's own ephemeral server outlived 3 of 3 killed runs).
+
+    Called after the flow module is imported (Prefect has configured its log handlers by then): those
+    handlers drop the traceback of an :class:`InputError`, which :func:`run` prints as one line.
+    """
     from .server import ephemeral_server
 
+    quiet = _InputErrorsInWords()
+    for name in [*logging.root.manager.loggerDict, ""]:
+        logger = logging.getLogger(name)
+        for handler in logger.handlers if isinstance(logger, logging.Logger) else []:
+            if not any(isinstance(f, _InputErrorsInWords) for f in handler.filters):
+                handler.addFilter(quiet)
     return ephemeral_server()
 
 

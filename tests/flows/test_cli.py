@@ -52,3 +52,23 @@ def test_export_of_an_unknown_sequence(tmp_path):
     out = skelgen4d("export", "nothing-here", "--data-root", str(root), "--glb", str(tmp_path / "x.glb"), "--json")
     assert_one_clear_error(out, "nothing-here")
     assert not (tmp_path / "x.glb").exists()
+
+
+def test_training_on_a_damaged_shard_is_one_error_in_words(tmp_path):
+    """A flow that fails on bad input: Prefect's tracebacks are dropped, the error is said once."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from skelgen4d.data_schemas.shards import SHARD_SCHEMA
+    from skelgen4d.tasks import training
+
+    good = tmp_path / "good"
+    training.write_zoo_shards(good, seed=0, count=2, vertices=300)
+    rows = pq.read_table(good / "part-00000.parquet").to_pylist()
+    rows[0]["poses"][0][0][0] = float("nan")
+    root = tmp_path / "root"
+    (root / "shards").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(rows, schema=SHARD_SCHEMA), root / "shards" / "part-00000.parquet")
+    out = skelgen4d("train", "--data-root", str(root), "--out", str(tmp_path / "ckpt"), "--steps", "2", "--json")
+    assert_one_clear_error(out, "part-00000.parquet", "non-finite")
+    assert not list((tmp_path / "ckpt").rglob("*.pt"))
