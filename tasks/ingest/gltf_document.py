@@ -206,8 +206,10 @@ def _parse_json(path: Path, text: bytes, what: str) -> Any:
         raise InputError(
             path, f"{what} is not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})"
         ) from exc
-    except (RecursionError, ValueError) as exc:
-        raise InputError(path, f"{what} is not valid JSON ({exc.__class__.__name__})") from exc
+    except RecursionError as exc:
+        raise InputError(path, f"{what} nests too deeply to read (not a glTF document)") from exc
+    except ValueError as exc:  # _refuse_constant's words: NaN, Infinity and -Infinity are not JSON numbers
+        raise InputError(path, f"{what} is not valid JSON ({exc})") from exc
 
 
 def _refuse_constant(name: str) -> float:
