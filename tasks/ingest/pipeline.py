@@ -436,8 +436,18 @@ def ingest_sources(
     skipped: list[SkippedEntry] = []
     for source in sources:
         try:
+            # Resolved, as the dataset stage does: ingest keys hold the source path, so the same files
+            # reached from another working directory are served from the cache.
             found = discover_source(
-                source, kind, spec.clip, objaverse_cache, captions, download, spec.fps, spec.frames, windows
+                Path(source).resolve(),
+                kind,
+                spec.clip,
+                objaverse_cache,
+                captions,
+                download,
+                spec.fps,
+                spec.frames,
+                windows,
             )
         except (InputError, OSError, ValueError) as exc:
             failures.append(IngestFailure(source=str(source), error=str(exc)))
