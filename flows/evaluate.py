@@ -11,6 +11,7 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import Field
 
+from ..data_schemas.dataroot import data_root_lock
 from ..tasks.evaluation_report import (
     EvaluationConfig,
     evaluation_report,
@@ -59,5 +60,13 @@ def evaluate_flow(params: EvaluateParams) -> dict:
 
 
 def run_evaluation(data_root: str | os.PathLike[str], checkpoints: str | os.PathLike[str], **options) -> dict:
-    """Run the ``evaluate`` flow; returns the CLI's JSON object (paths + headline figures)."""
-    return evaluate_flow(EvaluateParams(data_root=str(data_root), checkpoints=str(checkpoints), **options))
+    """Run the ``evaluate`` flow; returns the CLI's JSON object (paths + headline figures).
+
+    When the report goes into the data root (no ``out_dir``), the run holds the root's lock, as every
+    command that writes a data root does: a dataset run in progress makes it refuse, naming the holder.
+    """
+    params = EvaluateParams(data_root=str(data_root), checkpoints=str(checkpoints), **options)
+    if params.out_dir:
+        return evaluate_flow(params)
+    with data_root_lock(params.data_root, command="eval report"):
+        return evaluate_flow(params)

@@ -72,3 +72,15 @@ def test_training_on_a_damaged_shard_is_one_error_in_words(tmp_path):
     out = skelgen4d("train", "--data-root", str(root), "--out", str(tmp_path / "ckpt"), "--steps", "2", "--json")
     assert_one_clear_error(out, "part-00000.parquet", "non-finite")
     assert not list((tmp_path / "ckpt").rglob("*.pt"))
+
+
+def test_eval_report_into_a_locked_data_root_is_refused(tmp_path):
+    """`eval report` writes <root>/reports, so it takes the root's lock like every writer."""
+    from skelgen4d.data_schemas.dataroot import data_root_lock
+
+    root, checkpoints = tmp_path / "root", tmp_path / "ckpt"
+    checkpoints.mkdir()
+    with data_root_lock(root, command="dataset run"):
+        out = skelgen4d("eval", "report", "--data-root", str(root), "--checkpoints", str(checkpoints), "--json")
+    assert_one_clear_error(out, str(root), "lock")
+    assert not (root / "reports").exists()
