@@ -93,7 +93,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data_schemas.errors import InputError
-from ..data_schemas.shards import shard_files
+from ..data_schemas.shards import read_shard, row_arrays, shard_files
 
 log = logging.getLogger(__name__)
 
@@ -774,26 +774,25 @@ class ShardCharacter:
 def successful_rows(
     shards_dir: str | os.PathLike[str],
 ) -> list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]]:
-    """Every successful shard row as (category, id, prompt, positions (T, J, 3), first pose (J, 6), parents)."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
+    """Every successful shard row as (category, id, prompt, positions (T, J, 3), first pose (J, 6), parents).
 
+    Rows come through the checked shard reader (:func:`~skelgen4d.data_schemas.shards.read_shard`), so a
+    damaged shard is an InputError naming it; a row whose ``success`` is not true (null included) is left out.
+    """
     rows: list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]] = []
-    columns = ["id", "category", "prompt", "frames", "joints", "parents", "poses", "global_positions", "success"]
     for file in shard_files(shards_dir):
-        table = pq.read_table(file, columns=columns)
-        table = table.filter(pc.equal(table["success"], True))  # null success counts as failed
-        for rec in table.to_pylist():
-            pos = np.asarray(rec["global_positions"], dtype=np.float32).reshape(rec["frames"], rec["joints"], 3)
-            first = np.asarray(rec["poses"][0], dtype=np.float32).reshape(rec["joints"], 6)
+        for rec in read_shard(file):
+            if rec["success"] is not True:
+                continue
+            arrays = row_arrays(rec)
             rows.append(
                 (
                     rec["category"] or "",
                     rec["id"],
                     rec["prompt"] or "",
-                    pos,
-                    first,
-                    tuple(int(p) for p in rec["parents"]),
+                    arrays["global_positions"],
+                    arrays["poses"][0],
+                    tuple(int(p) for p in arrays["parents"]),
                 )
             )
     return rows
