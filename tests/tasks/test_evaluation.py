@@ -1,4 +1,4 @@
-"""AnyTop's motion metrics (tasks/evaluation.py) on hand-built motions, and against a literal
+"""AnyTop's motion metrics (tasks/evaluation/) on hand-built motions, and against a literal
 transliteration of AnyTop's loops (eval_truebones.py, perwindow_nn.py, patched_nn.py and the
 ganimator-eval-kernel) kept here as the reference."""
 
