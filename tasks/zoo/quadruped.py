@@ -1,0 +1,193 @@
+"""Quadrupeds: skeleton and mesh parts, and their gaits (walk, gallop) and in-place actions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...data_schemas.motion import SkeletonMotion
+from .pose import _leg_cycle, _Pose
+from .presets import Preset
+from .skeleton import _Y, _Z, _allocate, _curve, _line, _mirror, _Part, _Skeleton
+
+
+def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
+    s = preset.scale
+    jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731 - per-proportion jitter
+    legs, neck_l, head_l, tail_l = (
+        0.52 * preset.get("legs") * jit(),
+        0.26 * preset.get("neck") * jit(),
+        0.24 * preset.get("head") * jit(),
+        0.45 * preset.get("tail") * jit(),
+    )
+    girth, body_l, ears_l = 0.13 * preset.get("girth") * jit(), 0.62 * jit(), 0.08 * preset.get("ears")
+    ears = joints >= 26
+    jaw = joints >= 27
+    n_spine, n_neck, n_tail = _allocate(joints - 19 - 2 * ears - jaw, (2, 1, 1), (0.35, 0.2, 0.45))
+
+    sk = _Skeleton()
+    sk.add("root", None, (0, 0, 0))
+    hip_h = (legs + 0.05) * s
+    hips = np.array([0, hip_h, -body_l / 2 * s])
+    sk.add("hips", "root", hips)
+    chest = np.array([0, hip_h + 0.02 * s, body_l / 2 * s])
+    spine_pts = _curve([hips, (hips + chest) / 2 + [0, 0.03 * s, 0], chest], n_spine + 1)[1:]
+    spine = sk.chain("spine", "hips", spine_pts)
+    chest_j = spine[-1]
+    neck_base = chest + np.array([0, 0.05, 0.07]) * s
+    head = neck_base + np.array([0, 0.75, 0.55]) * neck_l * s
+    neck = sk.chain("neck", chest_j, _line(neck_base, head, n_neck))
+    head_j = sk.add("head", neck[-1], head)
+    snout = head + np.array([0, -0.28, 0.85]) * head_l * s
+    sk.tip(head_j, snout)
+    parts: list[_Part] = []
+    if jaw:
+        jaw_j = sk.add("jaw", head_j, head + np.array([0, -0.25, 0.2]) * head_l * s)
+        sk.tip(jaw_j, head + np.array([0, -0.42, 0.85]) * head_l * s)
+        parts.append(
+            _Part(
+                [sk.pos(jaw_j), sk.tips[jaw_j]],
+                [[0.1 * head_l * s, 0.14 * head_l * s], [0.05 * head_l * s, 0.08 * head_l * s]],
+                _Y,
+                sk.segments([jaw_j]),
+            )
+        )
+    if ears:
+        for side, label in ((1.0, "left"), (-1.0, "right")):
+            base = head + _mirror((0.13 * head_l, 0.22 * head_l, 0.05 * head_l), side) * s
+            ear = sk.add(f"ear_{label}", head_j, base)
+            tip = sk.tip(ear, base + _mirror((0.25 * ears_l, 1.0 * ears_l, -0.2 * ears_l), side) * s)
+            parts.append(
+                _Part(
+                    [base, tip],
+                    [[0.02 * s, 0.3 * ears_l * s], [0.01 * s, 0.12 * ears_l * s]],
+                    _Z,
+                    sk.segments([ear]),
+                    cap=(0.8, 1.0),
+                )
+            )
+    # Front legs hang from the chest, hind legs from the hips (zig-zag: elbow back, stifle forward).
+    for side, label in ((1.0, "left"), (-1.0, "right")):
+        for end, anchor, top in (("front", chest_j, chest), ("back", "hips", hips)):
+            width = 0.7 * girth * s
+            top_p = top + np.array([side * width, -0.35 * girth * s, 0.0])
+            h = top_p[1] - 0.03 * s
+            if end == "front":
+                rel = [(0, 0, 0), (0, -0.40 * h, -0.05 * s), (0, -0.82 * h, 0.0), (0, -h, 0.03 * s)]
+            else:
+                rel = [(0, 0, 0), (0, -0.36 * h, 0.08 * s), (0, -0.74 * h, -0.07 * s), (0, -h, -0.03 * s)]
+            leg = sk.chain(f"leg_{end}_{label}", anchor, top_p + np.array(rel), group=f"leg_{end}_{label}")
+            toe = sk.tip(leg[-1], sk.pos(leg[-1]) + np.array([0, -0.01, 0.08]) * s)
+            r_top = (0.55 if end == "back" else 0.45) * girth * s
+            pts = [top_p + [0, 0.4 * girth * s, 0]] + [sk.pos(j) for j in leg] + [toe]
+            radii = [r_top * 1.1, r_top, 0.6 * r_top, 0.38 * r_top, 0.34 * r_top, 0.32 * r_top]
+            parts.append(_Part(pts, radii, _Z, sk.segments(leg)))
+    tail_root = hips + np.array([0, 0.04, -0.08]) * s
+    tail_pts = _curve(
+        [
+            tail_root,
+            tail_root + np.array([0, 0.12, -0.5]) * tail_l * s,
+            tail_root + np.array([0, -0.05, -1.0]) * tail_l * s,
+        ],
+        n_tail + 1,
+    )
+    tail = sk.chain("tail", "hips", tail_pts[:-1])
+    sk.tip(tail[-1], tail_pts[-1])
+
+    # Torso from the rump to the shoulders, deeper than wide, belly tucked at the hips.
+    rump = hips - np.array([0, 0, 0.14]) * s
+    front = chest + np.array([0, 0.0, 0.12]) * s
+    torso_pts = [rump, hips, *[sk.pos(j) for j in spine], front]
+    prof = np.interp(np.linspace(0, 1, len(torso_pts)), [0, 0.3, 0.8, 1], [0.8, 0.9, 1.05, 0.9])
+    torso_r = np.stack([girth * s * 1.15 * prof, girth * s * 0.85 * prof], 1)
+    parts.append(_Part(torso_pts, torso_r, _Y, sk.segments([sk.index("hips"), *spine], with_parent=False)))
+    neck_pts = [chest + np.array([0, 0.0, 0.02]) * s, *[sk.pos(j) for j in neck], head]
+    neck_r = np.linspace(0.75 * girth * s, 0.45 * girth * s, len(neck_pts))
+    parts.append(_Part(neck_pts, neck_r, _Y, sk.segments(neck) + [(neck[-1], sk.pos(neck[-1]), head)]))
+    skull = head - np.array([0, -0.05, 0.15]) * head_l * s
+    head_r = np.array([[0.34, 0.34], [0.27, 0.28], [0.12, 0.14]]) * head_l * s
+    parts.append(_Part([skull, head + np.array([0, 0.0, 0.32]) * head_l * s, snout], head_r, _Y, sk.segments([head_j])))
+    tail_pts_g = [sk.pos(j) for j in tail] + [sk.tips[tail[-1]]]
+    parts.append(
+        _Part(
+            tail_pts_g,
+            np.linspace(0.28 * girth * s, 0.08 * girth * s, len(tail_pts_g)),
+            _Y,
+            sk.segments(tail),
+            cap=(1.5, 1.5),
+        )
+    )
+    return sk, parts
+
+
+def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
+    amp = float(rng.uniform(0.9, 1.1))
+    leg_len = sk.pos("hips")[1]
+    out: dict[str, SkeletonMotion] = {}
+
+    # Walk: lateral-sequence gait (LH, LF, RH, RF a quarter cycle apart), 1.07 s per stride.
+    p = _Pose(sk, 32, amp)
+    for chain, shift, style in (
+        ("leg_back_left", 0.0, "hind"),
+        ("leg_front_left", 0.25, "fore"),
+        ("leg_back_right", 0.5, "hind"),
+        ("leg_front_right", 0.75, "fore"),
+    ):
+        _leg_cycle(p, chain, shift, 0.32, 0.55, style)
+    p.spread("spine", 1, 0.08 * p.wave(1, 0.1))
+    p.add("hips", 2, 0.04 * p.wave(1))
+    p.add("hips", 0, 0.02 * p.wave(2))
+    p.spread("neck", 0, 0.06 * p.wave(2, 0.3))
+    p.add("head", 0, -0.05 * p.wave(2, 0.3))
+    p.spread("tail", 1, 0.35, lag=0.4)
+    p.spread("tail", 0, -0.25)
+    p.root[:, 2] = 0.58 * amp * leg_len * p.phase  # stride ~ twice the hip swing times leg length
+    p.root[:, 1] = 0.012 * leg_len * p.wave(2, 0.25)
+    out["walk"] = p.motion()
+
+    # Run: rotary gallop (hind pair, then fore pair half a cycle later), spine flexes each stride.
+    p = _Pose(sk, 24, amp)
+    for chain, shift, style in (
+        ("leg_back_left", 0.0, "hind"),
+        ("leg_back_right", 0.1, "hind"),
+        ("leg_front_left", 0.5, "fore"),
+        ("leg_front_right", 0.6, "fore"),
+    ):
+        _leg_cycle(p, chain, shift, 0.6, 0.9, style)
+    p.spread("spine", 0, 0.35 * p.wave(1, 0.3))
+    p.add("hips", 0, -0.12 * p.wave(1, 0.3))
+    p.spread("neck", 0, -0.15 * p.wave(1, 0.55) + 0.15)
+    p.add("head", 0, 0.1 * p.wave(1, 0.55))
+    p.spread("tail", 0, -0.3 * p.wave(1, 0.4) + 0.2)
+    p.spread("tail", 1, 0.15, lag=0.3)
+    p.root[:, 2] = 4.2 * leg_len * p.phase
+    p.root[:, 1] = 0.05 * leg_len * p.wave(1, 0.1)
+    out["run"] = p.motion()
+
+    # Idle: breathing, looking around, slow tail sway, weight shifts; 2 s.
+    p = _Pose(sk, 60, amp)
+    p.spread("spine", 0, 0.02 * p.wave(2))
+    p.spread("neck", 1, 0.5 * p.wave(1))
+    p.spread("neck", 0, 0.12 * p.wave(1, 0.25) - 0.05)
+    p.add("head", 2, 0.15 * p.wave(1, 0.1))
+    p.add("head", 0, 0.08 * p.wave(2, 0.2))
+    p.spread("tail", 1, 0.3, lag=0.3)
+    p.add("hips", 2, 0.02 * p.wave(1))
+    p.add("ear_left", 2, 0.25 * np.maximum(0, p.wave(1, 0.1)) ** 4)
+    p.add("ear_right", 2, -0.25 * np.maximum(0, p.wave(1, 0.6)) ** 4)
+    p.add("jaw", 0, -0.12 * np.maximum(0, p.wave(2, 0.4)) ** 2)
+    p.root[:, 1] = 0.004 * leg_len * p.wave(2)
+    out["idle"] = p.motion()
+
+    # Wag: happy tail wagging (3 wags a second), hips counter-sway, head tilt; 1 s.
+    p = _Pose(sk, 30, amp)
+    p.spread("tail", 1, 1.1, lag=0.35, cycles=3)
+    p.spread("tail", 0, -0.6)
+    p.add("hips", 1, -0.06 * p.wave(3))
+    p.spread("spine", 1, 0.05 * p.wave(3, 0.5))
+    p.add("head", 2, 0.2 * p.wave(1))
+    p.spread("neck", 0, -0.15)
+    p.add("ear_left", 2, 0.15 * p.wave(3))
+    p.add("ear_right", 2, -0.15 * p.wave(3))
+    p.add("jaw", 0, -0.25)
+    out["wag"] = p.motion()
+    return out

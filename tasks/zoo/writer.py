@@ -1,0 +1,95 @@
+"""The zoo on disk: skinned animated GLBs, a Truebones-style folder and the manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from ...data_schemas.atomic import write_bytes_atomic
+from ...data_schemas.zoo import MANIFEST_NAME, ZooAction, ZooCreature, ZooManifest
+from ..export.bvh_writer import bvh_text
+from ..export.gltf_writer import build_skinned_glb
+from .creature import make_zoo
+
+
+def _write_if_changed(path: Path, data: bytes) -> bool:
+    """Write ``data`` atomically unless ``path`` already holds exactly these bytes."""
+    if (
+        path.is_file()
+        and path.stat().st_size == len(data)
+        and hashlib.sha256(path.read_bytes()).digest() == hashlib.sha256(data).digest()
+    ):
+        return False
+    write_bytes_atomic(path, data)
+    return True
+
+
+def write_zoo(
+    out_dir: str | os.PathLike[str],
+    seed: int = 0,
+    count: int = 5,
+    vertices: int | None = None,
+    seconds: float | None = None,
+) -> ZooManifest:
+    """Write the zoo's files under ``out_dir``; files already holding the same bytes are kept
+    (``seconds``: clips continued to about that long, with travel, turns and speed changes).
+
+    Layout::
+
+        gltf/<Creature>_<action>.glb          skinned mesh + one animation clip
+        truebones/<Creature>/<Creature>.glb   rigged rest mesh and skin, no animation
+        truebones/<Creature>/<action>.bvh     one BVH per action, the GLB skin's joint names
+        zoo_manifest.json                     :class:`ZooManifest`
+
+    Returns
+    -------
+    :class:`ZooManifest` (with ``written`` / ``skipped`` listing this run's file actions).
+    """
+    out = Path(out_dir)
+    files: dict[str, str] = {}
+    written: list[str] = []
+    skipped: list[str] = []
+
+    def emit(relative: str, data: bytes) -> str:
+        files[relative] = hashlib.sha256(data).hexdigest()
+        (written if _write_if_changed(out / relative, data) else skipped).append(relative)
+        return relative
+
+    entries = []
+    for creature in make_zoo(seed=seed, count=count, vertices=vertices, seconds=seconds):
+        rig, name = creature.rig, creature.name
+        rest = emit(f"truebones/{name}/{name}.glb", build_skinned_glb(rig, creature.faces, None, name=name))
+        actions = []
+        for action, motion in creature.motions.items():
+            glb = emit(
+                f"gltf/{name}_{action}.glb", build_skinned_glb(rig, creature.faces, motion, name=name, clip_name=action)
+            )
+            bvh = emit(
+                f"truebones/{name}/{action}.bvh",
+                bvh_text(motion, order="ZXY", end_sites=creature.end_sites).encode("utf-8"),
+            )
+            actions.append(
+                ZooAction(
+                    name=action, frames=motion.frames, fps=motion.fps, prompt=creature.prompt(action), gltf=glb, bvh=bvh
+                )
+            )
+        entries.append(
+            ZooCreature(
+                name=name,
+                kind=creature.kind,
+                category=creature.category,
+                joints=rig.num_joints,
+                joint_names=rig.joint_names,
+                vertices=creature.num_vertices,
+                faces=int(creature.faces.shape[0]),
+                rest_glb=rest,
+                actions=actions,
+            )
+        )
+    manifest = ZooManifest(seed=int(seed), count=int(count), vertices=vertices, creatures=entries, files=files)
+    text = json.dumps(manifest.model_dump(mode="json"), indent=2, sort_keys=False) + "\n"
+    (written if _write_if_changed(out / MANIFEST_NAME, text.encode("utf-8")) else skipped).append(MANIFEST_NAME)
+    manifest.written, manifest.skipped = written, skipped
+    return manifest
