@@ -20,7 +20,9 @@ more joints (a finer subdivision of its spine, neck or tail) moves the same way.
 
 Modules: ``presets`` (kinds, species, constants), ``skeleton`` (joint trees, parts, curves), ``mesh``
 (sweeps and skinning), ``pose`` (angle curves, gait cycles, body waves), one module per body plan
-(``quadruped``, ``biped``, ``bird``, ``fish``, ``snake``: skeleton builder and motions),
+(``quadruped`` also for the long-necked and long-tailed kinds, ``biped``, ``bird``, ``fish``, ``snake``,
+``hexapod``, ``tailed_biped``, ``winged``: skeleton builder and motions), ``gaits`` (gait-consistent
+speeds: Froude-number strides for legs, Strouhal numbers for wings and tails),
 ``locomotion`` (clips continued with travel, turns, speed changes), ``creature`` (``make_creature``,
 ``make_zoo``) and ``writer`` (``write_zoo``); the manifest records and the prompt template live in
 ``data_schemas.zoo``.
@@ -28,7 +30,7 @@ Modules: ``presets`` (kinds, species, constants), ``skeleton`` (joint trees, par
 
 from ...data_schemas.zoo import MANIFEST_NAME, ZOO_FORMAT_VERSION, ZooAction, ZooCreature, ZooManifest, truebones_prompt
 from .creature import Creature, make_creature, make_zoo
-from .locomotion import LOCOMOTION, lengthen, travelling_clip
+from .locomotion import LOCOMOTION, lengthen, transition_clip, travelling_clip
 from .mesh import skin_weights
 from .presets import DEFAULT_VERTICES, FPS, JOINT_RANGE, KINDS, MAX_JOINTS, MIN_JOINTS, PRESETS, Preset
 from .writer import write_zoo
@@ -53,6 +55,7 @@ __all__ = [
     "make_creature",
     "make_zoo",
     "skin_weights",
+    "transition_clip",
     "travelling_clip",
     "truebones_prompt",
     "write_zoo",

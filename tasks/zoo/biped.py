@@ -7,14 +7,15 @@ import math
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
+from .gaits import legged_stride
 from .pose import _human_leg, _Pose
-from .presets import TAU, Preset
+from .presets import FPS, JITTER, TAU, Preset
 from .skeleton import _Y, _Z, _allocate, _curve, _line, _mirror, _Part, _Skeleton
 
 
 def _build_biped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale
-    jit = lambda: float(rng.uniform(0.95, 1.05))  # noqa: E731
+    jit = lambda: float(rng.uniform(1 - JITTER, 1 + JITTER))  # noqa: E731
     legs, arms, girth, head_l = (
         preset.get("legs") * jit(),
         preset.get("arms") * jit(),
@@ -153,28 +154,31 @@ def _biped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleto
     amp = float(rng.uniform(0.9, 1.1))
     leg_len = sk.pos("hips")[1]
     out: dict[str, SkeletonMotion] = {}
-    for action, frames, stride, lean in (("walk", 36, 1.5, 0.03), ("run", 24, 2.6, 0.2)):
+    # Cadence, stride and speed of each gait from the leg's length (:func:`~.gaits.legged_stride`).
+    for action, lean in (("walk", 0.03), ("run", 0.2)):
         run = action == "run"
-        p = _Pose(sk, frames, amp)
+        stride = legged_stride(leg_len, action)
+        c = stride.cycles
+        p = _Pose(sk, stride.frames, amp)
         for side, shift in (("left", 0.0), ("right", 0.5)):
-            hip = _human_leg(p, side, shift, run)
+            hip = _human_leg(p, side, shift, run, cycles=c)
             # Arms swing against the same-side leg; elbows bend more when running.
             p.add(f"arm_{side}_2", 0, (0.6 if run else 0.8) * (hip - hip.mean()))
             p.add(
                 f"arm_{side}_3",
                 0,
-                -(1.3 if run else 0.25) - (0.3 if run else 0.15) * (1 + np.cos(TAU * (p.phase + shift + 0.5))),
+                -(1.3 if run else 0.25) - (0.3 if run else 0.15) * (1 + np.cos(TAU * (c * p.phase + shift + 0.5))),
             )
         # The pelvis turns with the forward leg, the chest against it; the body is lowest at
-        # double support (twice a cycle).
-        p.add("hips", 1, -0.09 * np.cos(TAU * p.phase))
-        p.spread("spine", 1, 0.14 * np.cos(TAU * p.phase))
-        p.add("hips", 2, 0.04 * np.sin(TAU * p.phase))  # the swing side's hip drops
+        # double support (twice a stride).
+        p.add("hips", 1, -0.09 * np.cos(TAU * c * p.phase))
+        p.spread("spine", 1, 0.14 * np.cos(TAU * c * p.phase))
+        p.add("hips", 2, 0.04 * np.sin(TAU * c * p.phase))  # the swing side's hip drops
         p.spread("spine", 0, lean)
         p.spread("neck", 0, -0.6 * lean)
-        p.root[:, 2] = stride * leg_len * p.phase
+        p.root[:, 2] = stride.speed * p.phase * stride.frames / FPS
         p.root[:, 1] = (0.03 if run else -0.02) * leg_len * np.cos(
-            2 * TAU * (p.phase - (0.35 if run else 0.0))
+            2 * TAU * (c * p.phase - (0.35 if run else 0.0))
         ) - 0.12 * lean * leg_len
         out[action] = p.motion()
 

@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
+from .gaits import legged_stride, strouhal_speed
 from .pose import _leg_cycle, _Pose
-from .presets import Preset
+from .presets import FPS, JITTER, Preset
 from .skeleton import _Y, _Z, _allocate, _curve, _line, _mirror, _Part, _Skeleton
 
 
 def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale * 0.35  # the reference crow is ~35 cm long
-    jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731
+    jit = lambda: float(rng.uniform(1 - JITTER, 1 + JITTER))  # noqa: E731
     wings, neck_l, legs, tail_l, girth = (
         preset.get("wings") * jit(),
         preset.get("neck") * jit(),
@@ -58,24 +59,10 @@ def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
             cap=(0.5, 0.5),
         )
     )
-    # Wings spread sideways, slightly swept back; flat sections (thin in Y, long chord in Z).
     span = 0.55 * wings * s
     for side, label in ((1.0, "left"), (-1.0, "right")):
         shoulder = chest + _mirror((0.07 * girth * s, 0.03 * s, -0.02 * s), side)
-        pts = shoulder + np.array(
-            [_mirror((x, 0.02 * x / span * s, -0.25 * x), side) for x in (0.0, 0.3 * span, 0.6 * span, 0.85 * span)]
-        )
-        wing = sk.chain(f"wing_{label}", chest_j, pts)
-        tip = sk.tip(wing[-1], shoulder + _mirror((1.15 * span, 0.0, -0.45 * span), side))
-        chord = 0.22 * wings * s
-        radii = [
-            [0.03 * s, 0.5 * chord],
-            [0.025 * s, 0.55 * chord],
-            [0.02 * s, 0.5 * chord],
-            [0.012 * s, 0.38 * chord],
-            [0.006 * s, 0.15 * chord],
-        ]
-        parts.append(_Part([*pts, tip], radii, _Y, sk.segments(wing), cap=(0.3, 1.0)))
+        _add_wing(sk, parts, chest_j, shoulder, side, label, span, 0.22 * wings * s, s)
         # Legs: thigh forward-down, shin back-down, tarsus down, toes forward.
         top = hips + _mirror((0.06 * girth * s, -0.05 * s, 0.08 * s), side)
         knee = top + np.array([0.0, -0.35 * leg_h, 0.06 * s])
@@ -123,44 +110,88 @@ def _build_bird(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[
     return sk, parts
 
 
+def _add_wing(
+    sk: _Skeleton,
+    parts: list[_Part],
+    parent: int,
+    shoulder: np.ndarray,
+    side: float,
+    label: str,
+    span: float,
+    chord: float,
+    s: float,
+) -> None:
+    """A spread wing ``wing_<label>_1..4`` from ``shoulder`` (3,), swept back, with its flat tube part.
+
+    The wing reaches ``1.15 span`` sideways; its sections are thin in Y with a ``chord``-long Z axis.
+    """
+    pts = shoulder + np.array(
+        [_mirror((x, 0.02 * x / span * s, -0.25 * x), side) for x in (0.0, 0.3 * span, 0.6 * span, 0.85 * span)]
+    )
+    wing = sk.chain(f"wing_{label}", parent, pts)
+    tip = sk.tip(wing[-1], shoulder + _mirror((1.15 * span, 0.0, -0.45 * span), side))
+    radii = [
+        [0.03 * s, 0.5 * chord],
+        [0.025 * s, 0.55 * chord],
+        [0.02 * s, 0.5 * chord],
+        [0.012 * s, 0.38 * chord],
+        [0.006 * s, 0.15 * chord],
+    ]
+    parts.append(_Part([*pts, tip], radii, _Y, sk.segments(wing), cap=(0.3, 1.0)))
+
+
+def _fold_wings(p: _Pose) -> None:
+    """Wings folded along the flanks (held exactly: not scaled by the pose's amplitude jitter)."""
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        # Twist the chord upright (pitch about the wing's own axis), sweep it back along the
+        # flank, then fold forearm and hand in the wing's plane (yaw about its normal).
+        p.add(f"wing_{side}_1", 0, -1.3 / p.amplitude)
+        p.add(f"wing_{side}_1", 1, sign * 1.45 / p.amplitude)
+        p.add(f"wing_{side}_1", 2, -sign * 0.15 / p.amplitude)
+        p.add(f"wing_{side}_2", 1, -sign * 2.8 / p.amplitude)
+        p.add(f"wing_{side}_3", 1, sign * 2.7 / p.amplitude)
+
+
+def _beat_wings(p: _Pose, beats: int) -> float:
+    """Flapping: ``beats`` wing beats per loop, the hand folding on the upstroke.
+
+    Returns the forward speed (m/s) the beat gives (:func:`~.gaits.strouhal_speed` of the left tip).
+    """
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        p.add(f"wing_{side}_1", 2, sign * (0.1 + 0.6 * p.wave(beats, 0.25)))
+        p.add(f"wing_{side}_2", 2, sign * 0.2 * p.wave(beats, 0.15))
+        p.add(f"wing_{side}_3", 1, sign * 0.35 * (1 + p.wave(beats, 0.0)))
+        p.add(f"wing_{side}_3", 2, sign * 0.2 * p.wave(beats, 0.1))
+    wing_tip = p.sk.chains["wing_left"][-1]
+    return strouhal_speed(p.motion(), (wing_tip, p.sk.tips[wing_tip] - p.sk.pos(wing_tip)), axis=1, beats=beats)
+
+
+def _tuck_legs(p: _Pose) -> None:
+    """Legs folded under the body, as in flight."""
+    for side in ("left", "right"):
+        p.add(f"leg_{side}_1", 0, 1.35)
+        p.add(f"leg_{side}_2", 0, 0.2)
+        p.add(f"leg_{side}_3", 0, -0.3)
+        p.add(f"leg_{side}_4", 0, 0.8)
+
+
 def _bird_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
     amp = float(rng.uniform(0.9, 1.1))
     hip_h = sk.pos("hips")[1]
     span = abs(sk.tips[sk.chains["wing_left"][-1]][0])
     out: dict[str, SkeletonMotion] = {}
 
-    def fold_wings(p: _Pose) -> None:
-        for side, sign in (("left", 1.0), ("right", -1.0)):
-            # Twist the chord upright (pitch about the wing's own axis), sweep it back along the
-            # flank, then fold forearm and hand in the wing's plane (yaw about its normal).
-            p.add(f"wing_{side}_1", 0, -1.3 / p.amplitude)
-            p.add(f"wing_{side}_1", 1, sign * 1.45 / p.amplitude)
-            p.add(f"wing_{side}_1", 2, -sign * 0.15 / p.amplitude)
-            p.add(f"wing_{side}_2", 1, -sign * 2.8 / p.amplitude)
-            p.add(f"wing_{side}_3", 1, sign * 2.7 / p.amplitude)
-
-    def tuck_legs(p: _Pose) -> None:
-        for side in ("left", "right"):
-            p.add(f"leg_{side}_1", 0, 1.35)
-            p.add(f"leg_{side}_2", 0, 0.2)
-            p.add(f"leg_{side}_3", 0, -0.3)
-            p.add(f"leg_{side}_4", 0, 0.8)
-
     # Fly: 3 wing beats a second; the hand folds on the upstroke, the body rises on the downstroke.
     p = _Pose(sk, 30, amp)
     beats = 3
-    for side, sign in (("left", 1.0), ("right", -1.0)):
-        p.add(f"wing_{side}_1", 2, sign * (0.1 + 0.6 * p.wave(beats, 0.25)))
-        p.add(f"wing_{side}_2", 2, sign * 0.2 * p.wave(beats, 0.15))
-        p.add(f"wing_{side}_3", 1, sign * 0.35 * (1 + p.wave(beats, 0.0)))
-        p.add(f"wing_{side}_3", 2, sign * 0.2 * p.wave(beats, 0.1))
-    tuck_legs(p)
+    fly_speed = _beat_wings(p, beats)
+    _tuck_legs(p)
     p.spread("neck", 0, 0.5)
     p.add("head", 0, -0.4)
     p.spread("tail", 0, 0.1 * p.wave(beats, 0.5))
     p.add("hips", 0, 0.05 * p.wave(beats, 0.5))
     p.root[:, 1] = 1.5 * hip_h + 0.04 * span * p.wave(beats, -0.25)
-    p.root[:, 2] = 4.0 * span * p.phase
+    p.root[:, 2] = fly_speed * p.phase * p.frames / FPS
     out["fly"] = p.motion()
 
     # Glide: wings held out, slow bank and pitch, gentle height changes; 2 s.
@@ -168,32 +199,34 @@ def _bird_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
     for side, sign in (("left", 1.0), ("right", -1.0)):
         p.add(f"wing_{side}_1", 2, sign * (0.1 + 0.05 * p.wave(1, 0.25)))
         p.add(f"wing_{side}_3", 1, sign * 0.1 * (1 + p.wave(1)))
-    tuck_legs(p)
+    _tuck_legs(p)
     p.spread("neck", 0, 0.5)
     p.add("head", 0, -0.4)
     p.add("hips", 2, 0.2 * p.wave(1))
     p.add("hips", 1, 0.1 * p.wave(1, 0.25))
     p.spread("tail", 2, -0.3 * p.wave(1))
     p.root[:, 1] = 1.5 * hip_h + 0.08 * span * p.wave(1, 0.25)
-    p.root[:, 2] = 5.0 * span * p.phase
+    p.root[:, 2] = fly_speed * p.phase * p.frames / FPS  # a glide keeps the flight's speed
     out["glide"] = p.motion()
 
     # Walk: alternating steps with the head bobbing (held still, then thrust forward).
-    p = _Pose(sk, 30, amp)
-    fold_wings(p)
+    stride = legged_stride(float(sk.pos("leg_left_1")[1]), "walk")
+    c = stride.cycles
+    p = _Pose(sk, stride.frames, amp)
+    _fold_wings(p)
     for side, shift in (("left", 0.0), ("right", 0.5)):
-        _leg_cycle(p, f"leg_{side}", shift, 0.35, 0.35, "bird")
-    p.spread("neck", 0, 0.25 * p.wave(2, 0.1))
-    p.add("head", 0, -0.25 * p.wave(2, 0.1))
-    p.add("hips", 2, 0.06 * p.wave(1))
-    p.spread("tail", 0, -0.08 * p.wave(2))
-    p.root[:, 2] = 2.2 * hip_h * p.phase
-    p.root[:, 1] = 0.02 * hip_h * p.wave(2, 0.25)
+        _leg_cycle(p, f"leg_{side}", shift, stride.swing, 0.35, "bird", cycles=c, duty=stride.duty)
+    p.spread("neck", 0, 0.25 * p.wave(2 * c, 0.1))
+    p.add("head", 0, -0.25 * p.wave(2 * c, 0.1))
+    p.add("hips", 2, 0.06 * p.wave(c))
+    p.spread("tail", 0, -0.08 * p.wave(2 * c))
+    p.root[:, 2] = stride.speed * p.phase * p.frames / FPS
+    p.root[:, 1] = 0.02 * hip_h * p.wave(2 * c, 0.25)
     out["walk"] = p.motion()
 
     # Idle: wings folded, quick head turns, tail flicks, breathing; 2 s.
     p = _Pose(sk, 60, amp)
-    fold_wings(p)
+    _fold_wings(p)
     p.spread("neck", 1, 0.8 * np.tanh(3 * p.wave(1)))
     p.add("head", 2, 0.2 * p.wave(2, 0.1))
     p.spread("tail", 0, -0.2 * np.maximum(0, p.wave(2, 0.3)) ** 6)

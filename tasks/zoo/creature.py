@@ -14,12 +14,15 @@ from ...models.transforms import compose_trs
 from .biped import _biped_motions, _build_biped
 from .bird import _bird_motions, _build_bird
 from .fish import _build_fish, _fish_motions
+from .hexapod import _build_hexapod, _hexapod_motions
 from .locomotion import lengthen
 from .mesh import _build_mesh
 from .presets import DEFAULT_VERTICES, JOINT_RANGE, KINDS, PRESETS, Preset
 from .quadruped import _build_quadruped, _quadruped_motions
 from .skeleton import _Part, _Skeleton
 from .snake import _build_snake, _snake_motions
+from .tailed_biped import _build_tailed_biped, _tailed_biped_motions
+from .winged import _build_winged_quadruped, _winged_quadruped_motions
 
 
 @dataclass
@@ -66,6 +69,11 @@ _BUILDERS: dict[str, Callable[[Preset, int, np.random.Generator], tuple[_Skeleto
     "bird": _build_bird,
     "fish": _build_fish,
     "snake": _build_snake,
+    "hexapod": _build_hexapod,
+    "long_necked": _build_quadruped,
+    "tailed_biped": _build_tailed_biped,
+    "winged_quadruped": _build_winged_quadruped,
+    "long_tailed": _build_quadruped,
 }
 
 
@@ -75,6 +83,11 @@ _MOTIONS: dict[str, Callable[[_Skeleton, np.random.Generator], dict[str, Skeleto
     "bird": _bird_motions,
     "fish": _fish_motions,
     "snake": _snake_motions,
+    "hexapod": _hexapod_motions,
+    "long_necked": _quadruped_motions,
+    "tailed_biped": _tailed_biped_motions,
+    "winged_quadruped": _winged_quadruped_motions,
+    "long_tailed": _quadruped_motions,
 }
 
 
@@ -103,7 +116,7 @@ def make_creature(
 
     Parameters
     ----------
-    kind : "quadruped", "biped", "bird", "fish" or "snake"
+    kind : one of :data:`KINDS` (a body plan)
     seed : jitters proportions and motion amplitudes (same seed, same creature, same bytes)
     vertices : mesh vertex budget (default 4000); the result is within a few percent above a few
         hundred (small budgets hit each part's minimum resolution)
@@ -168,7 +181,7 @@ def make_zoo(
     """``count`` creatures cycling through :data:`KINDS` and their presets, with jittered sizes
     (``seconds``: clips continued to about that long, see :func:`make_creature`).
 
-    The i-th creature is kind ``KINDS[i % 5]``, preset ``i // 5`` of that kind, joint count the
+    The i-th creature is kind ``KINDS[i % len(KINDS)]``, preset ``i // len(KINDS)`` of that kind, joint count the
     preset's default plus a seeded offset; names repeat with a suffix after every preset was used.
     """
     rng = np.random.default_rng([int(seed), 1234])

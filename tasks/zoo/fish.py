@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
+from .gaits import strouhal_speed
 from .pose import _body_wave, _chain_arclength, _Pose
-from .presets import FPS, TAU, Preset
+from .presets import FPS, JITTER, TAU, Preset
 from .skeleton import _X, _Y, _Z, _allocate, _line, _mirror, _Part, _Skeleton
 
 
 def _build_fish(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale * 0.5  # the reference trout is ~50 cm long
-    jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731
+    jit = lambda: float(rng.uniform(1 - JITTER, 1 + JITTER))  # noqa: E731
     height, width, fins, tail_f = (
         0.2 * preset.get("height") * jit(),
         0.12 * preset.get("width") * jit(),
@@ -117,10 +118,12 @@ def _fish_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
     body = [hips, *spine, head, *sk.chains["tail"], sk.index("tail_fin")]
     out: dict[str, SkeletonMotion] = {}
 
+    tip_joint = sk.index("tail_fin_top") if "tail_fin_top" in sk.names else sk.index("tail_fin")
+    fin_tip = (tip_joint, sk.tips[tip_joint] - sk.pos(tip_joint))
     for action, frames, beats, a_tail, speed in (
-        ("swim", 30, 2, 0.5, 1.3),
-        ("dart", 24, 4, 0.8, 4.0),
-        ("idle", 60, 1, 0.12, 0.05),
+        ("swim", 30, 2, 0.5, 0.0),
+        ("dart", 24, 4, 0.8, 0.0),
+        ("idle", 60, 1, 0.12, 0.05 * length),
     ):
         p = _Pose(sk, frames, amp)
 
@@ -139,7 +142,9 @@ def _fish_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
         p.add("tail_fin_bottom", 1, 0.1 * p.wave(beats, -0.95))
         p.add("dorsal_fin", 1, 0.15 * p.wave(beats, -0.4))
         p.add("jaw", 0, -0.15 * (1 + p.wave(2 if action == "idle" else beats)))
-        p.root[:, 2] = speed * length * p.phase * frames / FPS
         p.root[:, 1] = 0.03 * length * p.wave(1)
+        if action != "idle":  # the speed the tail's beat gives (Strouhal), not a chosen number
+            speed = strouhal_speed(p.motion(), fin_tip, axis=0, beats=beats)
+        p.root[:, 2] = speed * p.phase * frames / FPS
         out[action] = p.motion()
     return out

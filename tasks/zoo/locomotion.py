@@ -9,7 +9,8 @@ import numpy as np
 from ...data_schemas.motion import SkeletonMotion
 from ...models.transforms import axis_rotation
 
-LOCOMOTION = {"walk", "run", "fly", "glide", "swim", "dart", "slither"}  # actions whose root travels
+# Actions whose root travels (``idle_to_walk``: a lengthened clip that starts standing and walks off).
+LOCOMOTION = {"walk", "run", "gallop", "fly", "glide", "swim", "dart", "slither", "idle_to_walk"}
 
 
 def travelling_clip(
@@ -51,10 +52,46 @@ def travelling_clip(
     )
 
 
+def transition_clip(
+    first: SkeletonMotion, second: SkeletonMotion, frames: int, start: int, blend: int
+) -> SkeletonMotion:
+    """``first`` until frame ``start``, then a ``blend``-frame cross-fade into ``second`` (e.g. idle -> walk).
+
+    Both are continued to ``frames`` (:func:`travelling_clip`); joint rotations are blended and
+    projected back onto rotations (polar decomposition), the root's steps and height are blended, so
+    the root's speed ramps from the first motion's to the second's over the blend.
+
+    Returns a :class:`SkeletonMotion` of ``frames`` frames at ``first``'s fps.
+    """
+    a, b = travelling_clip(first, frames), travelling_clip(second, frames)
+    u = np.clip((np.arange(frames) - start) / max(blend, 1), 0.0, 1.0)
+    w = u * u * (3 - 2 * u)  # smoothstep: no jerk where the blend starts or ends
+    mixed = (1 - w)[:, None, None, None] * a.local_rotations + w[:, None, None, None] * b.local_rotations
+    left, _, right = np.linalg.svd(mixed)
+    flip = np.where(np.linalg.det(left @ right) < 0, -1.0, 1.0)  # keep proper rotations
+    left[..., :, 2] *= flip[..., None]
+    rotations = left @ right
+    translations = b.local_translations.copy()
+    root_a, root_b = a.local_translations[:, 0], b.local_translations[:, 0]
+    steps = (1 - w[1:, None]) * np.diff(root_a, axis=0) + w[1:, None] * np.diff(root_b, axis=0)
+    path = root_a[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+    path[:, 1] = (1 - w) * root_a[:, 1] + w * root_b[:, 1]
+    translations[:, 0] = path
+    return SkeletonMotion(
+        joint_names=list(first.joint_names),
+        parents=first.parents,
+        offsets=first.offsets,
+        local_rotations=rotations,
+        local_translations=translations,
+        fps=first.fps,
+    )
+
+
 def lengthen(motions: dict[str, SkeletonMotion], seconds: float, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
     """Every clip continued to a seeded length around ``seconds`` (0.6 to 1.4 times, so clip lengths
     vary); locomotion also gets a seeded turn (up to 90 degrees either way) and speed change (up to
-    +-30%), and an in-place action simply loops."""
+    +-30%), and an in-place action simply loops. A creature with an idle and a walk also gets
+    ``idle_to_walk``: it stands for a seeded while, then walks off (:func:`transition_clip`)."""
     out = {}
     for action, motion in motions.items():
         frames = max(motion.frames, round(seconds * motion.fps * rng.uniform(0.6, 1.4)))
@@ -62,4 +99,9 @@ def lengthen(motions: dict[str, SkeletonMotion], seconds: float, rng: np.random.
         turn = float(rng.uniform(-0.5, 0.5) * math.pi) if moving else 0.0
         speed = float(rng.uniform(0.0, 0.3)) if moving else 0.0
         out[action] = travelling_clip(motion, frames, turn, speed)
+    if "idle" in motions and "walk" in motions:  # a start from standing: idle, then walk off
+        idle = motions["idle"]
+        frames = max(idle.frames, round(seconds * idle.fps * rng.uniform(0.8, 1.4)))
+        start = int(rng.integers(frames // 5, frames // 2))
+        out["idle_to_walk"] = transition_clip(idle, motions["walk"], frames, start, round(0.5 * idle.fps))
     return out

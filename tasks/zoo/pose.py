@@ -8,6 +8,7 @@ import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
 from ...models.transforms import axis_rotation
+from .gaits import stance_swing
 from .presets import FPS, TAU
 from .skeleton import _Skeleton
 
@@ -89,32 +90,43 @@ def _bump(phase: np.ndarray, centre: float, width: float) -> np.ndarray:
     return np.exp(-((d / width) ** 2))
 
 
-def _leg_cycle(p: _Pose, chain: str, shift: float, swing: float, lift: float, style: str, cycles: float = 1.0) -> None:
+def _leg_cycle(
+    p: _Pose,
+    chain: str,
+    shift: float,
+    swing: float,
+    lift: float,
+    style: str,
+    cycles: float = 1.0,
+    duty: float = 0.5,
+) -> None:
     """One animal leg's gait: hip swing, and joint flexion while the foot travels forward.
 
-    ``style`` picks the flexion pattern of the 4-joint leg: ``hind`` (stifle back, hock forward),
-    ``fore`` (elbow forward, wrist folds back), ``bird`` (knee forward, ankle back).
+    The hip sweeps the foot back at constant speed for the ``duty`` fraction of each of the loop's
+    ``cycles`` strides (the stance, :func:`~.gaits.stance_swing`) and brings it forward in the rest;
+    ``swing`` (radians, not scaled by the pose's amplitude jitter, so a speed derived from it stays
+    exact) is the hip's amplitude. ``style`` picks the flexion pattern of the 4-joint leg during
+    the swing: ``hind`` (stifle back, hock forward), ``fore`` (elbow forward, wrist folds back),
+    ``bird`` (knee forward, ankle back).
     """
     joints = p.sk.chains.get(chain, [])
     if len(joints) < 3:
         return
-    angle = TAU * (cycles * p.phase + shift)
-    # Swing phase: the foot moves forward while sin rises (cos > 0); flex the leg then.
-    up = np.maximum(0.0, np.cos(angle)) ** 1.5
-    p.add(joints[0], 0, -swing * np.sin(angle))
+    position, up = stance_swing(cycles * p.phase + shift, duty)
+    p.add(joints[0], 0, -swing * position / p.amplitude)  # the foot is forward at touch-down
     pattern = {"hind": (1.0, -1.1, 0.5), "fore": (-0.5, 1.6, -0.3), "bird": (-0.6, 1.2, 0.7)}[style]
     for j, k in zip(joints[1:], pattern):
-        p.add(j, 0, k * lift * up)
+        p.add(j, 0, k * lift * up**1.5)
 
 
-def _human_leg(p: _Pose, side: str, shift: float, run: bool) -> np.ndarray:
+def _human_leg(p: _Pose, side: str, shift: float, run: bool, cycles: int = 1) -> np.ndarray:
     """Sagittal joint angles of a human gait cycle (heel strike at phase 0), after gait-lab curves.
 
     Hip: flexed at heel strike, extended at toe-off; knee: a small loading bump, then the large
     swing flexion (~60 degrees walking, ~100 running); ankle: dorsiflexion in stance, push-off
-    plantarflexion, toes up in swing. Returns the hip flexion curve (T,) for the arm swing.
+    plantarflexion, toes up in swing; ``cycles`` strides per loop. Returns the hip flexion curve (T,) for the arm swing.
     """
-    q = (p.phase + shift) % 1.0
+    q = (cycles * p.phase + shift) % 1.0
     if run:
         hip = 0.12 + 0.55 * np.cos(TAU * (q - 0.03))
         knee = 0.45 * _bump(q, 0.18, 0.09) + 1.75 * _bump(q, 0.68, 0.14)

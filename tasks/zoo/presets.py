@@ -5,11 +5,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-KINDS = ("quadruped", "biped", "bird", "fish", "snake")
+KINDS = (
+    "quadruped",
+    "biped",
+    "bird",
+    "fish",
+    "snake",
+    "hexapod",
+    "long_necked",
+    "tailed_biped",
+    "winged_quadruped",
+    "long_tailed",
+)
 FPS = 30.0
 MIN_JOINTS, MAX_JOINTS = 10, 96
 DEFAULT_VERTICES = 4000
 TAU = 2.0 * math.pi
+# Each proportion (leg, neck, tail, head length, girth, ...) is the preset's times 1 +- this, per seed.
+JITTER = 0.15
 
 
 @dataclass(frozen=True)
@@ -84,4 +97,64 @@ PRESETS: dict[str, tuple[Preset, ...]] = {
 }
 
 # Joint-count ranges per kind (fixed joints plus the minimum chain lengths, up to the global cap).
-JOINT_RANGE = {"quadruped": (23, 96), "biped": (22, 96), "bird": (22, 96), "fish": (10, 96), "snake": (10, 96)}
+PRESETS.update(
+    {
+        "hexapod": (
+            Preset("Beetle", "hexapod", 1.0, 36),
+            Preset("Ant", "hexapod", 0.7, 40, {"legs": 1.35, "girth": 0.7, "abdomen": 1.2, "antennae": 1.4}),
+            Preset("Cricket", "hexapod", 0.8, 38, {"legs": 1.2, "hind": 1.8, "girth": 0.8, "antennae": 2.0}),
+        ),
+        "long_necked": (
+            Preset(
+                "Giraffe", "quadruped", 2.6, 46, {"legs": 1.6, "neck": 3.4, "head": 1.0, "tail": 0.9, "neck_joints": 4}
+            ),
+            Preset(
+                "Llama", "quadruped", 1.5, 40, {"legs": 1.25, "neck": 2.3, "head": 0.9, "tail": 0.4, "neck_joints": 3}
+            ),
+            Preset(
+                "Sauropod",
+                "quadruped",
+                5.0,
+                64,
+                {"legs": 1.1, "neck": 3.8, "head": 0.6, "tail": 3.0, "girth": 1.4, "ears": 0.0, "neck_joints": 4},
+            ),
+        ),
+        "tailed_biped": (
+            Preset("Raptor", "tailed_biped", 1.0, 44),
+            Preset("Tyrannosaur", "tailed_biped", 3.2, 48, {"arms": 0.45, "head": 1.6, "girth": 1.3, "tail": 1.1}),
+            Preset("Kangaroo", "tailed_biped", 0.9, 40, {"upright": 1.0, "legs": 1.2, "arms": 0.9, "neck": 0.6}),
+        ),
+        "winged_quadruped": (
+            Preset("Dragon", "winged_quadruped", 2.4, 56, {"tail": 2.0, "neck": 1.6, "wings": 1.2, "tail_joints": 2}),
+            Preset("Griffin", "winged_quadruped", 1.6, 46, {"legs": 0.9, "neck": 0.9, "wings": 1.0, "ears": 0.6}),
+            Preset("Pegasus", "winged_quadruped", 2.1, 50, {"legs": 1.35, "neck": 1.7, "head": 1.15, "wings": 0.9}),
+        ),
+        "long_tailed": (
+            Preset("Leopard", "quadruped", 1.0, 42, {"legs": 0.8, "tail": 2.1, "girth": 0.9, "tail_joints": 2.5}),
+            Preset(
+                "Monkey", "quadruped", 0.5, 40, {"legs": 0.9, "neck": 0.6, "tail": 2.6, "ears": 1.2, "tail_joints": 3}
+            ),
+            Preset(
+                "Lizard",
+                "quadruped",
+                0.6,
+                44,
+                {"legs": 0.45, "neck": 0.6, "tail": 2.4, "girth": 0.8, "ears": 0.0, "tail_joints": 3},
+            ),
+        ),
+    }
+)
+
+# Joint-count ranges per kind (fixed joints plus the minimum chain lengths, up to the global cap).
+JOINT_RANGE = {
+    "quadruped": (23, 96),
+    "biped": (22, 96),
+    "bird": (22, 96),
+    "fish": (10, 96),
+    "snake": (10, 96),
+    "hexapod": (35, 96),
+    "long_necked": (23, 96),
+    "tailed_biped": (30, 96),
+    "winged_quadruped": (31, 96),
+    "long_tailed": (23, 96),
+}

@@ -1,18 +1,21 @@
-"""Quadrupeds: skeleton and mesh parts, and their gaits (walk, gallop) and in-place actions."""
+"""Quadrupeds: skeleton and mesh parts, their gaits (walk, trot, gallop) and in-place actions."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
+from .gaits import legged_stride
 from .pose import _leg_cycle, _Pose
-from .presets import Preset
+from .presets import FPS, JITTER, Preset
 from .skeleton import _Y, _Z, _allocate, _curve, _line, _mirror, _Part, _Skeleton
 
 
 def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale
-    jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731 - per-proportion jitter
+    jit = lambda: float(rng.uniform(1 - JITTER, 1 + JITTER))  # noqa: E731 - per-proportion jitter
     legs, neck_l, head_l, tail_l = (
         0.52 * preset.get("legs") * jit(),
         0.26 * preset.get("neck") * jit(),
@@ -20,9 +23,10 @@ def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> t
         0.45 * preset.get("tail") * jit(),
     )
     girth, body_l, ears_l = 0.13 * preset.get("girth") * jit(), 0.62 * jit(), 0.08 * preset.get("ears")
-    ears = joints >= 26
+    ears = joints >= 26 and preset.get("ears") > 0
     jaw = joints >= 27
-    n_spine, n_neck, n_tail = _allocate(joints - 19 - 2 * ears - jaw, (2, 1, 1), (0.35, 0.2, 0.45))
+    chain_weights = (0.35, 0.2 * preset.get("neck_joints"), 0.45 * preset.get("tail_joints"))
+    n_spine, n_neck, n_tail = _allocate(joints - 19 - 2 * ears - jaw, (2, 1, 1), chain_weights)
 
     sk = _Skeleton()
     sk.add("root", None, (0, 0, 0))
@@ -119,49 +123,15 @@ def _build_quadruped(preset: Preset, joints: int, rng: np.random.Generator) -> t
     return sk, parts
 
 
-def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
+def _quadruped_motions(
+    sk: _Skeleton, rng: np.random.Generator, dress: Callable[[_Pose], None] | None = None
+) -> dict[str, SkeletonMotion]:
+    """Walk, run, gallop, idle and wag; ``dress`` poses extra parts (folded wings) in every one."""
     amp = float(rng.uniform(0.9, 1.1))
     leg_len = sk.pos("hips")[1]
     out: dict[str, SkeletonMotion] = {}
 
-    # Walk: lateral-sequence gait (LH, LF, RH, RF a quarter cycle apart), 1.07 s per stride.
-    p = _Pose(sk, 32, amp)
-    for chain, shift, style in (
-        ("leg_back_left", 0.0, "hind"),
-        ("leg_front_left", 0.25, "fore"),
-        ("leg_back_right", 0.5, "hind"),
-        ("leg_front_right", 0.75, "fore"),
-    ):
-        _leg_cycle(p, chain, shift, 0.32, 0.55, style)
-    p.spread("spine", 1, 0.08 * p.wave(1, 0.1))
-    p.add("hips", 2, 0.04 * p.wave(1))
-    p.add("hips", 0, 0.02 * p.wave(2))
-    p.spread("neck", 0, 0.06 * p.wave(2, 0.3))
-    p.add("head", 0, -0.05 * p.wave(2, 0.3))
-    p.spread("tail", 1, 0.35, lag=0.4)
-    p.spread("tail", 0, -0.25)
-    p.root[:, 2] = 0.58 * amp * leg_len * p.phase  # stride ~ twice the hip swing times leg length
-    p.root[:, 1] = 0.012 * leg_len * p.wave(2, 0.25)
-    out["walk"] = p.motion()
-
-    # Run: rotary gallop (hind pair, then fore pair half a cycle later), spine flexes each stride.
-    p = _Pose(sk, 24, amp)
-    for chain, shift, style in (
-        ("leg_back_left", 0.0, "hind"),
-        ("leg_back_right", 0.1, "hind"),
-        ("leg_front_left", 0.5, "fore"),
-        ("leg_front_right", 0.6, "fore"),
-    ):
-        _leg_cycle(p, chain, shift, 0.6, 0.9, style)
-    p.spread("spine", 0, 0.35 * p.wave(1, 0.3))
-    p.add("hips", 0, -0.12 * p.wave(1, 0.3))
-    p.spread("neck", 0, -0.15 * p.wave(1, 0.55) + 0.15)
-    p.add("head", 0, 0.1 * p.wave(1, 0.55))
-    p.spread("tail", 0, -0.3 * p.wave(1, 0.4) + 0.2)
-    p.spread("tail", 1, 0.15, lag=0.3)
-    p.root[:, 2] = 4.2 * leg_len * p.phase
-    p.root[:, 1] = 0.05 * leg_len * p.wave(1, 0.1)
-    out["run"] = p.motion()
+    out.update(_quadruped_gaits(sk, amp, dress))
 
     # Idle: breathing, looking around, slow tail sway, weight shifts; 2 s.
     p = _Pose(sk, 60, amp)
@@ -176,6 +146,8 @@ def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Ske
     p.add("ear_right", 2, -0.25 * np.maximum(0, p.wave(1, 0.6)) ** 4)
     p.add("jaw", 0, -0.12 * np.maximum(0, p.wave(2, 0.4)) ** 2)
     p.root[:, 1] = 0.004 * leg_len * p.wave(2)
+    if dress:
+        dress(p)
     out["idle"] = p.motion()
 
     # Wag: happy tail wagging (3 wags a second), hips counter-sway, head tilt; 1 s.
@@ -189,5 +161,56 @@ def _quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Ske
     p.add("ear_left", 2, 0.15 * p.wave(3))
     p.add("ear_right", 2, -0.15 * p.wave(3))
     p.add("jaw", 0, -0.25)
+    if dress:
+        dress(p)
     out["wag"] = p.motion()
+    return out
+
+
+def _quadruped_gaits(
+    sk: _Skeleton, amp: float, dress: Callable[[_Pose], None] | None = None
+) -> dict[str, SkeletonMotion]:
+    """Walk, run (a trot) and gallop of a four-legged skeleton, each at its gait's speed for the legs.
+
+    Footfalls: the walk is a lateral sequence (LH, LF, RH, RF a quarter stride apart), the trot moves
+    diagonal pairs together, the rotary gallop lands the hind pair, then the fore pair half a stride
+    later. Speeds, cadences and hip swings come from :func:`~.gaits.legged_stride` on the hind legs'
+    length, so the planted feet stay put while the root travels.
+    """
+    leg = float(sk.pos("leg_back_left_1")[1])
+    out: dict[str, SkeletonMotion] = {}
+    footfalls = {
+        "walk": (("leg_back_left", 0.0), ("leg_front_left", 0.25), ("leg_back_right", 0.5), ("leg_front_right", 0.75)),
+        "run": (("leg_back_left", 0.0), ("leg_front_right", 0.0), ("leg_back_right", 0.5), ("leg_front_left", 0.5)),
+        "gallop": (("leg_back_left", 0.0), ("leg_back_right", 0.1), ("leg_front_left", 0.5), ("leg_front_right", 0.6)),
+    }
+    for gait, feet in footfalls.items():
+        stride = legged_stride(leg, gait)
+        c = stride.cycles
+        p = _Pose(sk, stride.frames, amp)
+        lift = {"walk": 0.55, "run": 0.75, "gallop": 0.9}[gait]
+        for chain, shift in feet:
+            style = "hind" if "back" in chain else "fore"
+            _leg_cycle(p, chain, shift, stride.swing, lift, style, cycles=c, duty=stride.duty)
+        if gait == "gallop":  # the spine flexes and extends each stride, the head counters it
+            p.spread("spine", 0, 0.35 * p.wave(c, 0.3))
+            p.add("hips", 0, -0.12 * p.wave(c, 0.3))
+            p.spread("neck", 0, -0.15 * p.wave(c, 0.55) + 0.15)
+            p.add("head", 0, 0.1 * p.wave(c, 0.55))
+            p.spread("tail", 0, -0.3 * p.wave(c, 0.4) + 0.2)
+            p.spread("tail", 1, 0.15, lag=0.3, cycles=c)
+            p.root[:, 1] = 0.05 * leg * p.wave(c, 0.1)
+        else:
+            p.spread("spine", 1, 0.08 * p.wave(c, 0.1))
+            p.add("hips", 2, 0.04 * p.wave(c))
+            p.add("hips", 0, 0.02 * p.wave(2 * c))
+            p.spread("neck", 0, 0.06 * p.wave(2 * c, 0.3))
+            p.add("head", 0, -0.05 * p.wave(2 * c, 0.3))
+            p.spread("tail", 1, 0.35, lag=0.4, cycles=c)
+            p.spread("tail", 0, -0.25 if gait == "walk" else 0.05)
+            p.root[:, 1] = (0.012 if gait == "walk" else 0.03) * leg * p.wave(2 * c, 0.25)
+        p.root[:, 2] = stride.speed * p.phase * stride.frames / FPS
+        if dress:
+            dress(p)
+        out[gait] = p.motion()
     return out

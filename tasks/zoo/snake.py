@@ -8,13 +8,13 @@ import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
 from .pose import _body_wave, _chain_arclength, _Pose
-from .presets import TAU, Preset
+from .presets import JITTER, TAU, Preset
 from .skeleton import _Y, _allocate, _line, _Part, _Skeleton
 
 
 def _build_snake(preset: Preset, joints: int, rng: np.random.Generator) -> tuple[_Skeleton, list[_Part]]:
     s = preset.scale * 2.0  # the reference python is ~2 m long
-    jit = lambda: float(rng.uniform(0.93, 1.07))  # noqa: E731
+    jit = lambda: float(rng.uniform(1 - JITTER, 1 + JITTER))  # noqa: E731
     girth, head_f = 0.03 * preset.get("girth") * jit(), preset.get("head") * jit()
     jaw = joints >= 14
     n_spine, n_tail = _allocate(joints - 3 - jaw, (3, 4), (0.45, 0.55))

@@ -23,6 +23,7 @@ from skelgen4d.tasks.zoo import (
     make_zoo,
     write_zoo,
 )
+from skelgen4d.tasks.zoo.gaits import legged_stride
 
 
 def glb_json(path: Path) -> dict:
@@ -57,6 +58,10 @@ def test_each_kind_builds(creatures, kind: str) -> None:
     assert np.all(rig.weights[:, 0] >= rig.weights[:, 1])
     assert (rig.weights[:, 1] > 0.2).mean() > 0.1
     assert 0 not in rig.weight_indices[rig.weights > 0]  # the ground-level root moves no skin
+    # Bones of non-zero length: no joint sits on its parent.
+    bones = rig.rest_joint_positions[1:] - rig.rest_joint_positions[rig.parents[1:]]
+    assert np.linalg.norm(bones, axis=1).min() > 1e-4 * np.ptp(rig.rest_vertices, axis=0).max()
+    assert set(np.unique(rig.weight_indices[rig.weights > 0])) <= set(range(1, rig.num_joints))
     # Several looping 30 fps motions on the rig's joints.
     assert len(c.motions) >= 3
     for action, m in c.motions.items():
@@ -84,10 +89,11 @@ def test_locomotion_is_natural(creatures) -> None:
         r = walk.local_rotations[:, names.index(f"{chain}_1")]
         return np.arctan2(-r[:, 1, 2], r[:, 2, 2])  # rotation about X of R_y R_x R_z with yaw 0
 
-    # Lateral-sequence walk: left and right legs of a pair move half a cycle apart.
+    # Lateral-sequence walk: left and right legs of a pair move half a cycle apart (the swing is not a
+    # sinusoid but a long stance sweep and a quick return, so half a cycle later is not quite its mirror).
     for end in ("front", "back"):
-        corr = np.corrcoef(hip_pitch(f"leg_{end}_left"), hip_pitch(f"leg_{end}_right"))[0, 1]
-        assert corr < -0.9
+        left, right = hip_pitch(f"leg_{end}_left"), hip_pitch(f"leg_{end}_right")
+        assert np.corrcoef(left, right)[0, 1] < -0.7
     # The skinned feet stay near the ground and the body does not sink through it.
     verts = skin_rig(dog.rig, walk.world_transforms())
     assert verts[..., 1].min() > -0.05 * np.ptp(dog.rig.rest_vertices[:, 1])
@@ -125,10 +131,11 @@ def test_fifty_thousand_vertices_fast() -> None:
 
 
 def test_make_zoo_cycles_kinds() -> None:
-    zoo = make_zoo(seed=0, count=7, vertices=300)
+    n = len(KINDS)
+    zoo = make_zoo(seed=0, count=n + 2, vertices=300)
     assert [c.kind for c in zoo] == [*KINDS, KINDS[0], KINDS[1]]
-    assert len({c.name for c in zoo}) == 7
-    assert zoo[5].name == PRESETS["quadruped"][1].name
+    assert len({c.name for c in zoo}) == n + 2
+    assert zoo[n].name == PRESETS["quadruped"][1].name
 
 
 def test_write_zoo_layout_and_idempotence(tmp_path: Path) -> None:
@@ -136,7 +143,7 @@ def test_write_zoo_layout_and_idempotence(tmp_path: Path) -> None:
     out = tmp_path / "zoo"
     manifest = write_zoo(out, seed=0, count=5, vertices=600)
     assert isinstance(manifest, ZooManifest) and len(manifest.creatures) == 5
-    assert {c.kind for c in manifest.creatures} == set(KINDS)
+    assert [c.kind for c in manifest.creatures] == list(KINDS[:5])
     on_disk = ZooManifest.model_validate_json((out / MANIFEST_NAME).read_text())
     assert on_disk.creatures == manifest.creatures and on_disk.files == manifest.files
     files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
@@ -196,3 +203,82 @@ def test_lengthened_clips_travel_on_turn_and_vary_in_length() -> None:
     assert abs(turned[-1, 0]) > 0.3 * abs(turned[-1, 2] - turned[0, 2])  # the path curves sideways
     lengths = {m.frames for m in make_creature("quadruped", seed=3, vertices=300, seconds=3.0).motions.values()}
     assert len(lengths) > 1 and min(lengths) >= 30  # variable clip lengths around 3 s
+
+
+LEGGED = ("quadruped", "long_necked", "long_tailed", "winged_quadruped", "hexapod", "biped", "tailed_biped", "bird")
+
+
+@pytest.mark.parametrize("kind", LEGGED)
+def test_legged_gaits_travel_at_their_speed(creatures, kind: str) -> None:
+    """Root speed = stride length x cadence from the leg's length; faster gaits go faster."""
+    c = creatures[kind]
+    names = c.rig.joint_names
+    leg = c.rig.rest_joint_positions[names.index("leg_left_1" if "leg_left_1" in names else "leg_back_left_1")][1]
+    if kind in ("hexapod", "biped"):  # their strides take the hips' height as the leg length
+        leg = c.rig.rest_joint_positions[names.index("hips")][1]
+    speeds = {}
+    for gait in ("walk", "run", "gallop"):
+        if gait not in c.motions:
+            continue
+        m = c.motions[gait]
+        root = m.local_translations[:, 0]
+        speed = (root[-1, 2] - root[0, 2]) / ((m.frames - 1) / m.fps)
+        np.testing.assert_allclose(speed, legged_stride(leg, gait).speed, rtol=1e-6)
+        speeds[gait] = speed
+    assert list(speeds.values()) == sorted(speeds.values()) and len(speeds) >= 1
+    assert "run" in speeds or kind == "bird"
+
+
+@pytest.mark.parametrize("kind", ["quadruped", "long_necked", "winged_quadruped", "hexapod"])
+def test_planted_feet_do_not_slide(creatures, kind: str) -> None:
+    """A foot on the ground moves far slower than the body: the speed is the legs' own."""
+    c = creatures[kind]
+    names = c.rig.joint_names
+    foot = max(
+        i for i, n in enumerate(names) if n.startswith("leg_middle_left" if kind == "hexapod" else "leg_back_left")
+    )
+    for gait in ("walk", "run"):
+        m = c.motions[gait]
+        p = m.world_transforms()[:, foot, :3, 3]
+        v_foot = np.linalg.norm(np.diff(p[:, [0, 2]], axis=0), axis=1) * m.fps
+        v_root = np.linalg.norm(np.diff(m.local_translations[:, 0, [0, 2]], axis=0), axis=1).mean() * m.fps
+        low = p[:-1, 1] <= np.quantile(p[:, 1], 0.3)
+        assert np.median(v_foot[low]) < 0.3 * v_root, (gait, np.median(v_foot[low]), v_root)  # measured 0.1-0.2
+
+
+def test_speeds_in_body_lengths_are_those_of_animals(creatures) -> None:
+    """A dog walks about 0.5-1.5 body lengths a second and gallops 2-3x faster; a trout swims ~1."""
+    dog = creatures["quadruped"]
+    length = np.ptp(dog.rig.rest_vertices[:, 2])
+
+    def body_lengths_per_second(c, action: str) -> float:
+        m = c.motions[action]
+        root = m.local_translations[:, 0]
+        return float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]]) / ((m.frames - 1) / m.fps))
+
+    walk = body_lengths_per_second(dog, "walk") / length
+    assert 0.5 < walk < 1.5
+    assert 2.0 < body_lengths_per_second(dog, "gallop") / length / walk < 5.0
+    trout = creatures["fish"]
+    assert 0.5 < body_lengths_per_second(trout, "swim") / np.ptp(trout.rig.rest_vertices[:, 2]) < 3.0
+    crow = creatures["bird"]
+    assert body_lengths_per_second(crow, "fly") > 2 * body_lengths_per_second(crow, "walk")
+
+
+def test_idle_to_walk_starts_still_and_walks_off() -> None:
+    dog = make_creature("quadruped", seed=4, vertices=300, seconds=4.0)
+    clip = dog.motions["idle_to_walk"]
+    root = clip.local_translations[:, 0]
+    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=1) * clip.fps
+    walk = make_creature("quadruped", seed=4, vertices=300).motions["walk"]
+    walk_speed = (walk.local_translations[-1, 0, 2] - walk.local_translations[0, 0, 2]) / ((walk.frames - 1) / 30)
+    assert speed[:5].max() < 0.05 * walk_speed  # standing
+    assert speed[-5:].min() > 0.6 * walk_speed  # walking (speed change of the lengthened walk: +-30%)
+    rotations = clip.local_rotations
+    np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-9)
+    assert np.abs(np.diff(rotations, axis=0)).max() < 0.5  # the blend has no jump
+
+
+def test_proportions_vary_by_seed() -> None:
+    heights = [np.ptp(make_creature("long_necked", seed=s, vertices=300).rig.rest_vertices[:, 1]) for s in range(6)]
+    assert np.ptp(heights) / np.mean(heights) > 0.05
