@@ -401,7 +401,10 @@ def bench_dataset_files(
                     "vertices": outcome.vertices,
                     "joints": outcome.joints,
                     "frames": outcome.frames,
+                    "status": outcome.status,
+                    "relative_error": round(outcome.relative_error, 4) if outcome.relative_error is not None else None,
                     "seconds": round(seconds, 3),
+                    "rig_seconds": round(outcome.stages["rig"].seconds, 3) if "rig" in outcome.stages else None,
                     "fit_seconds": round(fit.seconds, 3) if fit else None,
                     "seconds_per_1k_vertices": seconds / outcome.vertices * 1000,
                 }

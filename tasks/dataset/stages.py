@@ -29,7 +29,7 @@ from ..ingest.base import SampleSpec
 from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
-CODE_VERSION = f"{__version__}+stage1.4"  # 1.3: clean source rigs, relative verdicts; 1.4: motion-rig rounds, sparse LM
+CODE_VERSION = f"{__version__}+stage1.5"  # 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size
 
 
 class StageConfig(BaseModel):

@@ -23,10 +23,12 @@ class RigConfig:
     max_joints : hard cap on the joint count (success criterion: 96)
     influences : joints per vertex (k of the sparse weights)
     decimate_to : face budget of the work mesh the skeleton and weights are computed on
-    voxel_resolution : voxels along the longest side for the solid (geometric)
+    voxel_resolution : voxels along the longest side for the solid, at most (geometric)
+    voxels_per_edge : the grid resolves the mesh's median edge with this many voxels, no finer
     max_voxels : bulky shapes get a coarser grid so the solid has about this many voxels
     band : level-set band width in voxels (geometric)
     target_joints : joints the geometric skeleton is resampled to (capped by ``max_joints``)
+    vertices_per_joint : and by the work mesh's vertices over this (small meshes, fewer joints)
     prune_ratio : side branches shorter than this x the local radius are pruned (geometric)
     min_branch : plus this fraction of the bounding-box diagonal (geometric)
     merge_distance : joints closer than this fraction of the diagonal are merged
@@ -48,9 +50,11 @@ class RigConfig:
     influences: int = 4
     decimate_to: int = 20000
     voxel_resolution: int = 128
+    voxels_per_edge: float = 3.0
     max_voxels: int = 150000
     band: float = 2.0
     target_joints: int = 64
+    vertices_per_joint: int = 6
     prune_ratio: float = 1.5
     min_branch: float = 0.02
     merge_distance: float = 0.005

@@ -2,7 +2,8 @@
 
 Pipeline: weld and decimate the mesh into a work mesh; voxelise it solid; extract the geodesic
 level-set tree of the solid (:mod:`.skeleton`); prune and resample it to at most ``max_joints``
-joints; solve bone-heat weights on the work mesh; carry them back to every input vertex.
+joints (fewer on small meshes); solve bone-heat weights on the work mesh; carry them back to every
+input vertex; drop joints whose subtree carries no weight.
 """
 
 from __future__ import annotations
@@ -13,10 +14,14 @@ import numpy as np
 
 from ...data_schemas.errors import InputError
 from ...data_schemas.rig import Rig
-from .config import RigConfig, assemble_rig
+from .config import RigConfig, assemble_rig, joint_names
 from .mesh import VoxelGrid, bbox_diagonal, make_work_mesh, transfer_weights, voxelize
 from .skeleton import Skeleton, reeb_tree, simplify
 from .skinning import bone_heat, top_k
+from .source import drop_unweighted_subtrees
+
+MIN_RESOLUTION = 48  # voxels along the longest side, at least (thin limbs of low-poly meshes)
+MIN_JOINTS = 8
 
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray, source: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
@@ -44,13 +49,33 @@ def geometric_skeleton(
     vertices : (M, 3) work-mesh vertices; faces : (F, 3)
     """
     diag = bbox_diagonal(vertices)
-    grid = voxelize(vertices, faces, adaptive_resolution(vertices, faces, config.voxel_resolution, config.max_voxels))
+    finest = min(config.voxel_resolution, detail_resolution(vertices, faces, config.voxels_per_edge))
+    grid = voxelize(vertices, faces, adaptive_resolution(vertices, faces, finest, config.max_voxels))
     tree = reeb_tree(grid, config.band)
-    target = min(config.target_joints, config.max_joints)
+    # A joint needs vertices to be posed by: small meshes get fewer joints (no free, unweighted ones).
+    target = min(config.target_joints, config.max_joints, max(MIN_JOINTS, len(vertices) // config.vertices_per_joint))
     skeleton = simplify(
         tree, config.max_joints, target, config.prune_ratio, config.min_branch * diag, config.merge_distance * diag
     )
     return skeleton, grid
+
+
+def detail_resolution(vertices: np.ndarray, faces: np.ndarray, voxels_per_edge: float) -> int:
+    """Voxels along the longest side that resolve the mesh's own detail: ``voxels_per_edge`` per
+    median edge, at least :data:`MIN_RESOLUTION` (a low-poly mesh gains nothing from a finer grid).
+
+    Parameters
+    ----------
+    vertices : (M, 3) work-mesh vertices; faces : (F, 3) (none: the finest grid is allowed)
+    """
+    if len(faces) == 0:
+        return 1 << 30
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    median_edge = float(np.median(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)))
+    longest = float(np.ptp(vertices, axis=0).max())
+    if median_edge <= 0:
+        return 1 << 30
+    return max(MIN_RESOLUTION, int(np.ceil(voxels_per_edge * longest / median_edge)))
 
 
 def adaptive_resolution(
@@ -101,4 +126,8 @@ def rig_geometric(vertices0: np.ndarray, faces: np.ndarray, config: RigConfig = 
         "voxel_size": f"{grid.size:.6g}",
         "seconds": f"{time.perf_counter() - start:.3f}",
     }
-    return assemble_rig(skeleton.positions, skeleton.parents, v.astype(np.float32), idx, w, "geometric", extra)
+    rig = drop_unweighted_subtrees(
+        assemble_rig(skeleton.positions, skeleton.parents, v.astype(np.float32), idx, w, "geometric", extra)
+    )
+    rig.joint_names = joint_names(rig.num_joints)
+    return rig

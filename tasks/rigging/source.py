@@ -60,6 +60,40 @@ def joint_weights(rig: Rig) -> np.ndarray:
     return np.bincount(rig.weight_indices[live], weights=rig.weights[live], minlength=rig.num_joints)
 
 
+def unweighted_subtrees(parents: np.ndarray, weighted: np.ndarray) -> np.ndarray:
+    """(J,) bool: joints whose whole subtree moves no vertex.
+
+    Parameters
+    ----------
+    parents : (J,) parents first; weighted : (J,) bool, the joint itself moves some vertex
+    """
+    subtree = np.asarray(weighted, dtype=bool).copy()
+    for j in range(len(parents) - 1, -1, -1):  # children come after their parents
+        if subtree[j] and parents[j] >= 0:
+            subtree[parents[j]] = True
+    return ~subtree
+
+
+def drop_unweighted_subtrees(rig: Rig) -> Rig:
+    """The rig without the joints whose whole subtree moves no vertex (their poses would be free).
+
+    Parameters
+    ----------
+    rig : (J joints, parents first)
+
+    Returns
+    -------
+    Rig with J' <= J joints (the root is kept), renumbered parents first, weights unchanged;
+    ``extra["dropped_joints"]`` counts the dropped ones.
+    """
+    drop = unweighted_subtrees(rig.parents.astype(np.int64), joint_weights(rig) > 0)
+    drop[rig.parents < 0] = False
+    if not drop.any():
+        return rig
+    extra = dict(rig.extra) | {"dropped_joints": str(int(drop.sum()))}
+    return _subset(rig, ~drop, rig.parents.astype(np.int64), extra)
+
+
 def clean_source_rig(rig: Rig, tolerance: float = COINCIDENT) -> Rig:
     """One tree of the joints that matter, with the file's skinning unchanged.
 
@@ -95,11 +129,7 @@ def clean_source_rig(rig: Rig, tolerance: float = COINCIDENT) -> Rig:
     pos = rig.rest_joint_positions
     limit = tolerance * rig_diagonal(rig.rest_vertices, pos)
     own = joint_weights(rig) > 0
-    subtree = own.copy()
-    for j in range(count - 1, -1, -1):  # children come after their parents
-        if subtree[j] and parents[j] >= 0:
-            subtree[parents[j]] = True
-    drop = ~subtree
+    drop = unweighted_subtrees(parents, own)
     children = np.bincount(parents[(parents >= 0) & ~drop], minlength=count)
     for j in range(count):
         if drop[j] or own[j]:

@@ -225,6 +225,24 @@ def test_fox_rigs(shared_file):
     assert fit(FitProblem.from_sequence(seq, source), FitConfig(solver="fast")).mse < 1e-12
 
 
+def test_geometric_rig_of_a_low_poly_bird(shared_file):
+    """A 497-vertex bird gets joints its vertices can pose (not 64 with a third unweighted), and
+    the fit with them still explains the motion (the dataset's 10% criterion)."""
+    from skelgen4d.tasks.rigging.source import joint_weights, unweighted_subtrees
+
+    seq = read_gltf(shared_file("real/Parrot.glb"), SampleSpec(frames=24)).sequence
+    rig = rig_geometric(seq.vertices[0], seq.faces)
+    assert validate_rig(rig) == []
+    work_vertices = int(rig.extra["work_vertices"])
+    assert rig.num_joints <= max(8, work_vertices // RigConfig().vertices_per_joint) + 8  # forks may add a few
+    assert not unweighted_subtrees(rig.parents, joint_weights(rig) > 0).any()
+    assert rig.joint_names == [f"joint_{i:02d}" for i in range(rig.num_joints)]
+    track = fit(FitProblem.from_sequence(seq, rig), FitConfig(solver="fast"))
+    _, scale = seq.normalization()
+    displacement = np.linalg.norm(seq.vertices - seq.vertices[:1], axis=-1).max() * scale
+    assert track.max_vertex_error <= 0.1 * displacement
+
+
 def test_rigged_figure_rigs(shared_file):
     result = read_gltf(shared_file("gltf/RiggedFigure.glb"), SampleSpec(frames=12))
     seq = result.sequence

@@ -21,7 +21,14 @@ from skelgen4d.tasks.ingest.base import SampleSpec
 from skelgen4d.tasks.ingest.fbx import read_fbx
 from skelgen4d.tasks.ingest.gltf import read_gltf
 from skelgen4d.tasks.rigging import rig_mesh, validate_rig
-from skelgen4d.tasks.rigging.source import carry_poses, clean_source_rig, joint_weights, source_rig
+from skelgen4d.tasks.rigging.source import (
+    carry_poses,
+    clean_source_rig,
+    drop_unweighted_subtrees,
+    joint_weights,
+    source_rig,
+    unweighted_subtrees,
+)
 from skelgen4d.tasks.rigging.validate import rig_diagonal
 
 
@@ -165,6 +172,23 @@ def test_clean_toy_rig_is_exact():
         raw.weights / raw.weights.sum(axis=1, keepdims=True),
     )
     np.testing.assert_allclose(rigid_skin(rig, carry_poses(raw, rig, world)), rigid_skin(normalized, world), atol=1e-6)
+
+
+def test_drop_unweighted_subtrees_keeps_chains_and_the_skin():
+    # 0 root (no weight) -> 1 (weighted) -> 2 (no weight) -> 3 (weighted); 1 -> 4 (no weight) -> 5 (no weight)
+    parents = np.array([-1, 0, 1, 2, 1, 4])
+    bind = compose_trs(np.arange(18, dtype=float).reshape(6, 3), np.broadcast_to(np.eye(3), (6, 3, 3)))
+    rest = np.random.default_rng(0).normal(size=(4, 3))
+    indices = np.array([[1, 3], [3, 1], [1, 0], [3, 0]])
+    weights = np.array([[0.5, 0.5], [0.9, 0.1], [1.0, 0.0], [1.0, 0.0]])
+    rig = Rig([f"j{i}" for i in range(6)], parents, bind, rest, indices, weights)
+    assert unweighted_subtrees(parents, joint_weights(rig) > 0).tolist() == [False, False, False, False, True, True]
+    kept = drop_unweighted_subtrees(rig)
+    assert kept.joint_names == ["j0", "j1", "j2", "j3"] and kept.parents.tolist() == [-1, 0, 1, 2]
+    assert kept.extra["dropped_joints"] == "2"
+    np.testing.assert_array_equal(kept.bind_matrices, bind[:4])
+    np.testing.assert_array_equal(kept.weight_indices[kept.weights > 0], indices[weights > 0])
+    assert drop_unweighted_subtrees(kept) is kept
 
 
 def test_coincident_roots_get_a_new_root():
