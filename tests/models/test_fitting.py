@@ -545,11 +545,12 @@ def test_flamingo_and_parrot_geometric_fits_are_bounded(shared_file):
     frames, 7-38 s), the sparse LM ends at its cap with the error of the full budget."""
     from skelgen4d.tasks.ingest.base import SampleSpec
     from skelgen4d.tasks.ingest.gltf import read_gltf
-    from skelgen4d.tasks.rigging import rig_mesh
+    from skelgen4d.tasks.rigging import RigConfig, rig_mesh
 
+    dense = RigConfig(vertices_per_joint=1)  # the 64-joint rig of the pathological case (the default gives ~40)
     for name in ("real/Flamingo.glb", "real/Parrot.glb"):
         sequence = read_gltf(shared_file(name), SampleSpec(frames=24)).sequence
-        rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric")
+        rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric", config=dense)
         problem = fitting.FitProblem.from_sequence(sequence, rig)
         full = fitting.fit(problem, fitting.FitConfig())
         short = fitting.fit(problem, fitting.FitConfig(sweeps=50))
