@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
-from .gaits import legged_stride, strouhal_speed
+from .gaits import legged_stride, strouhal_speed, wingbeat_loop
 from .pose import _leg_cycle, _Pose
 from .presets import FPS, JITTER, Preset
 from .skeleton import _Y, _Z, _allocate, _curve, _line, _mirror, _Part, _Skeleton
@@ -181,9 +181,11 @@ def _bird_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[str, Skeleton
     span = abs(sk.tips[sk.chains["wing_left"][-1]][0])
     out: dict[str, SkeletonMotion] = {}
 
-    # Fly: 3 wing beats a second; the hand folds on the upstroke, the body rises on the downstroke.
-    p = _Pose(sk, 30, amp)
-    beats = 3
+    # Fly: a crow beats about 3 times a second, bigger wings slower (:func:`~.gaits.wingbeat_loop`);
+    # the hand folds on the upstroke, the body rises on the downstroke.
+    wing_tip = sk.chains["wing_left"][-1]
+    frames, beats = wingbeat_loop(2 * abs(float(sk.tips[wing_tip][0])))
+    p = _Pose(sk, frames, amp)
     fly_speed = _beat_wings(p, beats)
     _tuck_legs(p)
     p.spread("neck", 0, 0.5)

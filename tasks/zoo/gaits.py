@@ -97,6 +97,17 @@ def strouhal_speed(motion: SkeletonMotion, tip: tuple[int, np.ndarray], axis: in
     return frequency * amplitude / STROUHAL
 
 
+def wingbeat_loop(span: float, fps: float = FPS) -> tuple[int, int]:
+    """(loop frames, beats per loop) of a flapping flight for a wingspan of ``span`` metres.
+
+    Bigger wings beat slower: about ``2.6 / sqrt(span)`` beats a second (a crow's 0.8 m, about 3 Hz;
+    an eagle's 2 m, under 2 Hz), the fewest whole beats making a loop of at least 24 frames.
+    """
+    frequency = 2.6 / math.sqrt(max(span, 1e-3))
+    beats = max(1, math.ceil(MIN_LOOP_FRAMES * frequency / fps))
+    return max(MIN_LOOP_FRAMES, round(beats * fps / frequency)), beats
+
+
 def stance_swing(phase: np.ndarray, duty: float) -> tuple[np.ndarray, np.ndarray]:
     """A foot's fore-aft position and lift over a stride.
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
 from .bird import _add_wing, _beat_wings, _fold_wings
+from .gaits import wingbeat_loop
 from .pose import _Pose
 from .presets import FPS, Preset
 from .quadruped import _build_quadruped, _quadruped_motions
@@ -35,9 +36,10 @@ def _winged_quadruped_motions(sk: _Skeleton, rng: np.random.Generator) -> dict[s
     out = _quadruped_motions(sk, rng, dress=_fold_wings)
     amp = float(rng.uniform(0.9, 1.1))
     leg = float(sk.pos("leg_back_left_1")[1])
-    # Fly: two beats a second (large wings beat slowly), legs folded back, neck stretched forward.
-    p = _Pose(sk, 30, amp)
-    beats = 2
+    # Fly: large wings beat slowly (:func:`~.gaits.wingbeat_loop`), legs folded back, neck stretched forward.
+    wing_tip = sk.chains["wing_left"][-1]
+    frames, beats = wingbeat_loop(2 * abs(float(sk.tips[wing_tip][0])))
+    p = _Pose(sk, frames, amp)
     speed = _beat_wings(p, beats)
     for end, sign in (("front", -1.0), ("back", 1.0)):
         for side in ("left", "right"):
