@@ -282,3 +282,22 @@ def test_idle_to_walk_starts_still_and_walks_off() -> None:
 def test_proportions_vary_by_seed() -> None:
     heights = [np.ptp(make_creature("long_necked", seed=s, vertices=300).rig.rest_vertices[:, 1]) for s in range(6)]
     assert np.ptp(heights) / np.mean(heights) > 0.05
+
+
+def test_new_plans_are_files_the_pipeline_reads(tmp_path: Path, validate_glb) -> None:
+    """The new body plans' GLBs validate (Khronos) and their BVHs give back the true joint motion."""
+    from skelgen4d.tasks.ingest.bvh import read_bvh
+
+    manifest = write_zoo(tmp_path, seed=1, count=len(KINDS), vertices=300, seconds=1.0)
+    truth = {c.name: c for c in make_zoo(seed=1, count=len(KINDS), vertices=300, seconds=1.0)}
+    for entry in manifest.creatures[5:]:
+        assert {"walk", "idle_to_walk"} <= {a.name for a in entry.actions}, entry.name
+        for action in entry.actions:
+            if action.name == "idle_to_walk":  # a blended clip: the most that can go wrong in one file
+                report = validate_glb(tmp_path / action.gltf)
+                assert report["errors"] == 0, (action.gltf, report["messages"])
+            if action.name in ("walk", "idle_to_walk"):
+                motion = read_bvh(tmp_path / action.bvh)
+                expected = truth[entry.name].motions[action.name].global_positions()
+                assert motion.joint_names == entry.joint_names and motion.frames == action.frames
+                np.testing.assert_allclose(motion.global_positions(), expected, atol=1e-5 * np.abs(expected).max())
