@@ -6,16 +6,21 @@ from __future__ import annotations
 
 import functools
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 
 from ..data_schemas.pose import PoseTrack
 from . import fitting_kernels as kernels
 from .fitting_problem import FitConfig, FitProblem, _track, over_frame_chunks
 from .transforms import axis_angle_to_matrix as axis_angle_to_matrix_np
 from .transforms import nearest_rotation
+
+if TYPE_CHECKING:
+    import scipy.sparse
+
+# scipy's sparse modules (a few tenths of a second of start-up) are imported where the sparse LM
+# needs them: a fit whose frames all converge in the sweeps never loads them.
 
 # ----------------------------------------------------------------------------------------------
 # fast: Kabsch sweeps (compiled) + Levenberg-Marquardt on per-bone rigid transforms, from moments
@@ -67,6 +72,8 @@ class BoneMoments:
     @functools.cached_property
     def to_first(self) -> scipy.sparse.csr_matrix:
         """Sums over pairs into their first bone, as one sparse product."""
+        import scipy.sparse
+
         p = len(self.pair_a)
         return scipy.sparse.csr_matrix((np.ones(p), (self.pair_a, np.arange(p))), shape=(self.joints, p))
 
@@ -166,6 +173,8 @@ class BlockSystem:
     """
 
     def __init__(self, moments: BoneMoments):
+        import scipy.sparse
+
         self.bones = np.flatnonzero(np.diff(moments.pair_start) > 0)
         slot = np.full(moments.joints, -1, dtype=np.int64)
         slot[self.bones] = np.arange(len(self.bones))
@@ -183,6 +192,9 @@ class BlockSystem:
 
     def solve(self, blocks: np.ndarray, g: np.ndarray) -> np.ndarray:
         """Solve the (T, P, 6, 6) block systems for right-hand sides g (T, J, 6); returns (T, J, 6)."""
+        import scipy.sparse
+        import scipy.sparse.linalg
+
         out = np.zeros(g.shape)
         rhs = g[:, self.bones].reshape(len(g), -1)
         for t in range(len(g)):

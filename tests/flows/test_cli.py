@@ -84,3 +84,37 @@ def test_eval_report_into_a_locked_data_root_is_refused(tmp_path):
         out = skelgen4d("eval", "report", "--data-root", str(root), "--checkpoints", str(checkpoints), "--json")
     assert_one_clear_error(out, str(root), "lock")
     assert not (root / "reports").exists()
+
+
+# What a command may not import: Prefect and torch take seconds to load, and ingest, rig and fit
+# (the fast solver) need neither; the command line itself needs only Click.
+NEVER_FOR_STAGE1 = ("torch", "prefect", "pymeshlab", "trimesh", "matplotlib")
+NOT_FOR_THE_COMMAND_LINE = NEVER_FOR_STAGE1 + ("numpy", "scipy", "numba", "pyarrow", "pydantic")
+
+
+def modules_after(code: str, tmp_path: Path) -> set[str]:
+    """The top-level packages loaded once ``code`` has run in a fresh interpreter."""
+    listing = tmp_path / "modules.json"
+    script = f"{code}\nimport json, sys\nopen({str(listing)!r}, 'w').write(json.dumps(sorted(sys.modules)))\n"
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return {name.split(".")[0] for name in json.loads(listing.read_text())}
+
+
+def test_the_command_line_loads_only_click(tmp_path):
+    """``skelgen4d --help`` and every command's parsing: each command imports what it needs when it runs."""
+    loaded = modules_after("import skelgen4d.flows.cli", tmp_path)
+    assert "click" in loaded
+    assert not loaded & set(NOT_FOR_THE_COMMAND_LINE), sorted(loaded & set(NOT_FOR_THE_COMMAND_LINE))
+
+
+def test_ingest_rig_and_fit_load_neither_prefect_nor_torch(tmp_path, shared_file):
+    fox = str(shared_file("gltf/Fox.glb"))
+    for args in (
+        ["ingest", fox, "--out", str(tmp_path / "root"), "--json"],
+        ["rig", fox, "--method", "source", "--out", str(tmp_path / "rig.npz"), "--json"],
+        ["fit", fox, "--rig", "source", "--json"],
+    ):
+        loaded = modules_after(f"from skelgen4d.flows.cli import main\nmain({args!r}, standalone_mode=False)", tmp_path)
+        assert not loaded & set(NEVER_FOR_STAGE1), (args[0], sorted(loaded & set(NEVER_FOR_STAGE1)))
+    assert (tmp_path / "rig.npz").exists() and list((tmp_path / "root" / "sequences").glob("Fox__*.npz"))
