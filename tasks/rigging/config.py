@@ -23,8 +23,7 @@ class RigConfig:
     max_joints : hard cap on the joint count (success criterion: 96)
     influences : joints per vertex (k of the sparse weights)
     decimate_to : face budget of the work mesh the skeleton and weights are computed on
-    voxel_resolution : voxels along the longest side for the solid, at most (geometric)
-    voxels_per_edge : the grid resolves the mesh's median edge with this many voxels, no finer
+    voxel_resolution : voxels along the longest side for the solid (geometric)
     max_voxels : bulky shapes get a coarser grid so the solid has about this many voxels
     band : level-set band width in voxels (geometric)
     target_joints : joints the geometric skeleton is resampled to (capped by ``max_joints``)
@@ -50,7 +49,6 @@ class RigConfig:
     influences: int = 4
     decimate_to: int = 20000
     voxel_resolution: int = 128
-    voxels_per_edge: float = 3.0
     max_voxels: int = 150000
     band: float = 2.0
     target_joints: int = 64

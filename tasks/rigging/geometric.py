@@ -20,7 +20,6 @@ from .skeleton import Skeleton, reeb_tree, simplify
 from .skinning import bone_heat, top_k
 from .source import drop_unweighted_subtrees
 
-MIN_RESOLUTION = 48  # voxels along the longest side, at least (thin limbs of low-poly meshes)
 MIN_JOINTS = 8
 
 
@@ -49,8 +48,7 @@ def geometric_skeleton(
     vertices : (M, 3) work-mesh vertices; faces : (F, 3)
     """
     diag = bbox_diagonal(vertices)
-    finest = min(config.voxel_resolution, detail_resolution(vertices, faces, config.voxels_per_edge))
-    grid = voxelize(vertices, faces, adaptive_resolution(vertices, faces, finest, config.max_voxels))
+    grid = voxelize(vertices, faces, adaptive_resolution(vertices, faces, config.voxel_resolution, config.max_voxels))
     tree = reeb_tree(grid, config.band)
     # A joint needs vertices to be posed by: small meshes get fewer joints (no free, unweighted ones).
     target = min(config.target_joints, config.max_joints, max(MIN_JOINTS, len(vertices) // config.vertices_per_joint))
@@ -58,24 +56,6 @@ def geometric_skeleton(
         tree, config.max_joints, target, config.prune_ratio, config.min_branch * diag, config.merge_distance * diag
     )
     return skeleton, grid
-
-
-def detail_resolution(vertices: np.ndarray, faces: np.ndarray, voxels_per_edge: float) -> int:
-    """Voxels along the longest side that resolve the mesh's own detail: ``voxels_per_edge`` per
-    median edge, at least :data:`MIN_RESOLUTION` (a low-poly mesh gains nothing from a finer grid).
-
-    Parameters
-    ----------
-    vertices : (M, 3) work-mesh vertices; faces : (F, 3) (none: the finest grid is allowed)
-    """
-    if len(faces) == 0:
-        return 1 << 30
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    median_edge = float(np.median(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)))
-    longest = float(np.ptp(vertices, axis=0).max())
-    if median_edge <= 0:
-        return 1 << 30
-    return max(MIN_RESOLUTION, int(np.ceil(voxels_per_edge * longest / median_edge)))
 
 
 def adaptive_resolution(

@@ -553,7 +553,7 @@ def test_flamingo_and_parrot_geometric_fits_are_bounded(shared_file):
         rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric", config=dense)
         problem = fitting.FitProblem.from_sequence(sequence, rig)
         full = fitting.fit(problem, fitting.FitConfig())
-        short = fitting.fit(problem, fitting.FitConfig(sweeps=50))
+        short = fitting.fit(problem, fitting.FitConfig(sweeps=20))
         assert short.extra["lm_frames"] >= 12, name
-        assert short.iterations <= 50 + fitting.FitConfig().max_lm_steps
+        assert short.iterations <= 20 + fitting.FitConfig().max_lm_steps
         assert short.mse <= 1.01 * full.mse, name
