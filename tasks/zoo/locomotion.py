@@ -13,6 +13,14 @@ from ...models.transforms import axis_rotation
 LOCOMOTION = {"walk", "run", "gallop", "fly", "glide", "swim", "dart", "slither", "idle_to_walk"}
 
 
+def _nearest_rotations(matrices: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) blends of rotations -> the nearest rotations (polar decomposition, det +1)."""
+    left, _, right = np.linalg.svd(matrices)
+    flip = np.where(np.linalg.det(left @ right) < 0, -1.0, 1.0)
+    left[..., :, 2] *= flip[..., None]
+    return left @ right
+
+
 def travelling_clip(
     motion: SkeletonMotion, frames: int, turn: float = 0.0, speed_change: float = 0.0
 ) -> SkeletonMotion:
@@ -21,24 +29,39 @@ def travelling_clip(
     Loop ``k`` repeats the joint angles and adds ``k`` strides (the loop's horizontal root
     displacement) to the root, so a walk keeps walking instead of jumping back. ``turn`` (radians
     over the clip) curves the path: the root's heading turns at a constant rate and its steps turn
-    with it. ``speed_change`` (a fraction) ramps the step length linearly from ``1 - x`` to
-    ``1 + x`` times the loop's, so one clip holds a speed change. Root height keeps the loop's.
+    with it. ``speed_change`` (a fraction) ramps the cadence linearly from ``1 - x`` to ``1 + x``
+    times the loop's: the clip plays the loop faster and faster (joint angles interpolated between
+    frames), so the speed changes as stride x cadence does and planted feet stay planted. Root
+    height keeps the loop's.
 
     Returns a new :class:`SkeletonMotion` at the same fps.
     """
     T = motion.frames
-    index = np.arange(frames) % T
-    rotations = motion.local_rotations[index].copy()
-    translations = motion.local_translations[index].copy()
+    rate = 1.0 + speed_change * np.linspace(-1.0, 1.0, frames)  # loop frames played per clip frame
+    phase = np.concatenate([[0.0], np.cumsum((rate[1:] + rate[:-1]) / 2)])
+    lo = np.floor(phase).astype(np.int64)
+    frac = phase - lo
+    here, there = lo % T, (lo + 1) % T
+    rotations = motion.local_rotations[here].copy()
+    translations = motion.local_translations[here].copy()
+    if np.any(frac > 0):
+        w = frac[:, None, None]
+        rotations = _nearest_rotations((1 - w[..., None]) * rotations + w[..., None] * motion.local_rotations[there])
+        translations = (1 - w) * translations + w * motion.local_translations[there]
     root = motion.local_translations[:, 0]
-    steps = np.diff(root, axis=0)  # (T-1, 3)
-    wrap = steps.mean(0) if len(steps) else np.zeros(3)  # the step from the last frame back to the first
-    steps = np.concatenate([steps, wrap[None]])[index[:-1]]  # the loop's steps, repeated
-    steps[:, 1] = 0.0  # height is the loop's own, not accumulated
-    ramp = 1.0 + speed_change * np.linspace(-1.0, 1.0, max(frames - 1, 1))
+    # One loop's stride: its own steps plus the step from the last frame back to the first (their mean).
+    stride = (root[-1] - root[0]) * T / max(T - 1, 1)
+    stride[1] = 0.0  # height is the loop's own, not accumulated
+
+    def unwrapped(n: np.ndarray) -> np.ndarray:
+        return root[n % T] + (n // T)[:, None] * stride
+
+    travelled = (1 - frac[:, None]) * unwrapped(lo) + frac[:, None] * unwrapped(lo + 1)
+    steps = np.diff(travelled, axis=0)
+    steps[:, 1] = 0.0
     heading = turn * np.arange(frames) / max(frames - 1, 1)
     yaw = axis_rotation(heading, 1)  # (frames, 3, 3)
-    steps = np.einsum("tij,tj->ti", yaw[1:], steps * ramp[:, None])
+    steps = np.einsum("tij,tj->ti", yaw[1:], steps)
     path = root[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
     translations[:, 0, [0, 2]] = path[:, [0, 2]]
     rotations[:, 0] = yaw @ rotations[:, 0]
@@ -67,10 +90,7 @@ def transition_clip(
     u = np.clip((np.arange(frames) - start) / max(blend, 1), 0.0, 1.0)
     w = u * u * (3 - 2 * u)  # smoothstep: no jerk where the blend starts or ends
     mixed = (1 - w)[:, None, None, None] * a.local_rotations + w[:, None, None, None] * b.local_rotations
-    left, _, right = np.linalg.svd(mixed)
-    flip = np.where(np.linalg.det(left @ right) < 0, -1.0, 1.0)  # keep proper rotations
-    left[..., :, 2] *= flip[..., None]
-    rotations = left @ right
+    rotations = _nearest_rotations(mixed)
     translations = b.local_translations.copy()
     root_a, root_b = a.local_translations[:, 0], b.local_translations[:, 0]
     steps = (1 - w[1:, None]) * np.diff(root_a, axis=0) + w[1:, None] * np.diff(root_b, axis=0)

@@ -301,3 +301,23 @@ def test_new_plans_are_files_the_pipeline_reads(tmp_path: Path, validate_glb) ->
                 expected = truth[entry.name].motions[action.name].global_positions()
                 assert motion.joint_names == entry.joint_names and motion.frames == action.frames
                 np.testing.assert_allclose(motion.global_positions(), expected, atol=1e-5 * np.abs(expected).max())
+
+
+def test_a_speed_change_is_a_change_of_cadence(creatures) -> None:
+    """Speeding up plays the stride faster: the root ends 1.3/0.7 times faster and feet stay planted."""
+    from skelgen4d.tasks.zoo import travelling_clip
+
+    dog = creatures["quadruped"]
+    walk = dog.motions["walk"]
+    clip = travelling_clip(walk, 4 * walk.frames, speed_change=0.3)
+    root = clip.local_translations[:, 0]
+    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=1) * clip.fps
+    stride = walk.frames // legged_stride(float(dog.rig.rest_joint_positions[2][1]), "walk").cycles
+    start, end = speed[:stride].mean(), speed[-stride:].mean()
+    assert 1.5 < end / start < 1.9  # 1.3 / 0.7 = 1.86 at the ends, a little less over a stride
+    foot = max(i for i, n in enumerate(dog.rig.joint_names) if n.startswith("leg_back_left"))
+    p = clip.world_transforms()[:, foot, :3, 3]
+    v_foot = np.linalg.norm(np.diff(p[:, [0, 2]], axis=0), axis=1) * clip.fps
+    low = p[:-1, 1] <= np.quantile(p[:, 1], 0.3)
+    assert np.median(v_foot[low] / speed[low]) < 0.3
+    np.testing.assert_allclose(np.linalg.det(clip.local_rotations), 1.0, atol=1e-9)
