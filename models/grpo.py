@@ -9,9 +9,16 @@ Rewards act on global joint positions ``x (K, T, J, 3)`` with ``v_t = x_{t+1} - 
   ``e^ = max(e - tau, 0)``, ``r~_bone = -mean(e^^2)``, ``r_bone = clip(r~_bone, r_min, 0)``
 - ``r = l_smooth r_smooth + l_dyn r_dyn + l_bone r_bone``
 
+Our one departure from the formulas: with a ``dyn_target`` (the data's own ``r~_dyn`` of the
+condition, given by the trainer) the dynamics reward is ``min(r~_dyn, target)``, so motion is
+rewarded up to the data's amount and not beyond it (uncapped, the term pays for any extra motion,
+sampling jitter included, which works against smoothness).
+
 The policy is Gaussian over standardised latents, ``z_t ~ N(mu_theta, sigma^2 I)`` with one shared
-sigma, so ``log p(P | c) = sum_t log N(z_t; mu_t, sigma^2 I)`` and, against a frozen reference,
-``KL = sum_t ||mu_theta,t - mu_ref,t||^2 / (2 sigma^2)`` (exact for equal-covariance Gaussians).
+sigma, so ``log p(P | c) = sum_t log N(z_t; mu_t, sigma^2 I)``. The fine-tuned policy may learn its
+own sigma; against the frozen reference ``N(mu_ref, sigma_ref^2 I)`` the KL per step is then
+``D (log(sigma_ref / sigma) + sigma^2 / (2 sigma_ref^2) - 1/2) + ||mu - mu_ref||^2 / (2 sigma_ref^2)``,
+which for ``sigma = sigma_ref`` is ``||mu - mu_ref||^2 / (2 sigma^2)`` (DESIGN.md's shared-sigma form).
 
 The paper gives no values for the constants; the defaults below are ours, chosen for geometry in
 the frame-0 unit cube at 30 fps (a zoo walk has r~_dyn around 0.05 to 0.3; its idle around 0.01).
@@ -36,25 +43,34 @@ class RewardConfig:
     l_smooth: float = 20.0
     l_dyn: float = 1.0
     l_bone: float = 10.0
+    dyn_to_data: bool = True  # cap r~_dyn at the condition's data value (reward matching, not exceeding)
 
 
 @dataclass
 class GRPOConfig:
     group_size: int = 8  # K samples per condition
-    beta: float = 0.1  # KL weight
-    temperature: float = 1.0  # policy std = temperature * sigma (sigma from the transformer stage)
+    beta: float = 0.001  # KL weight (the KL sums over horizon x D token dimensions: ~10^4 at the demo's sizes)
+    temperature: float = 1.0  # reference std = temperature * sigma (sigma from the transformer stage)
+    learn_sigma: bool = True  # the fine-tuned policy learns its std (sampling noise is what roughens motion)
+    sigma_gain: float = 5000.0  # log(sigma / sigma_ref) = sigma_gain * p: Adam moves p by ~lr a step
     adv_eps: float = 1e-4  # eps in A = (r - mean) / (std + eps)
     clip_eps: float | None = None  # PPO-style per-step ratio clipping (None: plain policy gradient)
     ppo_epochs: int = 1  # optimisation passes per sampled group (>1 only makes sense with clip_eps)
 
 
 def motion_rewards(
-    x: torch.Tensor, parents: np.ndarray | torch.Tensor, config: RewardConfig, joint_mask: torch.Tensor | None = None
+    x: torch.Tensor,
+    parents: np.ndarray | torch.Tensor,
+    config: RewardConfig,
+    joint_mask: torch.Tensor | None = None,
+    dyn_target: float | torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Sequence rewards of each sample.
 
     x : (K, T, J, 3) global joint positions, T >= 3; parents : (J,) with -1 for roots
     joint_mask : (J,) bool, valid joints (default all)
+    dyn_target : the data's ``r~_dyn`` for this condition; with ``config.dyn_to_data`` the dynamics
+        reward is capped there (``min(r~_dyn, target)``, the ``delta`` penalty unchanged)
     returns dict of (K,) tensors: smooth, dyn_raw (r~_dyn), dyn, bone_raw (r~_bone), bone, total
     """
     K, T, J, _ = x.shape
@@ -68,7 +84,8 @@ def motion_rewards(
 
     s = ((v.pow(2).sum(-1)) * m).sum(-1).sqrt()  # (K, T-1): ||vec(v_t)|| over valid joints
     dyn_raw = s.mean(-1)
-    dyn = torch.where(dyn_raw < config.delta, dyn_raw - config.gamma, dyn_raw)
+    paid = dyn_raw.clamp(max=float(dyn_target)) if config.dyn_to_data and dyn_target is not None else dyn_raw
+    dyn = torch.where(dyn_raw < config.delta, paid - config.gamma, paid)
 
     bones = mask & (parents_t >= 0) & mask[parents_t.clamp(min=0)]  # (J,) valid bones
     if bones.any():
@@ -94,15 +111,26 @@ def group_advantages(rewards: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     return (rewards - mean) / (std + eps)
 
 
-def gaussian_log_prob(z: torch.Tensor, mu: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(N, T, D) samples and means -> (N, T) per-step ``log N(z; mu, sigma^2 I)``."""
+def gaussian_log_prob(z: torch.Tensor, mu: torch.Tensor, sigma: float | torch.Tensor) -> torch.Tensor:
+    """(N, T, D) samples and means -> (N, T) per-step ``log N(z; mu, sigma^2 I)``; ``sigma`` a float or a
+    0-d tensor (a learned std gets its gradient)."""
     D = z.shape[-1]
-    return -(z - mu).pow(2).sum(-1) / (2 * sigma**2) - D * (math.log(sigma) + 0.5 * math.log(2 * math.pi))
+    log_sigma = torch.log(torch.as_tensor(sigma, dtype=z.dtype, device=z.device))
+    return -(z - mu).pow(2).sum(-1) / (2 * sigma**2) - D * (log_sigma + 0.5 * math.log(2 * math.pi))
 
 
-def gaussian_kl(mu: torch.Tensor, mu_ref: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(N, T, D) -> (N,) ``sum_t ||mu - mu_ref||^2 / (2 sigma^2)`` (KL of equal-sigma Gaussians, summed over steps)."""
-    return (mu - mu_ref).pow(2).sum((-1, -2)) / (2 * sigma**2)
+def gaussian_kl(
+    mu: torch.Tensor, mu_ref: torch.Tensor, sigma: float | torch.Tensor, sigma_ref: float | None = None
+) -> torch.Tensor:
+    """(N, T, D) -> (N,) ``KL(N(mu, sigma^2 I) || N(mu_ref, sigma_ref^2 I))`` summed over steps.
+
+    ``sigma_ref`` defaults to ``sigma``: then ``sum_t ||mu - mu_ref||^2 / (2 sigma^2)``.
+    """
+    sigma_ref = sigma if sigma_ref is None else sigma_ref
+    T, D = mu.shape[-2], mu.shape[-1]
+    ratio = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device) / sigma_ref
+    spread = T * D * (ratio.pow(2) / 2 - torch.log(ratio) - 0.5)  # 0 when sigma = sigma_ref
+    return (mu - mu_ref).pow(2).sum((-1, -2)) / (2 * sigma_ref**2) + spread
 
 
 def grpo_loss(

@@ -5,6 +5,13 @@ are sampled from the Gaussian policy over tokens, scored by the motion rewards o
 positions, and the policy gradient with group-normalised advantages plus ``beta * KL`` to the
 reference is taken. Before/after figures (each reward term) on held-out conditions sit beside the
 same terms of the data itself, so one sees whether fine-tuning moves each term toward the data.
+
+The policy (:class:`GaussianPolicy`) is the transformer's mean and one learned std. With the std
+fixed at the transformer's, fine-tuning cannot change what roughens sampled motion: a frame token
+is a change, so the sampling noise is velocity noise, and the reference's greedy rollout is about
+as smooth as the data while its samples are five times rougher. The dynamics reward is capped at
+the condition's own data value (``RewardConfig.dyn_to_data``), so it does not pay for that jitter.
+The fine-tuned std is stored as the checkpoint's ``sigma``: generation samples with it.
 """
 
 from __future__ import annotations
@@ -47,7 +54,7 @@ class GRPOTrainConfig:
     steps: int = 120
     conditions: int = 4  # conditions (sequences: P_1 + prompt + skeleton) per step
     horizon: int = 24  # generated frames after P_1
-    lr: float = 5e-5
+    lr: float = 1e-5  # the means' policy gradient is noisy at these group sizes: move them little
     min_lr_ratio: float = 0.5
     warmup: int = 5
     weight_decay: float = 0.0
@@ -61,22 +68,59 @@ class GRPOTrainConfig:
     log_every: int = 5
 
 
+class GaussianPolicy(torch.nn.Module):
+    """``z_t ~ N(mu_theta(c, z_<t), sigma^2 I)``: the transformer's means and one shared std.
+
+    ``sigma = sigma_ref * exp(sigma_gain * log_scale)`` when learned (``log_scale`` starts at 0, so
+    the policy starts as the reference); the gain gives the std a learning rate of its own under the
+    stage's one optimiser (Adam moves a parameter by about ``lr`` a step whatever its scale).
+    """
+
+    def __init__(self, transformer: MotionTransformer, sigma_ref: float, config: GRPOConfig):
+        super().__init__()
+        self.transformer, self.sigma_ref = transformer, float(sigma_ref)
+        self.gain = float(config.sigma_gain)
+        self.log_scale = torch.nn.Parameter(torch.zeros(()), requires_grad=config.learn_sigma)
+
+    @property
+    def sigma(self) -> torch.Tensor:
+        """The policy's std (0-d tensor, with gradient when learned)."""
+        return self.sigma_ref * torch.exp(self.gain * self.log_scale)
+
+    def forward(self, text: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced means, as :meth:`MotionTransformer.forward`."""
+        return self.transformer(text, z)
+
+
 def transformer_from_state(state: dict) -> MotionTransformer:
-    """The transformer stored in a transformer or GRPO checkpoint's payload."""
+    """The transformer stored in a transformer or GRPO checkpoint's payload (a GRPO checkpoint holds
+    the whole :class:`GaussianPolicy`; its std is the checkpoint's ``sigma``)."""
     tf = MotionTransformer(MotionTransformerConfig(**state["config"]["model"]))
-    tf.load_state_dict(state["model"])
+    weights = state["model"]
+    if "log_scale" in weights:
+        weights = {k.removeprefix("transformer."): v for k, v in weights.items() if k.startswith("transformer.")}
+    tf.load_state_dict(weights)
     return tf
 
 
 def _rewards_of(codec: MotionCodec, cond: SequenceCondition, z: torch.Tensor, config: RewardConfig) -> dict:
-    """Standardised tokens (K, T, D) of one condition -> reward terms (each (K,)) on FK positions."""
+    """Standardised tokens (K, T, D) of one condition -> reward terms (each (K,)) on FK positions.
+
+    The dynamics reward is capped at the condition's own data value (``config.dyn_to_data``).
+    """
     K = z.shape[0]
     poses = codec.decode(
         z, cond.code.expand(K, -1, -1), cond.joint_mask.expand(K, -1), cond.anchor.expand(K, -1, -1)
     )  # (K, T, J, 6)
     levels = depth_levels(cond.rec.parents)
     x = forward_kinematics(pose_to_local(poses.float()), cond.rec.parents, levels)[..., :3, 3]
-    return motion_rewards(x, cond.rec.parents, config)
+    return motion_rewards(x, cond.rec.parents, config, dyn_target=_data_dynamics(cond, z.shape[1]))
+
+
+def _data_dynamics(cond: SequenceCondition, frames: int) -> float:
+    """The data's ``r~_dyn`` over the condition's first ``frames`` true frames."""
+    x = torch.as_tensor(cond.rec.positions[:frames], dtype=torch.float64)
+    return float(torch.linalg.norm((x[1:] - x[:-1]).flatten(1), dim=-1).mean())
 
 
 def _sample_groups(policy, conds: list[SequenceCondition], k: int, horizon: int, sigma: float, gen):
@@ -89,26 +133,33 @@ def _sample_groups(policy, conds: list[SequenceCondition], k: int, horizon: int,
 
 @torch.no_grad()
 def evaluate_policy(
-    policy, ref, codec: MotionCodec, conds: list[SequenceCondition], config: GRPOTrainConfig, sigma: float, seed: int
+    policy: GaussianPolicy,
+    ref: GaussianPolicy | None,
+    codec: MotionCodec,
+    conds: list[SequenceCondition],
+    config: GRPOTrainConfig,
+    seed: int,
 ) -> dict:
-    """Mean rewards (total and each term) over ``eval_samples`` seeded samples per condition (the
-    same noise for every policy evaluated), the greedy rollout's total reward, and the KL to ``ref``
-    along the policy's own samples (per sequence, summed over steps)."""
+    """Mean rewards (total and each term) over ``eval_samples`` seeded samples per condition at the
+    policy's own std (the same noise for every policy evaluated), the greedy rollout's total reward,
+    and the KL to ``ref`` along the policy's own samples (per sequence, summed over steps)."""
     policy.eval()
+    sigma = float(policy.sigma.detach())
     acc: dict[str, float] = {}
     kl_sum, greedy = 0.0, 0.0
     for i, cond in enumerate(conds):
         gen = torch.Generator(device=codec.device).manual_seed(seed * 7919 + i)
-        text, z, _ = _sample_groups(policy, [cond], config.eval_samples, config.horizon, sigma, gen)
+        text, z, _ = _sample_groups(policy.transformer, [cond], config.eval_samples, config.horizon, sigma, gen)
         for name, v in _rewards_of(codec, cond, z, config.rewards).items():
             acc[name] = acc.get(name, 0.0) + float(v.mean())
         if ref is not None:
-            kl_sum += float(gaussian_kl(policy(text, z)[:, 1:], ref(text, z)[:, 1:], sigma).mean())
-        zg, _ = policy.rollout(text[:1], z[:1, :1], config.horizon)
+            mu, mu_ref = policy(text, z)[:, 1:], ref(text, z)[:, 1:]
+            kl_sum += float(gaussian_kl(mu, mu_ref, policy.sigma, ref.sigma_ref).mean())
+        zg, _ = policy.transformer.rollout(text[:1], z[:1, :1], config.horizon)
         greedy += float(_rewards_of(codec, cond, zg, config.rewards)["total"][0])
     n = max(len(conds), 1)
     out = {f"reward_{k}" if k != "total" else "reward": v / n for k, v in acc.items()}
-    out.update(greedy_reward=greedy / n, kl=kl_sum / n, kl_per_step=kl_sum / n / config.horizon)
+    out.update(greedy_reward=greedy / n, kl=kl_sum / n, kl_per_step=kl_sum / n / config.horizon, sigma=sigma)
     return out
 
 
@@ -117,7 +168,8 @@ def ground_truth_rewards(conds: list[SequenceCondition], config: GRPOTrainConfig
     acc: dict[str, float] = {}
     for cond in conds:
         x = torch.as_tensor(cond.rec.positions[: config.horizon + 1])[None].double()
-        for name, v in motion_rewards(x, cond.rec.parents, config.rewards).items():
+        target = _data_dynamics(cond, config.horizon + 1)
+        for name, v in motion_rewards(x, cond.rec.parents, config.rewards, dyn_target=target).items():
             acc[name] = acc.get(name, 0.0) + float(v[0])
     return {f"gt_reward_{k}" if k != "total" else "gt_reward": v / max(len(conds), 1) for k, v in acc.items()}
 
@@ -128,11 +180,12 @@ class _GRPOTrainer:
     def __init__(self, config: GRPOTrainConfig, tf_state: dict, codec: MotionCodec, splits, text_encoder, device):
         self.config, self.tf_state, self.codec, self.splits = config, tf_state, codec, splits
         self.text_encoder, self.device = text_encoder, device
-        self.ref = transformer_from_state(tf_state).to(device).eval()
+        sigma_ref = config.grpo.temperature * float(tf_state["sigma"])
+        frozen = GRPOConfig(learn_sigma=False)
+        self.ref = GaussianPolicy(transformer_from_state(tf_state), sigma_ref, frozen).to(device).eval()
         for p in self.ref.parameters():
             p.requires_grad_(False)
-        self.model = transformer_from_state(tf_state).to(device)
-        self.sigma = config.grpo.temperature * float(tf_state["sigma"])
+        self.model = GaussianPolicy(transformer_from_state(tf_state), sigma_ref, config.grpo).to(device)
         self.val_conds = self.conditions(list(splits.val.sequences()))
         self.before: dict | None = None
 
@@ -149,36 +202,50 @@ class _GRPOTrainer:
         G, K = len(conds), c.grpo.group_size
         gen = torch.Generator(device=dev).manual_seed(c.seed * 1_000_003 + step)
         self.model.eval()
-        text, z, means = _sample_groups(self.model, conds, K, c.horizon, self.sigma, gen)
-        with torch.no_grad():
-            rewards = [_rewards_of(self.codec, cd, z[g * K : (g + 1) * K], c.rewards) for g, cd in enumerate(conds)]
-            total = torch.stack([r["total"] for r in rewards]).float()  # (G, K)
-            adv = group_advantages(total, c.grpo.adv_eps)
-            logp_old = gaussian_log_prob(z[:, 1:], means, self.sigma).view(G, K, -1)
-            mu_ref = self.ref(text, z)[:, 1:]
+        sigma_old = float(self.model.sigma.detach())
+        text, z, means = _sample_groups(self.model.transformer, conds, K, c.horizon, sigma_old, gen)
+        noise = (z[:, 1:] - means) / sigma_old if sigma_old > 0 else torch.zeros_like(means)
         self.model.train()
-        logged = {"reward": float(total.mean())}
+        # The std's gradient is the reparameterised one of the same group-normalised reward (the
+        # samples rebuilt as means + sigma * noise, means fixed): the score-function estimate of one
+        # scalar over horizon x D noise dimensions is far too noisy to move it in a short run.
+        learn = self.model.log_scale.requires_grad
+        with torch.set_grad_enabled(learn):
+            sigma = self.model.sigma.float()
+            z_sigma = torch.cat([z[:, :1], means + sigma * noise], dim=1) if learn else z
+            rewards = [
+                _rewards_of(self.codec, cd, z_sigma[g * K : (g + 1) * K], c.rewards) for g, cd in enumerate(conds)
+            ]
+            total = torch.stack([r["total"] for r in rewards]).float()  # (G, K)
+        with torch.no_grad():
+            adv = group_advantages(total.detach(), c.grpo.adv_eps)
+            logp_old = gaussian_log_prob(z[:, 1:], means, sigma_old).view(G, K, -1)
+            mu_ref = self.ref(text, z)[:, 1:]
+        spread = total.detach().std(-1, unbiased=False, keepdim=True) + c.grpo.adv_eps
+        sigma_loss = -(total / spread).mean() if learn else None
+        logged = {"reward": float(total.detach().mean()), "sigma": sigma_old}
         for name in ("smooth", "dyn", "bone"):
-            logged[f"reward_{name}"] = float(torch.stack([r[name] for r in rewards]).mean())
-        for _ in range(c.grpo.ppo_epochs):
+            logged[f"reward_{name}"] = float(torch.stack([r[name].detach() for r in rewards]).mean())
+        for epoch in range(c.grpo.ppo_epochs):
             with autocast(dev):
                 mu = self.model(text, z)[:, 1:]  # teacher-forced means along the sampled tokens
-                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), self.sigma).view(G, K, -1)
-                kl = gaussian_kl(mu.float(), mu_ref.float(), self.sigma).view(G, K)
+                sigma = self.model.sigma.float()
+                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), sigma.detach()).view(G, K, -1)
+                kl = gaussian_kl(mu.float(), mu_ref.float(), sigma, self.ref.sigma_ref).view(G, K)
                 loss = grpo_loss(logp, adv, kl, c.grpo.beta, logp_old, c.grpo.clip_eps)
+            if sigma_loss is not None and epoch == 0:
+                loss = loss + sigma_loss
             yield loss, {**logged, "kl": float(kl.detach().mean())}
 
     def validate(self) -> dict:
         return {
             "val_reward": evaluate_policy(
-                self.model, self.ref, self.codec, self.val_conds, self.config, self.sigma, self.config.seed + 1
+                self.model, self.ref, self.codec, self.val_conds, self.config, self.config.seed + 1
             )["reward"]
         }
 
     def final(self) -> dict:
-        after = evaluate_policy(
-            self.model, self.ref, self.codec, self.val_conds, self.config, self.sigma, self.config.seed + 1
-        )
+        after = evaluate_policy(self.model, self.ref, self.codec, self.val_conds, self.config, self.config.seed + 1)
         before = self.before
         figures = {
             "reward_before": before["reward"],
@@ -192,7 +259,8 @@ class _GRPOTrainer:
             greedy_reward_before=before["greedy_reward"],
             greedy_reward_after=after["greedy_reward"],
             **ground_truth_rewards(self.val_conds, self.config),
-            policy_sigma=self.sigma,
+            policy_sigma=after["sigma"],
+            reference_sigma=self.ref.sigma_ref,
             val_conditions=len(self.val_conds),
             val_reward=after["reward"],
         )
@@ -208,10 +276,9 @@ class _GRPOTrainer:
             },
             "grpo_config": plain(self.config),
             "before": self.before,
-            **{
-                k: s[k]
-                for k in ("stats", "token_mean", "token_std", "sigma", "ae_model", "ae_config", "text_encoder_id")
-            },
+            **{k: s[k] for k in ("stats", "token_mean", "token_std", "ae_model", "ae_config", "text_encoder_id")},
+            "sigma": float(self.model.sigma.detach()) / self.config.grpo.temperature,  # what generation samples with
+            "reference_sigma": float(s["sigma"]),
         }
 
 
@@ -267,9 +334,7 @@ def train_grpo(
     if prior:
         trainer.before = prior["before"]
     else:
-        trainer.before = evaluate_policy(
-            trainer.ref, None, codec, trainer.val_conds, config, trainer.sigma, config.seed + 1
-        )
+        trainer.before = evaluate_policy(trainer.ref, None, codec, trainer.val_conds, config, config.seed + 1)
     result = run_stage(run, trainer, prior, dev, log, stop_after)
     if "metrics" in result:
         m = result["metrics"]
