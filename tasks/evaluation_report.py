@@ -6,7 +6,9 @@ character (shard ``category``, on its most common skeleton) the generator is con
 first pose ``P_1`` and the prompt of that character's sequences in turn and draws ``samples``
 motions of ``frames`` frames; the character's fitted pseudo-skeletons are the ground truth. Both
 sides are global joint positions in the frame-0 unit cube, then go through AnyTop's own
-normalisation in :func:`~skelgen4d.tasks.evaluation.anytop_metrics`.
+normalisation in :func:`~skelgen4d.tasks.evaluation.anytop_metrics`. Beside them, per split, the
+same metrics of the ground truth against itself (the sanity ceiling: coverage 100, local diversity 0)
+and of the trivial answer that holds each sequence's first pose for ``frames`` frames.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from pydantic import BaseModel
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .animate import find_generator
-from .evaluation import METRICS, ShardCharacter, anytop_metrics, bone_lengths, characters_from_shards, successful_rows
+from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards, successful_rows
+from .evaluation.text_control import FEATURE, ground_truth_control, pooled_accuracy, text_control
 from .training import (
     STAGE_CHECKPOINTS,
     MotionGenerator,
@@ -114,74 +117,50 @@ def generate_for_characters(
     return out
 
 
-def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
-    """The motion-feature vector that text control classifies by, comparable across skeletons.
+def hold_first_pose(characters: dict[str, ShardCharacter], config: EvaluationConfig) -> dict[str, list[np.ndarray]]:
+    """The trivial generator for AnyTop's metrics: ``config.samples`` motions per character, each the
+    first frame of the character's sequences in turn, held for ``config.frames`` frames.
 
-    positions (T, J, 3) global joint positions -> (10,) in units of the skeleton's mean bone length
-    (frame 1): the root's mean horizontal speed per frame and the std of its height, then the
-    quartiles and maximum over joints of each joint's swing (std over time of its root-relative
-    position) and of its pace (mean root-relative speed per frame). Distances are Euclidean.
+    Returns character -> list of (frames, J, 3) float32.
     """
-    x = np.asarray(positions, dtype=np.float64)
-    parents = np.asarray(parents)
-    scale = max(float(np.mean(bone_lengths(x[0], parents))) if len(parents) > 1 else 1.0, 1e-6)
-    root = x[:, 0]
-    rel = x - root[:, None]
-    moving = len(x) > 1
-    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1).mean() if moving else 0.0
-    swing = np.sqrt(((rel - rel.mean(0)) ** 2).sum(-1).mean(0))  # (J,)
-    pace = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(0) if moving else np.zeros(x.shape[1])
-    q = (25, 50, 75, 100)
-    return np.concatenate([[speed, root[:, 1].std()], np.percentile(swing, q), np.percentile(pace, q)]) / scale
+    return {
+        name: [
+            np.repeat(ch.positions[i % len(ch.ids)][:1], config.frames, axis=0).astype(np.float32)
+            for i in range(config.samples)
+        ]
+        for name, ch in characters.items()
+    }
 
 
-def text_control(generator: MotionGenerator, rows: list, config: EvaluationConfig) -> dict[str, dict]:
-    """For each character and each of its actions (distinct prompts), generate motions from one common
-    first pose and skeleton (the character's first sequence's, so only the prompt differs) and
-    classify each by the nearest ground-truth sequence of that character, on whatever skeleton that
-    sequence was fitted with (:func:`motion_features`, Euclidean).
-
-    rows : :func:`~skelgen4d.tasks.evaluation.successful_rows`. Returns character -> {actions,
-    correct, total, accuracy, chance}; characters with one action are skipped (nothing to tell apart).
-    """
+def reference_figures(
+    characters: dict[str, ShardCharacter], config: EvaluationConfig, splits: dict[str, set[str]]
+) -> dict[str, dict]:
+    """Coverage and local diversity of the ground truth itself and of holding the first pose, per split
+    (means over the split's characters of the per-character values of one run over all characters)."""
+    gt = {c: ch.positions for c, ch in characters.items()}
+    parents = {c: ch.parents for c, ch in characters.items()}
+    runs = {
+        "ground_truth": anytop_metrics(
+            gt, gt, parents, raw=config.raw, repetitions=config.repetitions, seed=config.seed
+        ),
+        "hold_first_pose": anytop_metrics(
+            gt,
+            hold_first_pose(characters, config),
+            parents,
+            raw=config.raw,
+            repetitions=config.repetitions,
+            seed=config.seed,
+        ),
+    }
     out: dict[str, dict] = {}
-    for name in sorted({r[0] for r in rows}):
-        mine = sorted((r for r in rows if r[0] == name), key=lambda r: r[1])
-        actions = sorted({r[2] for r in mine})
-        if len(actions) < 2:
-            continue
-        feats = np.stack([motion_features(r[3], np.asarray(r[5])) for r in mine])
-        parents, first = np.asarray(mine[0][5]), mine[0][4]
-        correct = total = 0
-        for k, prompt in enumerate(actions):
-            poses = generator.generate(
-                first,
-                parents,
-                prompt,
-                config.control_frames,
-                temperature=config.temperature,
-                seed=config.seed + 1000 + k,
-                samples=config.control_samples,
-            )
-            positions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
-            for motion in positions:
-                nearest = int(np.argmin(np.linalg.norm(feats - motion_features(motion, parents), axis=1)))
-                correct += int(mine[nearest][2] == prompt)
-                total += 1
-        out[name] = {
-            "actions": len(actions),
-            "correct": correct,
-            "total": total,
-            "accuracy": correct / max(total, 1),
-            "chance": 1.0 / len(actions),
-        }
+    for split, names in splits.items():
+        for answer, run in runs.items():
+            per = [run["per_character"][c] for c in sorted(names) if c in run["per_character"]]
+            for metric in ("coverage", "local_diversity"):
+                out.setdefault(split, {})[f"{answer}_{metric}"] = (
+                    float(np.mean([v[metric] for v in per])) if per else None
+                )
     return out
-
-
-def _pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:
-    rows = [v for k, v in per_character.items() if k in names]
-    total = sum(r["total"] for r in rows)
-    return sum(r["correct"] for r in rows) / total if total else None
 
 
 def held_out_creatures(checkpoints: str | os.PathLike[str], categories: list[str]) -> set[str]:
@@ -266,17 +245,25 @@ def evaluation_report(
             anytop.update(metrics)  # every character: the top-level figures
         else:
             anytop[split] = {m: metrics[m] for m in METRICS} | {f"{m}_std": metrics[f"{m}_std"] for m in METRICS}
+    for split, figures in reference_figures(characters, config, splits).items():
+        (anytop if split == "all" else anytop[split]).update(figures)
     report["anytop"] = anytop
-    control = text_control(generator, successful_rows(data_root), config)
+    rows = successful_rows(data_root)
+    frames = config.control_frames
+    control = text_control(generator, rows, frames, config.control_samples, config.temperature, config.seed)
+    truth = ground_truth_control(rows, frames)
     chance = [v["chance"] for v in control.values()]
+    seen = set(characters) - unseen
     report["text_control"] = {
-        "action_accuracy": _pooled_accuracy(control, set(characters) - unseen),
-        "unseen_action_accuracy": _pooled_accuracy(control, unseen),
+        "action_accuracy": pooled_accuracy(control, seen),
+        "unseen_action_accuracy": pooled_accuracy(control, unseen),
+        "gt_action_accuracy": pooled_accuracy(truth, seen),
+        "gt_unseen_action_accuracy": pooled_accuracy(truth, unseen),
         "chance": float(np.mean(chance)) if chance else None,
         "unseen_creatures": sorted(unseen),
         "per_character": control,
-        "feature": "root speed and height std, quartiles and maximum of the joints' root-relative swing and "
-        "speed, in mean bone lengths; nearest ground-truth sequence of the same character (Euclidean)",
+        "ground_truth_per_character": truth,
+        "feature": FEATURE,
     }
     report["seconds"] = time.perf_counter() - start
     return report
@@ -291,7 +278,16 @@ def summary(report: dict) -> dict:
         "grpo_reward_before": grpo.get("before"),
         "grpo_reward_after": grpo.get("after"),
         "anytop": {m: report["anytop"][m] for m in METRICS},
-        "text_control": {k: report["text_control"][k] for k in ("action_accuracy", "unseen_action_accuracy", "chance")},
+        "text_control": {
+            k: report["text_control"][k]
+            for k in (
+                "action_accuracy",
+                "unseen_action_accuracy",
+                "gt_action_accuracy",
+                "gt_unseen_action_accuracy",
+                "chance",
+            )
+        },
     }
 
 
@@ -382,6 +378,22 @@ def report_markdown(report: dict) -> str:
                 + " | ".join(f"{at[split][m]:.4g} ± {at[split][m + '_std']:.3g}" for m in METRICS)
                 + " |"
             )
+    lines += [
+        "",
+        "Coverage and local diversity of the ground truth against itself (the sanity ceiling) and of holding "
+        "each sequence's first pose (the trivial answer):",
+        "",
+        "| split | generated coverage | ground truth | hold first pose | generated local div. | ground truth "
+        "| hold first pose |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for split, figures in [("all", at)] + [(s, at[s]) for s in ("seen", "unseen") if s in at]:
+        lines.append(
+            f"| {split} | {_fmt(figures['coverage'])} | {_fmt(figures.get('ground_truth_coverage'))} "
+            f"| {_fmt(figures.get('hold_first_pose_coverage'))} | {_fmt(figures['local_diversity'])} "
+            f"| {_fmt(figures.get('ground_truth_local_diversity'))} "
+            f"| {_fmt(figures.get('hold_first_pose_local_diversity'))} |"
+        )
     if at["skipped"]:
         lines += ["", "Skipped: " + "; ".join(f"{k} ({v})" for k, v in at["skipped"].items()) + "."]
     tc = report.get("text_control")
@@ -393,14 +405,17 @@ def report_markdown(report: dict) -> str:
             f"Each character's actions generated from one common first pose and classified by the nearest ground-truth "
             f"sequence of that character ({tc['feature']}): "
             f"action accuracy {_fmt(tc['action_accuracy'])} on seen creatures, "
-            f"{_fmt(tc['unseen_action_accuracy'])} on unseen ones (chance {_fmt(tc['chance'])}).",
+            f"{_fmt(tc['unseen_action_accuracy'])} on unseen ones (chance {_fmt(tc['chance'])}). "
+            f"The ceiling, the data's own accuracy (each sequence's last frames classified the same way): "
+            f"{_fmt(tc.get('gt_action_accuracy'))} seen, {_fmt(tc.get('gt_unseen_action_accuracy'))} unseen.",
             "",
-            "| character | actions | correct / total | accuracy |",
-            "|---|---:|---:|---:|",
+            "| character | actions | correct / total | accuracy | ground truth |",
+            "|---|---:|---:|---:|---:|",
         ]
+        truth = tc.get("ground_truth_per_character", {})
         lines += [
             f"| {name}{' (unseen)' if name in tc['unseen_creatures'] else ''} | {v['actions']} "
-            f"| {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} |"
+            f"| {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} | {_fmt(truth.get(name, {}).get('accuracy'))} |"
             for name, v in tc["per_character"].items()
         ]
     return "\n".join(lines) + "\n"

@@ -153,7 +153,19 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
     control = report["text_control"]
     assert len(control["unseen_creatures"]) == 1 and 0 < control["chance"] < 1
     assert control["action_accuracy"] is None or 0 <= control["action_accuracy"] <= 1
+    # The classifier's ceiling: the data's own sequences, classified the same way.
+    assert set(control["ground_truth_per_character"]) == set(control["per_character"])
+    assert control["gt_action_accuracy"] is None or 0 <= control["gt_action_accuracy"] <= 1
+    assert {"gt_action_accuracy", "gt_unseen_action_accuracy"} <= set(first["evaluation"]["text_control"])
     assert "unseen" in anytop and "seen" in anytop
+    # AnyTop's sanity ceiling (the ground truth against itself) and the trivial answer (hold the first pose).
+    for figures in (anytop, anytop["seen"], anytop["unseen"]):
+        assert figures["ground_truth_coverage"] == 100.0 and figures["ground_truth_local_diversity"] < 1e-9
+        assert 0.0 <= figures["hold_first_pose_coverage"] <= 100.0
+    assert "hold first pose" in markdown
+    # Motion-GRPO's policy learns its std; generation samples with it.
+    grpo = report["stage2"]["stages"]["grpo"]
+    assert grpo["policy_sigma"] > 0 and grpo["reference_sigma"] > 0
     assert "## Text control" in markdown
 
 

@@ -441,3 +441,66 @@ def test_motions_from_shards(tmp_path):
     assert [m.shape for m in motions["dog"]] == [(25, 3, 3), (30, 3, 3)]  # sorted ids, failed and odd skeleton out
     assert motions["dog"][0][0, 0, 0] == float(ord("a"))
     assert parents["dog"].tolist() == chain and parents["cat"].tolist() == [-1, 0, 0, 1]
+
+
+# ------------------------------------------------------------------------------------------
+# Text control's classifier and AnyTop's reference answers (tasks/evaluation/text_control.py,
+# tasks/evaluation_report.py)
+# ------------------------------------------------------------------------------------------
+
+
+def _control_row(category: str, ident: str, action: str, positions: np.ndarray) -> tuple:
+    return (category, ident, f"... the action {action}.", positions, np.zeros((len(PARENTS), 6)), tuple(PARENTS))
+
+
+def test_ground_truth_control_tells_distinct_actions_apart_and_not_identical_ones():
+    from skelgen4d.tasks.evaluation.text_control import ground_truth_control, pooled_accuracy
+
+    walk = creature(speed=0.02, amp=0.6)
+    rows = [
+        _control_row("Dog", "a", "walk", walk),
+        _control_row("Dog", "b", "idle", creature(speed=0.0, amp=0.05)),
+        _control_row("Dog", "c", "run", creature(speed=0.06, amp=0.9, period=12.0)),
+        _control_row("Cat", "a", "walk", walk),  # two prompts over one motion: nothing to tell them apart by
+        _control_row("Cat", "b", "trot", walk.copy()),
+        _control_row("Eel", "a", "swim", walk),  # one action: skipped
+    ]
+    truth = ground_truth_control(rows, 60)
+    assert set(truth) == {"Cat", "Dog"}
+    assert truth["Dog"] == {"actions": 3, "correct": 3, "total": 3, "accuracy": 1.0, "chance": pytest.approx(1 / 3)}
+    assert truth["Cat"]["correct"] == 1 and truth["Cat"]["accuracy"] == 0.5  # the tie goes to the first id
+    assert pooled_accuracy(truth, {"Cat", "Dog"}) == pytest.approx(4 / 5)
+    assert pooled_accuracy(truth, {"Eel"}) is None
+
+
+def test_anytop_reference_answers_ground_truth_is_the_ceiling_and_holding_still_covers_less():
+    from skelgen4d.tasks.evaluation import ShardCharacter
+    from skelgen4d.tasks.evaluation_report import EvaluationConfig, hold_first_pose, reference_figures
+
+    def character(motions, parents=PARENTS):
+        n = len(motions)
+        joints = len(parents)
+        return ShardCharacter(parents, [str(i) for i in range(n)], [""] * n, motions, [np.zeros((joints, 6))] * n)
+
+    t = np.arange(90, dtype=np.float64)
+    ang = 2 * np.pi * t / 8  # a chain spinning a full turn every 8 frames: far from any still pose
+    spin = np.zeros((90, 3, 3))
+    spin[:, 1] = np.stack([np.cos(ang), np.sin(ang), 0 * t], -1)
+    spin[:, 2] = 2 * spin[:, 1]
+    characters = {
+        "Dog": character([creature(phase=0.5 * i, amp=0.5) for i in range(2)]),  # legs swing: a still pose covers
+        "Orb": character([spin], parents=np.array([-1, 0, 1])),
+    }
+    config = EvaluationConfig(samples=4, frames=60, repetitions=2, raw=True)  # positions in AnyTop's units
+    held = hold_first_pose(characters, config)
+    assert [m.shape for m in held["Dog"]] == [(60, 14, 3)] * 4
+    assert np.array_equal(held["Dog"][1][-1], characters["Dog"].positions[1][0].astype(np.float32))
+    figures = reference_figures(characters, config, {"all": {"Dog", "Orb"}, "seen": {"Dog"}, "unseen": {"Orb"}})
+    assert all(figures[s]["ground_truth_coverage"] == 100.0 for s in figures)
+    assert figures["all"]["ground_truth_local_diversity"] == pytest.approx(0.0, abs=1e-9)
+    assert figures["seen"]["hold_first_pose_local_diversity"] > 0.0
+    # Holding still does not cover a spinning chain; the split figures are the means of their characters'
+    assert figures["unseen"]["hold_first_pose_coverage"] < 5.0
+    assert figures["all"]["hold_first_pose_coverage"] == pytest.approx(
+        (figures["seen"]["hold_first_pose_coverage"] + figures["unseen"]["hold_first_pose_coverage"]) / 2
+    )

@@ -1,0 +1,126 @@
+"""Text control: does the prompt choose the action? Motions are classified by the nearest
+ground-truth sequence of the same character, by a skeleton-independent motion-feature distance.
+
+References are each ground-truth sequence's first ``frames`` frames: the window a generated motion
+of ``frames`` frames from a first pose covers (the features depend on the window's length: with
+whole sequences as references, 60-frame windows of the data itself were classified right only 17
+times out of 22 on the demo's data, against 22 with equal windows). The ceiling a generator can
+reach is the accuracy of the data itself (:func:`ground_truth_control`): each sequence's last
+``frames`` frames (disjoint from its first window when the clip is at least twice as long) are
+classified against every reference of its character.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .normalise import bone_lengths
+
+FEATURE = (
+    "root speed and height std, quartiles and maximum of the joints' root-relative swing and speed, in mean "
+    "bone lengths; nearest ground-truth sequence of the same character (Euclidean), references the sequences' "
+    "first frames of the generated length"
+)
+
+Row = tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]  # successful_rows' entries
+
+
+def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """The motion-feature vector that text control classifies by, comparable across skeletons.
+
+    positions (T, J, 3) global joint positions -> (10,) in units of the skeleton's mean bone length
+    (frame 1): the root's mean horizontal speed per frame and the std of its height, then the
+    quartiles and maximum over joints of each joint's swing (std over time of its root-relative
+    position) and of its pace (mean root-relative speed per frame). Distances are Euclidean.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    parents = np.asarray(parents)
+    scale = max(float(np.mean(bone_lengths(x[0], parents))) if len(parents) > 1 else 1.0, 1e-6)
+    root = x[:, 0]
+    rel = x - root[:, None]
+    moving = len(x) > 1
+    speed = np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=-1).mean() if moving else 0.0
+    swing = np.sqrt(((rel - rel.mean(0)) ** 2).sum(-1).mean(0))  # (J,)
+    pace = np.linalg.norm(np.diff(rel, axis=0), axis=-1).mean(0) if moving else np.zeros(x.shape[1])
+    q = (25, 50, 75, 100)
+    return np.concatenate([[speed, root[:, 1].std()], np.percentile(swing, q), np.percentile(pace, q)]) / scale
+
+
+def _characters(rows: list[Row]) -> dict[str, list[Row]]:
+    """Character -> its rows in id order, for characters with at least two actions (distinct prompts)."""
+    out = {}
+    for name in sorted({r[0] for r in rows}):
+        mine = sorted((r for r in rows if r[0] == name), key=lambda r: r[1])
+        if len({r[2] for r in mine}) >= 2:
+            out[name] = mine
+    return out
+
+
+def _references(mine: list[Row], frames: int) -> np.ndarray:
+    """(S, 10) features of each sequence's first ``frames`` frames."""
+    return np.stack([motion_features(r[3][:frames], np.asarray(r[5])) for r in mine])
+
+
+def _nearest_action(refs: np.ndarray, mine: list[Row], features: np.ndarray) -> str:
+    return mine[int(np.argmin(np.linalg.norm(refs - features, axis=1)))][2]
+
+
+def _entry(actions: int, correct: int, total: int) -> dict:
+    return {
+        "actions": actions,
+        "correct": correct,
+        "total": total,
+        "accuracy": correct / max(total, 1),
+        "chance": 1.0 / actions,
+    }
+
+
+def ground_truth_control(rows: list[Row], frames: int) -> dict[str, dict]:
+    """The data's own text-control accuracy, the ceiling of a generator's.
+
+    rows : :func:`~skelgen4d.tasks.evaluation.successful_rows`; frames : the generated length. Each
+    sequence's last ``frames`` frames are classified against the first ``frames`` frames of every
+    sequence of its character. Returns character -> {actions, correct, total, accuracy, chance}.
+    """
+    out: dict[str, dict] = {}
+    for name, mine in _characters(rows).items():
+        refs = _references(mine, frames)
+        hits = [_nearest_action(refs, mine, motion_features(r[3][-frames:], np.asarray(r[5]))) == r[2] for r in mine]
+        out[name] = _entry(len({r[2] for r in mine}), int(sum(hits)), len(hits))
+    return out
+
+
+def text_control(generator, rows: list[Row], frames: int, samples: int, temperature: float, seed: int) -> dict:
+    """For each character and each of its actions (distinct prompts), generate ``samples`` motions of
+    ``frames`` frames from one common first pose and skeleton (the character's first sequence's, so
+    only the prompt differs) and classify each by the nearest reference of that character.
+
+    generator : a :class:`~skelgen4d.tasks.training.MotionGenerator`; rows :
+    :func:`~skelgen4d.tasks.evaluation.successful_rows`. Returns character -> {actions, correct,
+    total, accuracy, chance}; characters with one action are skipped (nothing to tell apart).
+    """
+    from ..training import positions_from_poses
+
+    out: dict[str, dict] = {}
+    for name, mine in _characters(rows).items():
+        actions = sorted({r[2] for r in mine})
+        refs = _references(mine, frames)
+        parents, first = np.asarray(mine[0][5]), mine[0][4]
+        correct = total = 0
+        for k, prompt in enumerate(actions):
+            poses = generator.generate(
+                first, parents, prompt, frames, temperature=temperature, seed=seed + 1000 + k, samples=samples
+            )
+            for motion in positions_from_poses(torch.as_tensor(poses), parents).numpy():
+                correct += int(_nearest_action(refs, mine, motion_features(motion, parents)) == prompt)
+                total += 1
+        out[name] = _entry(len(actions), correct, total)
+    return out
+
+
+def pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:
+    """Correct over total, pooled over the characters in ``names`` (None when none was classified)."""
+    rows = [v for k, v in per_character.items() if k in names]
+    total = sum(r["total"] for r in rows)
+    return sum(r["correct"] for r in rows) / total if total else None
