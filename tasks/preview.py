@@ -13,10 +13,27 @@ from ..data_schemas.errors import InputError
 MAX_DRAWN_FACES = 3000  # enough to read the shape; matplotlib slows down past a few thousand
 
 
-def _view_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Axis limits (3,) centre and half-size covering every frame, equal on all axes."""
-    lo, hi = vertices.reshape(-1, 3).min(0), vertices.reshape(-1, 3).max(0)
-    return (lo + hi) / 2, np.full(3, (hi - lo).max() / 2 * 1.05)
+def _view_axes(vertices: np.ndarray, follow: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Axis limits: (T, 3) centres and (3,) half-size, equal on all axes.
+
+    Without ``follow`` one view covers every frame; with it each frame is centred on the body's
+    horizontal middle (the vertical centre stays fixed, so sinking and rising show) and the size is
+    the largest single-frame extent, so a creature that travels far stays large enough to see.
+    """
+    lo, hi = vertices.min(1), vertices.max(1)  # (T, 3) per frame
+    if not follow:
+        lo_all, hi_all = lo.min(0), hi.max(0)
+        centre = np.broadcast_to((lo_all + hi_all) / 2, lo.shape)
+        return centre, np.full(3, (hi_all - lo_all).max() / 2 * 1.05)
+    centre = (lo + hi) / 2
+    centre[:, 2] = (lo[:, 2].min() + hi[:, 2].max()) / 2  # axis 2 is the vertical one here
+    half = max(float((hi - lo).max()) / 2 * 1.4, float(hi[:, 2].max() - lo[:, 2].min()) / 2 * 1.05)
+    return centre, np.full(3, half)
+
+
+def _grid_lines(centre: float, half: float, spacing: float) -> np.ndarray:
+    """World-fixed grid positions inside ``centre +- half`` (the ground slides past a moving view)."""
+    return np.arange(np.ceil((centre - half) / spacing), np.floor((centre + half) / spacing) + 1) * spacing
 
 
 def render_frames(
@@ -27,6 +44,7 @@ def render_frames(
     frames: list[int],
     size: int = 320,
     up: int = 1,
+    follow: bool = True,
 ) -> list[np.ndarray]:
     """Render selected frames to RGB images.
 
@@ -34,6 +52,8 @@ def render_frames(
     ----------
     vertices : (T, N, 3); faces : (F, 3); joints : (T, J, 3) or None; parents : (J,) or None
     frames : indices to draw; up : the vertical axis (1 = Y-up, glTF's)
+    follow : the view follows the body (see :func:`_view_axes`); the grid is fixed to the world,
+        its spacing half the first frame's largest extent, so travel shows as the ground sliding by
 
     Every frame shows the ground (a grid at the first frame's lowest point, where the creature
     stands) and, with joints, the root's path over the ground up to that frame, so travel and any
@@ -51,13 +71,14 @@ def render_frames(
 
     order = [a for a in (0, 2, 1) if a != up][:2] + [up]  # matplotlib draws its z axis upwards
     v = vertices[..., order]
-    centre, half = _view_axes(v)
+    centres, half = _view_axes(v, follow)
     ground = float(v[0, :, 2].min())
-    grid = np.linspace(-1.0, 1.0, 5)
+    spacing = max(float(np.ptp(v[0], axis=0).max()) / 2, 1e-9)
     drawn = faces[:: max(1, len(faces) // MAX_DRAWN_FACES)] if len(faces) else faces
     images = []
     fig = plt.figure(figsize=(size / 80, size / 80), dpi=80)
     for t in frames:
+        centre = centres[t]
         fig.clf()
         ax = fig.add_subplot(projection="3d")
         if len(drawn):
@@ -68,13 +89,16 @@ def render_frames(
             )
         else:
             ax.scatter(*v[t, :: max(1, v.shape[1] // 2000)].T, s=0.5, alpha=0.4)
-        for g in grid:  # the ground grid over the view's extent
-            x = centre[0] + g * half[0]
-            y = centre[1] + g * half[1]
-            ax.plot([x, x], [centre[1] - half[1], centre[1] + half[1]], [ground, ground], color="0.6", linewidth=0.5)
-            ax.plot([centre[0] - half[0], centre[0] + half[0]], [y, y], [ground, ground], color="0.6", linewidth=0.5)
+        y_span = [centre[1] - half[1], centre[1] + half[1]]
+        x_span = [centre[0] - half[0], centre[0] + half[0]]
+        for x in _grid_lines(centre[0], half[0], spacing):  # the ground grid, fixed to the world
+            ax.plot([x, x], y_span, [ground, ground], color="0.6", linewidth=0.5)
+        for y in _grid_lines(centre[1], half[1], spacing):
+            ax.plot(x_span, [y, y], [ground, ground], color="0.6", linewidth=0.5)
         if joints is not None:
-            path = joints[: t + 1, 0][..., order]
+            path = joints[: t + 1, 0][..., order].astype(np.float64)
+            outside = (np.abs(path[:, :2] - centre[:2]) > half[:2]).any(-1)
+            path[outside] = np.nan  # matplotlib's 3D axes do not clip: break the line where it leaves the view
             ax.plot(path[:, 0], path[:, 1], np.full(len(path), ground), color="forestgreen", linewidth=1.5)
         if joints is not None and parents is not None:
             j = joints[t][..., order]
