@@ -6,7 +6,6 @@ Quaternions are ``(x, y, z, w)`` (glTF's order). Every function takes any leadin
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse
 
 # Forward kinematics that the records themselves need lives with the schemas; re-exported here
 # with the rest of the transform maths.
@@ -187,6 +186,8 @@ def linear_blend_skinning(
     -------
     (T, N, 3) skinned positions
     """
+    import scipy.sparse  # here, not at the top: a cached ingest never loads scipy (about 0.2 s)
+
     frames, num_joints = joint_matrices.shape[:2]
     n, k = joints.shape
     used = np.asarray(weights).ravel() != 0  # zero-weight slots may hold padding indices

@@ -13,91 +13,73 @@ The data root's layout and lock are in :mod:`skelgen4d.data_schemas.dataroot`.
 
 from __future__ import annotations
 
-from ...data_schemas.dataroot import data_root_lock, record_path
-from .outputs import (
-    MANIFEST_SCHEMA,
-    build_report,
-    current_shards,
-    frames_figures,
-    report_markdown,
-    write_manifest,
-    write_report,
-    write_shards,
-)
-from .process import (
-    MAX_BATCH,
-    BatchError,
-    crashed_outcome,
-    discover_items,
-    load_sequence_meta,
-    one_compute_thread_per_worker,
-    outcomes_after_crash,
-    plan_batches,
-    process_batch,
-    process_item,
-    remove_stale_temporaries,
-)
-from .records import (
-    STAGES,
-    STATUSES,
-    SequenceOutcome,
-    StageOutput,
-    StageRecord,
-    failed_ids,
-    load_outcomes,
-    read_outcome,
-    write_outcome,
-)
-from .stages import (
-    CODE_VERSION,
-    StageConfig,
-    Verdict,
-    fit_stage,
-    fitted_row,
-    judge_fit,
-    max_displacement,
-    rig_stage,
-    skeleton_row,
-)
+import importlib
 
-__all__ = [
-    "CODE_VERSION",
-    "MANIFEST_SCHEMA",
-    "MAX_BATCH",
-    "STAGES",
-    "STATUSES",
-    "BatchError",
-    "SequenceOutcome",
-    "StageConfig",
-    "StageOutput",
-    "StageRecord",
-    "Verdict",
-    "build_report",
-    "crashed_outcome",
-    "current_shards",
-    "data_root_lock",
-    "discover_items",
-    "failed_ids",
-    "fit_stage",
-    "fitted_row",
-    "frames_figures",
-    "judge_fit",
-    "load_outcomes",
-    "load_sequence_meta",
-    "max_displacement",
-    "one_compute_thread_per_worker",
-    "outcomes_after_crash",
-    "plan_batches",
-    "process_batch",
-    "process_item",
-    "read_outcome",
-    "record_path",
-    "remove_stale_temporaries",
-    "report_markdown",
-    "rig_stage",
-    "skeleton_row",
-    "write_manifest",
-    "write_outcome",
-    "write_report",
-    "write_shards",
-]
+from ...data_schemas.dataroot import data_root_lock, record_path
+
+# Where each name lives. The names are loaded on first use, so that the CLI's ``rig`` and ``fit``
+# (which need only :mod:`.stages`) do not import Parquet, the manifest and the report code.
+_HOMES = {
+    "outputs": (
+        "MANIFEST_SCHEMA",
+        "build_report",
+        "current_shards",
+        "frames_figures",
+        "report_markdown",
+        "write_manifest",
+        "write_report",
+        "write_shards",
+    ),
+    "process": (
+        "MAX_BATCH",
+        "BatchError",
+        "crashed_outcome",
+        "discover_items",
+        "load_sequence_meta",
+        "one_compute_thread_per_worker",
+        "outcomes_after_crash",
+        "plan_batches",
+        "process_batch",
+        "process_item",
+        "remove_stale_temporaries",
+    ),
+    "records": (
+        "STAGES",
+        "STATUSES",
+        "SequenceOutcome",
+        "StageOutput",
+        "StageRecord",
+        "failed_ids",
+        "load_outcomes",
+        "read_outcome",
+        "write_outcome",
+    ),
+    "stages": (
+        "CODE_VERSION",
+        "StageConfig",
+        "Verdict",
+        "fit_stage",
+        "fitted_row",
+        "judge_fit",
+        "max_displacement",
+        "rig_stage",
+        "skeleton_row",
+    ),
+}
+_HOME = {name: module for module, names in _HOMES.items() for name in names}
+
+
+def __getattr__(name: str):
+    """Load a re-exported name from its module on first use (PEP 562)."""
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_HOME[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME))
+
+
+__all__ = ["data_root_lock", "record_path", *_HOME]

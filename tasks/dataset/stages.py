@@ -24,7 +24,6 @@ from ...data_schemas.motion import SkeletonMotion
 from ...data_schemas.pose import PoseTrack
 from ...data_schemas.rig import Rig
 from ...data_schemas.sequence import MeshSequence, SequenceMeta, unit_cube_normalization
-from ...data_schemas.shards import SHARD_SCHEMA_VERSION, build_row
 from ..ingest.base import SampleSpec
 from ..ingest.pipeline import rest_world_transforms
 
@@ -183,6 +182,8 @@ def fitted_row(
     window: int = 0,
 ) -> dict:
     """The shard row of a fit (through :func:`~skelgen4d.data_schemas.shards.build_row`)."""
+    from ...data_schemas.shards import SHARD_SCHEMA_VERSION, build_row  # pyarrow: only where rows are built
+
     offset, scale = sequence.normalization()
     return build_row(
         {
@@ -258,6 +259,7 @@ def skeleton_row(
     seq_id: str, meta: SequenceMeta, motion: SkeletonMotion, config: StageConfig, frames_available: int, window: int = 0
 ) -> dict:
     """The shard row of ground-truth skeleton motion (a BVH without a mesh): ``kind = "skeleton"``."""
+    from ...data_schemas.shards import SHARD_SCHEMA_VERSION, build_row
     from ...models.fitting import world_to_poses
 
     world, rest, verdict = skeleton_verdict(motion, config)

@@ -88,7 +88,7 @@ def test_eval_report_into_a_locked_data_root_is_refused(tmp_path):
 
 # What a command may not import: Prefect and torch take seconds to load, and ingest, rig and fit
 # (the fast solver) need neither; the command line itself needs only Click.
-NEVER_FOR_STAGE1 = ("torch", "prefect", "pymeshlab", "trimesh", "matplotlib")
+NEVER_FOR_STAGE1 = ("torch", "prefect", "pymeshlab", "trimesh", "matplotlib", "pyarrow")
 NOT_FOR_THE_COMMAND_LINE = NEVER_FOR_STAGE1 + ("numpy", "scipy", "numba", "pyarrow", "pydantic")
 
 
