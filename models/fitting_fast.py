@@ -383,6 +383,7 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
             stop_energy,
             config.sweep_min_gain,
             True,
+            config.sweep_relaxation,
         )
 
     sweeps, energy = over_frame_chunks(sweep, t)

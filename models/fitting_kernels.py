@@ -280,6 +280,54 @@ def frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t
 
 
 @numba.njit(**_JIT)
+def _over_relax(
+    old_rot: np.ndarray,
+    old_trans: np.ndarray,
+    new_rot: np.ndarray,
+    q1: np.ndarray,
+    m1: np.ndarray,
+    inv: float,
+    omega: float,
+    turn: np.ndarray,
+) -> None:
+    """Stretch a bone's Gauss-Seidel step by ``omega``, in place on ``new_rot`` and ``q1``.
+
+    The step turns the bone by D = R* R0^T about its weighted centroid and moves the centroid
+    from c0 = R0 mu + t0 to c* = q1 / m0 (mu = m1 / m0). Over-relaxed: the turn exp(omega log D),
+    the centroid c0 + omega (c* - c0); the caller's t = (q1 - R m1) / m0 then puts it there.
+    Turns beyond a radian (far from the optimum, near the branch cut of the logarithm) are kept
+    as they are.
+    """
+    tr = 0.0
+    for x in range(3):  # D = new_rot old_rot^T: its trace and vee(D - D^T)
+        for y in range(3):
+            turn[x, y] = new_rot[x, 0] * old_rot[y, 0] + new_rot[x, 1] * old_rot[y, 1] + new_rot[x, 2] * old_rot[y, 2]
+        tr += turn[x, x]
+    v0, v1, v2 = turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0], turn[1, 0] - turn[0, 1]
+    sin2 = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)  # 2 sin(angle)
+    angle = np.arctan2(0.5 * sin2, 0.5 * (tr - 1.0))
+    if angle > 1.0:
+        return
+    if sin2 > 1e-300:
+        # Rotation vector omega * angle * axis, axis = v / |v|.
+        k = omega * angle / sin2
+        w0, w1, w2 = v0 * k, v1 * k, v2 * k
+        a = omega * angle
+        if a < 1e-8:
+            sa, ca = 1.0 - a * a / 6.0, 0.5 - a * a / 24.0
+        else:
+            sa, ca = np.sin(a) / a, (1.0 - np.cos(a)) / (a * a)
+        _rodrigues(w0, w1, w2, sa, ca, turn)
+        for x in range(3):
+            for y in range(3):
+                new_rot[x, y] = turn[x, 0] * old_rot[0, y] + turn[x, 1] * old_rot[1, y] + turn[x, 2] * old_rot[2, y]
+    for x in range(3):
+        # centroid c0 (times m0) and the relaxed centroid, as q1 = m0 c + R m1 (m0 = 1 / inv).
+        c0 = (old_rot[x, 0] * m1[0] + old_rot[x, 1] * m1[1] + old_rot[x, 2] * m1[2]) + old_trans[x] / inv
+        q1[x] = c0 + omega * (q1[x] - c0)
+
+
+@numba.njit(**_JIT)
 def kabsch_sweeps(
     pair_start,
     pair_b,
@@ -295,14 +343,21 @@ def kabsch_sweeps(
     stop_energy: float,
     min_gain: float,
     warm_start: bool,
+    relaxation: float,
 ):
-    """Gauss-Seidel sweeps of per-bone weighted Kabsch over each frame, in place.
+    """Gauss-Seidel sweeps of per-bone weighted Kabsch over each frame, in place, over-relaxed.
 
     Bone a's best rigid transform with the others held fixed matches its weighted vertices to
     q_i = x_i - sum_{b != a} w_b S_b r_i; its moments come from the pair moments alone. A frame
     stops once its squared error is below ``stop_energy``, when a sweep lowers it by less than
     the fraction ``min_gain`` (converged), or after ``max_sweeps``. With ``warm_start`` each frame
     after the first starts from the previous frame's result.
+
+    With ``relaxation`` w > 1 (successive over-relaxation) each bone moves w times its Gauss-Seidel
+    step: its rotation about its weighted centroid by w times the turn, the centroid w times as
+    far. Bones that share vertices with many others (small meshes, dense joints) then converge in
+    a fraction of the sweeps. A sweep that raises the frame's error is undone and the frame goes
+    on with plain steps (w = 1), so the error never rises.
 
     Returns
     -------
@@ -315,14 +370,21 @@ def kabsch_sweeps(
     q1 = np.empty(3)
     cross = np.empty((3, 3))
     new_rot = np.empty((3, 3))
+    turn = np.empty((3, 3))
+    saved_rot = np.empty((joints, 3, 3))
+    saved_trans = np.empty((joints, 3))
     for t in range(frames):
         if warm_start and t > 0:
             rot[t] = rot[t - 1]
             trans[t] = trans[t - 1]
         previous = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+        omega = relaxation
         for sweep in range(max_sweeps):
             if previous < stop_energy:
                 break
+            if omega != 1.0:
+                saved_rot[:] = rot[t]
+                saved_trans[:] = trans[t]
             for a in range(joints):
                 own = -1
                 for x in range(3):
@@ -351,6 +413,8 @@ def kabsch_sweeps(
                     for y in range(3):
                         cross[x, y] = qr[x, y] - q1[x] * m1[own, y] * inv
                 _rotation_step(cross, rot[t, a], new_rot)
+                if omega != 1.0:
+                    _over_relax(rot[t, a], trans[t, a], new_rot, q1, m1[own], inv, omega, turn)
                 for x in range(3):
                     for y in range(3):
                         rot[t, a, x, y] = new_rot[x, y]
@@ -361,6 +425,12 @@ def kabsch_sweeps(
                     )
             sweeps[t] = sweep + 1
             current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+            if omega != 1.0 and current > previous:
+                # Overshot: undo the sweep and go on with plain Gauss-Seidel steps.
+                rot[t] = saved_rot
+                trans[t] = saved_trans
+                omega = 1.0
+                continue
             stalled = previous - current <= min_gain * abs(previous)
             previous = current
             if stalled:

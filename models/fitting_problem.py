@@ -35,6 +35,8 @@ class FitConfig:
     # fast
     sweeps: int = 500  # at most, per frame; frames still above the tolerance then go to LM
     sweep_min_gain: float = 1e-5  # a frame is converged when a sweep lowers its error by a smaller fraction
+    # Over-relaxation of each bone's sweep step (1: plain Gauss-Seidel; see kernels.kabsch_sweeps).
+    sweep_relaxation: float = 1.4
     max_lm_steps: int = 20
     tolerance: float = 1e-14  # stop when the MSE is below this or stops improving relatively by 1e-6
     # Temporal smoothness (fast): weight of sum_t sum_a sum_i w_ia |S_a,t r_i - S_a,t-1 r_i|^2, each

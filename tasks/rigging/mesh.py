@@ -339,25 +339,31 @@ def _winding_votes(g: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int]
     iz = np.ceil(z - 0.5).astype(np.int64)  # first voxel whose centre lies above the crossing
     ok = (iu >= 0) & (iu < shape[u_ax]) & (iv >= 0) & (iv < shape[v_ax])
     iu, iv, iz, sign = iu[ok], iv[ok], np.clip(iz[ok], 0, shape[axis]), sign[ok]
-    # Accumulate signed crossings in a grid padded by one along the axis, then cumsum upwards.
-    acc_shape = list(shape)
-    acc_shape[axis] += 1
-    acc = np.zeros(acc_shape, dtype=np.int32)
-    idx = [None, None, None]
-    idx[u_ax], idx[v_ax], idx[axis] = iu, iv, iz
-    np.add.at(acc, tuple(idx), sign.astype(np.int32))
-    below = np.cumsum(acc, axis=axis)
-    total = np.take(below, [shape[axis]], axis=axis)
-    below = np.take(below, np.arange(shape[axis]), axis=axis)
-    out += (below != 0).astype(np.int8)
-    out += ((total - below) != 0).astype(np.int8)
-    return out
+    # Accumulate signed crossings in a grid padded by one along the axis (the axis last, so the
+    # cumulative sum runs along contiguous rows), then cumsum upwards.
+    acc_shape = (shape[u_ax], shape[v_ax], shape[axis] + 1)
+    flat = np.ravel_multi_index((iu, iv, iz), acc_shape)
+    size = int(np.prod(acc_shape))
+    acc = np.bincount(flat[sign > 0], minlength=size) - np.bincount(flat[sign < 0], minlength=size)
+    below = np.cumsum(acc.reshape(acc_shape), axis=2, dtype=np.int32)
+    total = below[:, :, -1:]
+    below = below[:, :, :-1]
+    votes = (below != 0).view(np.int8) + ((total - below) != 0).view(np.int8)
+    # Back to the grid's axis order: (u, v, axis) -> (0, 1, 2).
+    return np.moveaxis(votes, (0, 1, 2), (u_ax, v_ax, axis))
 
 
 def _surface_voxels(g: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     """Voxels touched by the surface: triangles sampled at half-voxel spacing (grid units)."""
     out = np.zeros(shape, dtype=bool)
-    pts = [g]
+    flat = out.reshape(-1)
+    upper = np.array(shape) - 1
+
+    def mark(points: np.ndarray) -> None:  # (S, 3) grid units; each batch marked as it is made
+        p = np.clip(np.floor(points).astype(np.int64), 0, upper)
+        flat[(p[:, 0] * shape[1] + p[:, 1]) * shape[2] + p[:, 2]] = True
+
+    mark(g)
     if len(faces):
         tri = g[faces]
         longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
@@ -368,10 +374,7 @@ def _surface_voxels(g: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int
             keep = i + j <= n
             b = np.stack([i[keep], j[keep]], -1) / n
             bary = np.concatenate([1 - b.sum(1, keepdims=True), b], axis=1)  # (S, 3)
-            pts.append(np.einsum("sk,fkd->fsd", bary, sel).reshape(-1, 3))
-    p = np.floor(np.concatenate(pts)).astype(np.int64)
-    p = np.clip(p, 0, np.array(shape) - 1)
-    out[p[:, 0], p[:, 1], p[:, 2]] = True
+            mark(np.einsum("sk,fkd->fsd", bary, sel).reshape(-1, 3))
     return out
 
 

@@ -9,6 +9,7 @@ piece. The tree is then pruned of short side branches and resampled into joints.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,20 +179,34 @@ def _subset(tree: Skeleton, keep: np.ndarray) -> Skeleton:
     return Skeleton(tree.positions[keep], par, tree.radii[keep])
 
 
-def resample(tree: Skeleton, spacing: float) -> Skeleton:
-    """Joints at the root, the forks and the leaves, and every ``spacing`` along the paths between.
+@dataclass
+class _Paths:
+    """A tree cut at its key nodes (root, forks, leaves) into polylines, in the order
+    :func:`resample` numbers their joints; independent of the spacing, so the bisection in
+    :func:`simplify` cuts the tree once.
 
-    Intermediate joints are placed by arc length on the polyline of node centroids, so they stay
-    on the medial path.
+    Attributes
+    ----------
+    root_position : (3,); root_radius : float
+    start, end : key node each path starts and ends at (tree node indices)
+    points : (L_k, 3) node centroids along path k; radii : (L_k,); cum : (L_k,) arc length
     """
+
+    root_position: np.ndarray
+    root_radius: float
+    start: list[int]
+    end: list[int]
+    points: list[np.ndarray]
+    radii: list[np.ndarray]
+    cum: list[np.ndarray]
+
+
+def _cut(tree: Skeleton) -> _Paths:
     parent = tree.parents
     n = len(parent)
     children = _children(parent)
     key = np.array([j == 0 or len(children[j]) != 1 for j in range(n)])
-    positions: list[np.ndarray] = [tree.positions[0]]
-    radii: list[float] = [float(tree.radii[0])]
-    parents: list[int] = [-1]
-    joint_of = {0: 0}
+    paths = _Paths(tree.positions[0], float(tree.radii[0]), [], [], [], [], [])
     # Walk every path that starts at a key node and runs down to the next key node.
     stack = [0]
     while stack:
@@ -201,32 +216,58 @@ def resample(tree: Skeleton, spacing: float) -> Skeleton:
             while not key[path[-1]]:
                 path.append(children[path[-1]][0])
             pts = tree.positions[path]
-            rad = tree.radii[path]
             seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-            cum = np.concatenate([[0.0], np.cumsum(seg)])
-            length = cum[-1]
-            count = max(round(length / spacing), 1)
-            prev = joint_of[start]
-            for i in range(1, count + 1):
-                s = length * i / count
-                positions.append(np.array([np.interp(s, cum, pts[:, a]) for a in range(3)]))
-                radii.append(float(np.interp(s, cum, rad)))
-                parents.append(prev)
-                prev = len(positions) - 1
-            joint_of[path[-1]] = prev
+            paths.start.append(start)
+            paths.end.append(path[-1])
+            paths.points.append(pts)
+            paths.radii.append(tree.radii[path])
+            paths.cum.append(np.concatenate([[0.0], np.cumsum(seg)]))
             stack.append(path[-1])
-    return Skeleton(np.array(positions), np.array(parents, dtype=np.int64), np.array(radii))
+    return paths
+
+
+def _place(paths: _Paths, spacing: float) -> Skeleton:
+    """Joints every ``spacing`` along the cut paths (see :func:`resample`)."""
+    positions: list[np.ndarray] = [paths.root_position[None]]
+    radii: list[np.ndarray] = [np.array([paths.root_radius])]
+    parents: list[np.ndarray] = [np.array([-1])]
+    joint_of = {0: 0}
+    count_so_far = 1
+    for start, end, pts, rad, cum in zip(paths.start, paths.end, paths.points, paths.radii, paths.cum, strict=True):
+        length = cum[-1]
+        count = max(round(length / spacing), 1)
+        s = length * np.arange(1, count + 1) / count
+        positions.append(np.stack([np.interp(s, cum, pts[:, a]) for a in range(3)], axis=-1))
+        radii.append(np.interp(s, cum, rad))
+        # The path's joints form a chain hanging from the joint at its start.
+        parents.append(np.r_[joint_of[start], count_so_far + np.arange(count - 1)])
+        count_so_far += count
+        joint_of[end] = count_so_far - 1
+    return Skeleton(np.concatenate(positions), np.concatenate(parents).astype(np.int64), np.concatenate(radii))
+
+
+def resample(tree: Skeleton, spacing: float) -> Skeleton:
+    """Joints at the root, the forks and the leaves, and every ``spacing`` along the paths between.
+
+    Intermediate joints are placed by arc length on the polyline of node centroids, so they stay
+    on the medial path.
+    """
+    return _place(_cut(tree), spacing)
 
 
 def merge_close(tree: Skeleton, distance: float) -> Skeleton:
     """Collapse every joint that lies within ``distance`` of its parent into the parent."""
     parent = tree.parents.copy()
     n = len(parent)
-    target = np.arange(n)
+    # Sequential (a joint merges into where its parent went); Python floats, not per-joint numpy calls.
+    pos = tree.positions.tolist()
+    parent_list = parent.tolist()
+    target_list = list(range(n))
     for j in range(1, n):
-        p = target[parent[j]]
-        if np.linalg.norm(tree.positions[j] - tree.positions[p]) < distance:
-            target[j] = p
+        p = target_list[parent_list[j]]
+        if math.dist(pos[j], pos[p]) < distance:
+            target_list[j] = p
+    target = np.array(target_list, dtype=np.int64)
     keep = target == np.arange(n)
     par = np.where(parent >= 0, target[np.maximum(parent, 0)], -1)
     new = np.cumsum(keep) - 1
@@ -258,9 +299,10 @@ def simplify(
     length = max(total_length(pruned), 1e-12)
     lo, hi = length / (8 * max(target_joints, 2)), length
     best = None
+    paths = _cut(pruned)
     for _ in range(40):  # bisection on the spacing for the joint count
         mid = np.sqrt(lo * hi)
-        out = merge_close(resample(pruned, mid), merge_distance)
+        out = merge_close(_place(paths, mid), merge_distance)
         if out.num_joints > target_joints:
             lo = mid
         else:
@@ -269,7 +311,7 @@ def simplify(
         if hi / lo < 1.01:
             break
     if best is None or best.num_joints > max_joints:
-        best = merge_close(resample(pruned, hi), merge_distance)
+        best = merge_close(_place(paths, hi), merge_distance)
     return best
 
 

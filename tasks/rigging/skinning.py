@@ -123,9 +123,16 @@ def bone_heat(
 
 
 def _dilate(solid: np.ndarray) -> np.ndarray:
-    import scipy.ndimage
-
-    return scipy.ndimage.binary_dilation(solid, structure=np.ones((3, 3, 3), dtype=bool))
+    """Dilation by the full 3x3x3 box, as three one-voxel dilations along the axes (the box is
+    separable; same result as ``scipy.ndimage.binary_dilation``, several times faster)."""
+    out = solid
+    for axis in range(3):
+        grown = np.moveaxis(out.copy(), axis, 0)
+        view = np.moveaxis(out, axis, 0)
+        grown[1:] |= view[:-1]
+        grown[:-1] |= view[1:]
+        out = np.moveaxis(grown, 0, axis)
+    return out
 
 
 def top_k(dense: np.ndarray, k: int, min_weight: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:

@@ -240,10 +240,28 @@ def test_kabsch_sweeps_match_the_per_vertex_twin():
             0.0,
             0.0,
             False,
+            1.0,
         )
         reference_sweep(problem, twin_rot, twin_trans)
         np.testing.assert_allclose(rot, twin_rot, atol=1e-9)
         np.testing.assert_allclose(trans, twin_trans, atol=1e-9)
+
+
+def test_over_relaxed_sweeps_reach_the_exact_pose_in_fewer_sweeps():
+    """Successive over-relaxation of the Kabsch sweeps (the default) reaches the same exact fit as
+    plain Gauss-Seidel sweeps on a rig whose bones share vertices, in well under the sweeps."""
+    sequence, rig, _ = synthetic(frames=8, joints=9, per_bone=30, amplitude=0.3, seed=1)
+    problem = fitting.FitProblem.from_sequence(sequence, rig)
+    tracks = {
+        w: fitting.fit(problem, fitting.FitConfig(sweep_relaxation=w, sweeps=3000, sweep_min_gain=0.0))
+        for w in (1.0, fitting.FitConfig().sweep_relaxation)
+    }
+    plain, relaxed = tracks.values()
+    assert fitting.FitConfig().sweep_relaxation > 1
+    for track in (plain, relaxed):
+        assert track.extra["lm_frames"] == 0  # the sweeps alone converged
+        assert track.mse < 1e-14
+    assert relaxed.extra["sweeps"] < 0.6 * plain.extra["sweeps"]
 
 
 def test_fast_does_not_depend_on_the_thread_count():
