@@ -7,18 +7,20 @@ import math
 import numpy as np
 
 from ...data_schemas.motion import SkeletonMotion
-from ...models.transforms import axis_rotation
+from ...models.transforms import axis_rotation, matrix_to_quaternion, quaternion_to_matrix
 
 # Actions whose root travels (``idle_to_walk``: a lengthened clip that starts standing and walks off).
 LOCOMOTION = {"walk", "run", "gallop", "fly", "glide", "swim", "dart", "slither", "idle_to_walk"}
 
 
-def _nearest_rotations(matrices: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) blends of rotations -> the nearest rotations (polar decomposition, det +1)."""
-    left, _, right = np.linalg.svd(matrices)
-    flip = np.where(np.linalg.det(left @ right) < 0, -1.0, 1.0)
-    left[..., :, 2] *= flip[..., None]
-    return left @ right
+def _blend_rotations(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Rotations ``a`` and ``b`` (T, J, 3, 3) blended by weights ``w`` (T,) (normalised quaternion lerp).
+
+    Quaternions of each pair are put on the same hemisphere first, so the blend takes the short way.
+    """
+    qa, qb = matrix_to_quaternion(a), matrix_to_quaternion(b)
+    qb = np.where(np.sum(qa * qb, axis=-1, keepdims=True) < 0, -qb, qb)
+    return quaternion_to_matrix((1 - w)[:, None, None] * qa + w[:, None, None] * qb)
 
 
 def travelling_clip(
@@ -30,7 +32,7 @@ def travelling_clip(
     displacement) to the root, so a walk keeps walking instead of jumping back. ``turn`` (radians
     over the clip) curves the path: the root's heading turns at a constant rate and its steps turn
     with it. ``speed_change`` (a fraction) ramps the cadence linearly from ``1 - x`` to ``1 + x``
-    times the loop's: the clip plays the loop faster and faster (joint angles interpolated between
+    times the loop's: the clip plays the loop faster and faster (joint rotations interpolated between
     frames), so the speed changes as stride x cadence does and planted feet stay planted. Root
     height keeps the loop's.
 
@@ -45,8 +47,8 @@ def travelling_clip(
     rotations = motion.local_rotations[here].copy()
     translations = motion.local_translations[here].copy()
     if np.any(frac > 0):
+        rotations = _blend_rotations(rotations, motion.local_rotations[there], frac)
         w = frac[:, None, None]
-        rotations = _nearest_rotations((1 - w[..., None]) * rotations + w[..., None] * motion.local_rotations[there])
         translations = (1 - w) * translations + w * motion.local_translations[there]
     root = motion.local_translations[:, 0]
     # One loop's stride: its own steps plus the step from the last frame back to the first (their mean).
@@ -80,17 +82,16 @@ def transition_clip(
 ) -> SkeletonMotion:
     """``first`` until frame ``start``, then a ``blend``-frame cross-fade into ``second`` (e.g. idle -> walk).
 
-    Both are continued to ``frames`` (:func:`travelling_clip`); joint rotations are blended and
-    projected back onto rotations (polar decomposition), the root's steps and height are blended, so
-    the root's speed ramps from the first motion's to the second's over the blend.
+    Both are continued to ``frames`` (:func:`travelling_clip`); joint rotations are blended
+    (quaternion lerp), and so are the root's steps and height, so the root's speed ramps from the
+    first motion's to the second's over the blend.
 
     Returns a :class:`SkeletonMotion` of ``frames`` frames at ``first``'s fps.
     """
     a, b = travelling_clip(first, frames), travelling_clip(second, frames)
     u = np.clip((np.arange(frames) - start) / max(blend, 1), 0.0, 1.0)
     w = u * u * (3 - 2 * u)  # smoothstep: no jerk where the blend starts or ends
-    mixed = (1 - w)[:, None, None, None] * a.local_rotations + w[:, None, None, None] * b.local_rotations
-    rotations = _nearest_rotations(mixed)
+    rotations = _blend_rotations(a.local_rotations, b.local_rotations, w)
     translations = b.local_translations.copy()
     root_a, root_b = a.local_translations[:, 0], b.local_translations[:, 0]
     steps = (1 - w[1:, None]) * np.diff(root_a, axis=0) + w[1:, None] * np.diff(root_b, axis=0)
