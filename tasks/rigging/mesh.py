@@ -291,91 +291,26 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, resolution: int, pad: int 
     origin = lo - pad * size
     shape = tuple(int(s) for s in np.ceil((hi - lo) / size).astype(np.int64) + 2 * pad + 1)
     g = (v - origin) / size  # grid units: voxel k spans [k, k+1), centre k + 0.5
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    from . import voxel_kernels  # numba: loaded where the geometric rigger runs
+
     votes = np.zeros(shape, dtype=np.int8)
-    for axis in range(3):
-        votes += _winding_votes(g, faces, shape, axis)
-    solid = votes >= 3
-    solid |= _surface_voxels(g, faces, shape)
-    return VoxelGrid(origin=origin, size=size, solid=solid)
-
-
-def _winding_votes(g: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int], axis: int) -> np.ndarray:
-    """Votes (0, 1 or 2 per voxel) of the two rays along ``axis`` (see :func:`voxelize`)."""
-    u_ax, v_ax = [a for a in range(3) if a != axis]
     tri = g[faces]  # (F, 3, 3)
-    pu, pv, pz = tri[:, :, u_ax], tri[:, :, v_ax], tri[:, :, axis]
-    # Column centres sit at k + 0.5; a tiny irrational shift keeps rays off edges and vertices,
-    # where a crossing would count twice or not at all.
-    eps_u, eps_v = 1.234567e-5, 2.345678e-5
-    u0 = np.ceil(pu.min(axis=1) - 0.5 - eps_u).astype(np.int64)
-    u1 = np.floor(pu.max(axis=1) - 0.5 - eps_u).astype(np.int64)
-    v0 = np.ceil(pv.min(axis=1) - 0.5 - eps_v).astype(np.int64)
-    v1 = np.floor(pv.max(axis=1) - 0.5 - eps_v).astype(np.int64)
-    nu, nv = np.maximum(u1 - u0 + 1, 0), np.maximum(v1 - v0 + 1, 0)
-    count = nu * nv
-    out = np.zeros(shape, dtype=np.int8)
-    if count.sum() == 0:
-        return out
-    t = np.repeat(np.arange(len(faces)), count)
-    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    iu = u0[t] + local // np.maximum(nv[t], 1)
-    iv = v0[t] + local % np.maximum(nv[t], 1)
-    cu, cv = iu + 0.5 + eps_u, iv + 0.5 + eps_v
-    a, b, c = (np.stack([pu[t, k], pv[t, k]], -1) for k in range(3))
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    p = np.stack([cu, cv], -1)
-
-    def edge(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-        return (p1[:, 0] - p0[:, 0]) * (p[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p[:, 0] - p0[:, 0])
-
-    w0, w1, w2 = edge(b, c), edge(c, a), edge(a, b)
-    sign = np.sign(area)
-    inside = (sign != 0) & (w0 * sign >= 0) & (w1 * sign >= 0) & (w2 * sign >= 0)
-    if not inside.any():
-        return out
-    t, iu, iv, sign = t[inside], iu[inside], iv[inside], sign[inside]
-    bary = np.stack([w0[inside], w1[inside], w2[inside]], -1) / area[inside, None]
-    z = np.einsum("ij,ij->i", bary, pz[t])
-    iz = np.ceil(z - 0.5).astype(np.int64)  # first voxel whose centre lies above the crossing
-    ok = (iu >= 0) & (iu < shape[u_ax]) & (iv >= 0) & (iv < shape[v_ax])
-    iu, iv, iz, sign = iu[ok], iv[ok], np.clip(iz[ok], 0, shape[axis]), sign[ok]
-    # Accumulate signed crossings in a grid padded by one along the axis (the axis last, so the
-    # cumulative sum runs along contiguous rows), then cumsum upwards.
-    acc_shape = (shape[u_ax], shape[v_ax], shape[axis] + 1)
-    flat = np.ravel_multi_index((iu, iv, iz), acc_shape)
-    size = int(np.prod(acc_shape))
-    acc = np.bincount(flat[sign > 0], minlength=size) - np.bincount(flat[sign < 0], minlength=size)
-    below = np.cumsum(acc.reshape(acc_shape), axis=2, dtype=np.int32)
-    total = below[:, :, -1:]
-    below = below[:, :, :-1]
-    votes = (below != 0).view(np.int8) + ((total - below) != 0).view(np.int8)
-    # Back to the grid's axis order: (u, v, axis) -> (0, 1, 2).
-    return np.moveaxis(votes, (0, 1, 2), (u_ax, v_ax, axis))
-
-
-def _surface_voxels(g: np.ndarray, faces: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """Voxels touched by the surface: triangles sampled at half-voxel spacing (grid units)."""
-    out = np.zeros(shape, dtype=bool)
-    flat = out.reshape(-1)
-    upper = np.array(shape) - 1
-
-    def mark(points: np.ndarray) -> None:  # (S, 3) grid units; each batch marked as it is made
-        p = np.clip(np.floor(points).astype(np.int64), 0, upper)
-        flat[(p[:, 0] * shape[1] + p[:, 1]) * shape[2] + p[:, 2]] = True
-
-    mark(g)
-    if len(faces):
-        tri = g[faces]
-        longest = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-        levels = np.ceil(longest / 0.5).astype(np.int64)
-        for n in np.unique(levels[levels > 1]):
-            sel = tri[levels == n]
-            i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-            keep = i + j <= n
-            b = np.stack([i[keep], j[keep]], -1) / n
-            bary = np.concatenate([1 - b.sum(1, keepdims=True), b], axis=1)  # (S, 3)
-            mark(np.einsum("sk,fkd->fsd", bary, sel).reshape(-1, 3))
-    return out
+    for axis in range(3):
+        u_ax, v_ax = [a for a in range(3) if a != axis]
+        # Column centres sit at k + 0.5; a tiny irrational shift keeps rays off edges and vertices,
+        # where a crossing would count twice or not at all.
+        voxel_kernels.winding_votes(
+            np.ascontiguousarray(tri[:, :, u_ax]),
+            np.ascontiguousarray(tri[:, :, v_ax]),
+            np.ascontiguousarray(tri[:, :, axis]),
+            1.234567e-5,
+            2.345678e-5,
+            np.moveaxis(votes, (u_ax, v_ax, axis), (0, 1, 2)),
+        )
+    solid = votes >= 3
+    voxel_kernels.surface_voxels(g, faces, solid)  # surface voxels: triangles at half-voxel spacing
+    return VoxelGrid(origin=origin, size=size, solid=solid)
 
 
 def voxel_graph(grid: VoxelGrid) -> tuple[np.ndarray, scipy.sparse.csr_matrix]:

@@ -13,7 +13,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.ndimage
 import scipy.sparse
 import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
@@ -53,7 +52,9 @@ def reeb_tree(grid: VoxelGrid, band: float = 2.0, root_hint: np.ndarray | None =
     """
     index, graph = voxel_graph(grid)
     centres = grid.centres(index)
-    depth_grid = scipy.ndimage.distance_transform_edt(grid.solid) * grid.size
+    from .voxel_kernels import distance_transform  # numba: loaded where the geometric rigger runs
+
+    depth_grid = distance_transform(grid.solid) * grid.size
     depth = depth_grid[index[:, 0], index[:, 1], index[:, 2]]
     graph = _bridge_components(graph, centres)
     target = centres.mean(axis=0) if root_hint is None else np.asarray(root_hint, dtype=np.float64)
