@@ -328,6 +328,25 @@ def _over_relax(
 
 
 @numba.njit(**_JIT)
+def _bone_energy(
+    rot: np.ndarray, trans: np.ndarray, qr: np.ndarray, q1: np.ndarray, m1: np.ndarray, m0: float
+) -> float:
+    """The part of a frame's error that bone a's transform (R, t) changes, the others held fixed:
+    sum_i |w_ia (R r_i + t) - q_i|^2 up to a constant, = 2 t.(R m1) + m0 |t|^2 - 2 (tr(R^T qr) + t.q1)
+    with the bone's own moments m0, m1 (|R r| = |r|: the M2 term is constant) and qr, q1 its
+    weighted sums of q_i r_i^T and q_i. A sweep's gain is the sum of its bones' changes: no pass
+    over every bone pair to measure the error after each sweep (the pass cost as much as the sweep).
+    """
+    out = 0.0
+    for x in range(3):
+        r_m1 = rot[x, 0] * m1[0] + rot[x, 1] * m1[1] + rot[x, 2] * m1[2]
+        out += trans[x] * (2.0 * r_m1 + m0 * trans[x] - 2.0 * q1[x])
+        for y in range(3):
+            out -= 2.0 * rot[x, y] * qr[x, y]
+    return out
+
+
+@numba.njit(**_JIT)
 def kabsch_sweeps(
     pair_start,
     pair_b,
@@ -368,6 +387,7 @@ def kabsch_sweeps(
     energy = np.zeros(frames)
     qr = np.empty((3, 3))
     q1 = np.empty(3)
+    target1 = np.empty(3)
     cross = np.empty((3, 3))
     new_rot = np.empty((3, 3))
     turn = np.empty((3, 3))
@@ -385,6 +405,7 @@ def kabsch_sweeps(
             if omega != 1.0:
                 saved_rot[:] = rot[t]
                 saved_trans[:] = trans[t]
+            change = 0.0  # the sweep's change of the frame's error, bone by bone
             for a in range(joints):
                 own = -1
                 for x in range(3):
@@ -412,30 +433,36 @@ def kabsch_sweeps(
                 for x in range(3):
                     for y in range(3):
                         cross[x, y] = qr[x, y] - q1[x] * m1[own, y] * inv
+                change -= _bone_energy(rot[t, a], trans[t, a], qr, q1, m1[own], m0[own])
                 _rotation_step(cross, rot[t, a], new_rot)
+                for x in range(3):
+                    target1[x] = q1[x]
                 if omega != 1.0:
-                    _over_relax(rot[t, a], trans[t, a], new_rot, q1, m1[own], inv, omega, turn)
+                    _over_relax(rot[t, a], trans[t, a], new_rot, target1, m1[own], inv, omega, turn)
                 for x in range(3):
                     for y in range(3):
                         rot[t, a, x, y] = new_rot[x, y]
                 for x in range(3):
                     trans[t, a, x] = (
-                        q1[x] * inv
+                        target1[x] * inv
                         - (new_rot[x, 0] * m1[own, 0] + new_rot[x, 1] * m1[own, 1] + new_rot[x, 2] * m1[own, 2]) * inv
                     )
+                change += _bone_energy(rot[t, a], trans[t, a], qr, q1, m1[own], m0[own])
             sweeps[t] = sweep + 1
-            current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
-            if omega != 1.0 and current > previous:
+            if omega != 1.0 and change > 0:
                 # Overshot: undo the sweep and go on with plain Gauss-Seidel steps.
                 rot[t] = saved_rot
                 trans[t] = saved_trans
                 omega = 1.0
                 continue
-            stalled = previous - current <= min_gain * abs(previous)
+            current = previous + change
+            if current < stop_energy:  # the stop is decided on the error itself, not the running sum
+                current = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+            stalled = -change <= min_gain * abs(previous)
             previous = current
             if stalled:
                 break
-        energy[t] = previous
+        energy[t] = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
     return sweeps, energy
 
 
