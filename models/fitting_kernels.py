@@ -398,6 +398,34 @@ def kabsch_sweeps(
             rot[t] = rot[t - 1]
             trans[t] = trans[t - 1]
         previous = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+        if warm_start and t > 1:
+            # Constant velocity: S_t = S_t-1 S_t-2^-1 S_t-1 per bone, kept where it starts lower.
+            saved_rot[:] = rot[t]
+            saved_trans[:] = trans[t]
+            for a in range(joints):
+                for x in range(3):
+                    for y in range(3):
+                        turn[x, y] = (
+                            rot[t - 1, a, x, 0] * rot[t - 2, a, y, 0]
+                            + rot[t - 1, a, x, 1] * rot[t - 2, a, y, 1]
+                            + rot[t - 1, a, x, 2] * rot[t - 2, a, y, 2]
+                        )
+                for x in range(3):
+                    shift = 0.0
+                    for y in range(3):
+                        rot[t, a, x, y] = (
+                            turn[x, 0] * rot[t - 1, a, 0, y]
+                            + turn[x, 1] * rot[t - 1, a, 1, y]
+                            + turn[x, 2] * rot[t - 1, a, 2, y]
+                        )
+                        shift += turn[x, y] * (trans[t - 1, a, y] - trans[t - 2, a, y])
+                    trans[t, a, x] = trans[t - 1, a, x] + shift
+            guess = frame_energy(pair_start, pair_b, m0, m1, m2, c, c1, target_sq, rot, trans, t)
+            if guess < previous:
+                previous = guess
+            else:
+                rot[t] = saved_rot
+                trans[t] = saved_trans
         omega = relaxation
         for sweep in range(max_sweeps):
             if previous < stop_energy:

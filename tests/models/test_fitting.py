@@ -264,6 +264,55 @@ def test_over_relaxed_sweeps_reach_the_exact_pose_in_fewer_sweeps():
     assert relaxed.extra["sweeps"] < 0.6 * plain.extra["sweeps"]
 
 
+def test_sweeps_start_each_frame_at_constant_velocity():
+    """Bones that keep turning and moving at a constant rate (S_t = G^t) are where the sweeps start
+    a frame from its two predecessors: once the first two frames are solved, the rest need next
+    to no sweeps."""
+    _, rig, _ = synthetic(frames=2, joints=5, per_bone=30)
+    rng = np.random.default_rng(4)
+    step = np.tile(np.eye(4), (5, 1, 1))
+    step[:, :3, :3] = fitting.axis_angle_to_matrix_np(rng.normal(size=(5, 3)) * 0.1)
+    step[:, :3, 3] = rng.normal(size=(5, 3)) * 0.02
+    skin_mats = np.stack([np.linalg.matrix_power(step, t) for t in range(8)])  # (T, J, 4, 4)
+    empty = fitting.FitProblem(
+        np.zeros((8,) + rig.rest_vertices.shape),
+        rig.rest_vertices,
+        rig.parents,
+        rig.bind_matrices,
+        rig.weight_indices,
+        rig.weights,
+    )
+    problem = fitting.FitProblem(
+        fitting.skin_problem(empty, skin_mats),
+        empty.rest,
+        empty.parents,
+        empty.bind,
+        empty.weight_indices,
+        empty.weights,
+    )
+    moments = fitting.BoneMoments(problem)
+    rot, trans = np.broadcast_to(np.eye(3), (8, 5, 3, 3)).copy(), np.zeros((8, 5, 3))
+    sweeps, energy = kernels.kabsch_sweeps(
+        moments.pair_start,
+        moments.pair_b,
+        moments.m0,
+        moments.m1,
+        moments.m2,
+        moments.c,
+        moments.c1,
+        moments.target_sq,
+        rot,
+        trans,
+        1000,
+        1e-14 * len(empty.rest),
+        0.0,
+        True,
+        1.0,
+    )
+    assert (energy < 1e-13 * len(empty.rest)).all()
+    assert sweeps[1] > 5 and sweeps[2:].max() <= 2, sweeps
+
+
 def test_fast_does_not_depend_on_the_thread_count():
     sequence, rig, _ = synthetic(frames=40, amplitude=0.5)
     problem = fitting.FitProblem.from_sequence(sequence, rig)
