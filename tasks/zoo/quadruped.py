@@ -209,6 +209,14 @@ def _quadruped_gaits(
             p.spread("tail", 1, 0.35, lag=0.4, cycles=c)
             p.spread("tail", 0, -0.25 if gait == "walk" else 0.05)
             p.root[:, 1] = (0.012 if gait == "walk" else 0.03) * leg * p.wave(2 * c, 0.25)
+        if gait != "walk":
+            # Start 0.4 of a stride after the (hind) feet land, legs apart: frame 0 is the pose a
+            # pipeline rigs, and at touch-down (the gallop's gathered phase: all four feet under the
+            # body) the geometric rigger's skeleton misses legs (Dog gallop and Horse trot fits from
+            # that frame had MSE 2.5e-3, from frames 0.25-0.75 of a stride later 1e-5).
+            start = round(0.4 * stride.frames / c)
+            p.angles = np.roll(p.angles, -start, axis=0)
+            p.root[:, 1] = np.roll(p.root[:, 1], -start)
         p.root[:, 2] = stride.speed * p.phase * stride.frames / FPS
         if dress:
             dress(p)
