@@ -7,10 +7,15 @@ with a causal mask,
     z' = FFN(LN(f)) + f
 
 and the output at position ``t`` predicts ``z_{t+1}`` (position 0, the text token, predicts
-``z_1``). The head predicts the next token itself (``residual=False``, the default) or a change
-``z^_{t+1} = z_t + head(h_t)`` (``residual=True``). With the AE's frame-change tokens, repeating the
-last token is constant velocity, which drifts without bound in a rollout; predicting the token
-itself starts an untrained model at the mean change (holding still) instead.
+``z_1``). The text embedding is also added to every later position's input (``text_every``), so
+the prompt acts on each prediction directly instead of only through attention to one prefix token.
+The head predicts the next token itself (``residual=False``, the default) or a change
+``z^_{t+1} = z_t + head(h_t)`` (``residual=True``; the head starts at zero). With the AE's
+frame-change tokens decoded relative to the previous frame's reconstruction
+(:meth:`~skelgen4d.tasks.training.codec.MotionCodec.decode_next`) an untrained residual model is
+exactly constant velocity under teacher forcing, but its rollouts random-walk in token space and
+diverge (measured on the demo's data: rollout / best trivial 675 against 4.7 for ``residual=False``
+after 250 steps), so the ablation stays off.
 
 Latents are the frozen AE's ``z_t`` standardised with the training set's mean/std (stored with
 the checkpoint), so one shared ``sigma`` is meaningful across dimensions: the Gaussian policy of
@@ -39,7 +44,8 @@ class MotionTransformerConfig:
     n_head: int = 4
     n_embd: int = 128
     dropout: float = 0.0
-    residual: bool = False
+    residual: bool = False  # True: predict z_{t+1} - z_t (zero-initialised: an untrained model repeats the last token)
+    text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
 
 
 class CausalSelfAttention(nn.Module):
@@ -107,8 +113,11 @@ class MotionTransformer(nn.Module):
         T = z.shape[1]
         if self.config.block_size < T:
             raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
-        tokens = torch.cat([self.psi(text).unsqueeze(1), self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
+        c_text = self.psi(text).unsqueeze(1)  # (B, 1, n_embd)
+        tokens = torch.cat([c_text, self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
         x = tokens + self.wpe(torch.arange(T, device=z.device))
+        if self.config.text_every:
+            x = x + torch.cat([torch.zeros_like(c_text), c_text.expand(-1, T - 1, -1)], dim=1)
         for block in self.blocks:
             x = block(x)
         delta = self.head(self.ln_f(x))  # (B, T, D)

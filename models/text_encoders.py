@@ -36,9 +36,13 @@ class HashingTextEncoder:
     """Sum of per-n-gram Gaussian vectors (seeded by the n-gram's hash), L2-normalised.
 
     Equal to a hashed bag-of-n-grams times a fixed random projection, without the bucket table.
+    256 dimensions by default: the demo's prompts hold more than 64 distinct n-grams, so at 64 their
+    vectors could not be linearly independent and no linear map could read a prompt's action apart
+    from its creature. Cosines stay those of shared n-gram counts at any width (centred, same action
+    0.06, same creature 0.74 on the demo's prompts: the creature dominates the embedding).
     """
 
-    def __init__(self, dim: int = 64, ngrams: tuple[int, ...] = (1, 2), seed: int = 0):
+    def __init__(self, dim: int = 256, ngrams: tuple[int, ...] = (1, 2), seed: int = 0):
         self.dim, self.ngrams, self.seed = int(dim), tuple(ngrams), int(seed)
         self.name = f"hash-{self.dim}-{'-'.join(map(str, self.ngrams))}-s{self.seed}"
 

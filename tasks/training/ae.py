@@ -77,7 +77,10 @@ def evaluate_ae(codec: MotionCodec, stream: ShardStream, batch_size: int = 8) ->
     and mean joint-position error after FK in unit-cube units (``*_position_error``), against:
     ``repeat_last`` (P_{t-1}), ``const_velocity`` (2 P_{t-1} - P_{t-2}) and ``mean_pose`` (the
     training set's mean pose per joint slot). ``floor_over_repeat_last`` is the ratio that must be
-    well below 1 for any latent predictor to beat repeating the last frame.
+    well below 1 for any latent predictor to beat repeating the last frame. ``relative_floor_*``:
+    the same true tokens decoded relative to the previous frame's own reconstruction
+    (:meth:`~skelgen4d.tasks.training.codec.MotionCodec.decode_next`, how the transformer's
+    predictions are decoded), against constant velocity (what copying the last token gives there).
     """
     slot = torch.as_tensor(codec.stats.slot_mean, dtype=torch.float32, device=codec.device)
     sums: dict[str, list[float]] = {}
@@ -91,6 +94,7 @@ def evaluate_ae(codec: MotionCodec, stream: ShardStream, batch_size: int = 8) ->
         J = truth.shape[2]
         preds = {
             "ae": recon,
+            "ae_relative": codec.decode_next(tokens, tokens, truth, code, batch.joint_mask),
             "repeat_last": prev,
             "const_velocity": 2 * prev - prev2,
             "mean_pose": slot[:J].expand_as(truth),
@@ -109,11 +113,14 @@ def evaluate_ae(codec: MotionCodec, stream: ShardStream, batch_size: int = 8) ->
                 acc[3] += max(T - 1, 0) * Jb
     out: dict[str, float] = {}
     for name, (se, n, pe, pn) in sums.items():
-        prefix = "ae_floor" if name == "ae" else name
+        prefix = {"ae": "ae_floor", "ae_relative": "relative_floor"}.get(name, name)
         out[f"{prefix}_pose_error"] = se / max(n, 1)
         out[f"{prefix}_position_error"] = pe / max(pn, 1)
     if out:
         out["floor_over_repeat_last"] = out["ae_floor_pose_error"] / max(out["repeat_last_pose_error"], 1e-12)
+        out["relative_floor_over_const_velocity"] = out["relative_floor_pose_error"] / max(
+            out["const_velocity_pose_error"], 1e-12
+        )
     out["joint_frames"] = int(sums.get("ae", [0, 0])[1] // 6)
     return out
 

@@ -1,11 +1,18 @@
 """The frozen skeleton AE as a motion codec: raw poses <-> the transformer's standardised tokens.
 
-A token of frame ``t`` is ``[z_t, s_t]``: the AE latent of the frame's change ``P_t - P_{t-1}``
+A token of frame ``t`` is ``[z_t, s_t]``: the AE latent of the frame's change ``D_t = P_t - P_{t-1}``
 (conditioned on the anchor pose ``P_1`` of the sequence or window) and the root's horizontal step
-into the frame, standardised with the training split's statistics. Decoding subtracts the
-decoder's output for a zero change and integrates the changes from the anchor (or adds them to
-given previous poses under teacher forcing), so a generated motion starts exactly at ``P_1``. An AE trained on
-absolute poses (``cond_dim = 0``, the ablation) is served through the same interface.
+into the frame, standardised with the training split's statistics.
+
+Predicted tokens are decoded relative to the reconstruction of the previous change:
+``P^_t = P_{t-1} + D_{t-1} + dec(z^_t) - dec(z_{t-1})`` under teacher forcing
+(:meth:`MotionCodec.decode_next`): copying the last token is then exactly constant velocity, only
+a change of the change passes through the decoder, and the decoder's error on a skeleton cancels
+where it is the same in consecutive frames. A rollout (:meth:`MotionCodec.decode_rollout`) and
+generation from the mesh's rest pose (:meth:`MotionCodec.decode`, the same with ``D_1 = 0``)
+integrate the decoder's outputs minus its output for no change from the last given frame, so a
+generated motion starts exactly at ``P_1``. An AE trained on absolute poses (``cond_dim = 0``, the
+ablation) is served through the same interface.
 """
 
 from __future__ import annotations
@@ -146,6 +153,85 @@ class MotionCodec:
             return self.frames_out(out)
         change = self.frames_out(out, self.zero_change_output(code, mask) if zero_out is None else zero_out)
         return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous)
+
+    def decoded_changes(self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Standardised tokens (B, T, K) -> the decoder's raw changes (B, T, J, 6), the root's steps in place.
+
+        Not yet relative to anything: :meth:`decode_next` and :meth:`decode_rollout` take differences
+        of these, so the decoder's systematic error on a skeleton cancels. code (B, J, E); mask (B, J).
+        """
+        raw = tokens * self.token_std + self.token_mean
+        D = self.ae.config.total_dim
+        out = self.ae.decode(raw[..., :D], code.unsqueeze(1), mask.unsqueeze(1))
+        change = out * self.change_scale(out.shape[-2])
+        steps = raw[..., D:] * self.step_std
+        change[..., 0, ROOT_PLANAR[0]] = steps[..., 0]
+        change[..., 0, ROOT_PLANAR[1]] = steps[..., 1]
+        return change
+
+    def decode_next(
+        self, predicted: torch.Tensor, tokens: torch.Tensor, poses: torch.Tensor, code: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Teacher-forced next frames of whole sequences (:meth:`relative_next` along time).
+
+        predicted, tokens (B, T, K) standardised (predictions of each frame, true tokens); poses
+        (B, T, J, 6) the true raw poses; code (B, J, E); mask (B, J). Returns (B, T, J, 6); frame 1
+        is ``P_1`` (nothing precedes it).
+        """
+        if not self.anchored:
+            return self.decode(predicted, code, mask, poses[:, 0])
+        changes = frame_changes(poses)
+        nxt = self.relative_next(predicted[:, 1:], tokens[:, :-1], poses[:, :-1], changes[:, :-1], code, mask)
+        return torch.cat([poses[:, :1], nxt], dim=1)
+
+    def relative_next(
+        self,
+        predicted: torch.Tensor,
+        previous_tokens: torch.Tensor,
+        previous: torch.Tensor,
+        previous_change: torch.Tensor,
+        code: torch.Tensor,
+        mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """Next frames decoded relative to the previous true frame's own reconstruction.
+
+        ``P^_t = P_{t-1} + D_{t-1} + dec(z^_t) - dec(z_{t-1})`` with ``D`` the true change: a
+        predicted token equal to the previous true token is exactly constant velocity, only the
+        predicted change of the change passes through the decoder, and the decoder's error on a
+        skeleton cancels as far as it is the same in both frames. The root's step is the predicted
+        token's own (steps are carried exactly).
+
+        predicted, previous_tokens (N, T, K) standardised; previous (N, T, J, 6) raw ``P_{t-1}``;
+        previous_change (N, T, J, 6) :func:`frame_changes` of ``P_{t-1}`` (root steps zeroed);
+        code (N, J, E); mask (N, J). Returns (N, T, J, 6).
+        """
+        dec_hat = self.decoded_changes(predicted, code, mask)
+        dec_prev = self.decoded_changes(previous_tokens, code, mask)
+        dec_prev[..., 0, list(ROOT_PLANAR)] = 0.0
+        return previous + previous_change + dec_hat - dec_prev
+
+    def decode_rollout(
+        self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor, context: torch.Tensor
+    ) -> torch.Tensor:
+        """A rollout after ``c`` true frames: the decoded changes integrated from the last of them.
+
+        tokens (B, T, K) standardised, the first ``c`` those of the context; context (B, c, J, 6)
+        the true raw poses of the first frames. Frames after the context change by
+        ``D_t = dec(z_t) - dec(enc(0))`` (as generation from ``P_1`` alone does), so repeating the
+        last context token continues at the AE's reconstruction of its velocity. Not relative to the
+        context's own change: ``D_c - dec(z_c)`` (the AE's error on one fitted, jittery frame) would be
+        added to every later change and drift linearly (measured: rollout / best trivial 12.8 against
+        5 on the demo's data). Returns (B, T, J, 6) with the context frames as given.
+        """
+        c = context.shape[1]
+        if not self.anchored:
+            return torch.cat([context, self.decode(tokens[:, c:], code, mask, context[:, 0])], dim=1)
+        zero = self.zero_change_output(code, mask) * self.change_scale(code.shape[-2])  # (B, J, 6)
+        change = self.decoded_changes(tokens[:, c:], code, mask)
+        planar = change[:, :, 0, list(ROOT_PLANAR)]
+        change = change - zero.unsqueeze(1)
+        change[:, :, 0, list(ROOT_PLANAR)] = planar  # the tokens' steps are exact
+        return torch.cat([context, context[:, -1:] + torch.cumsum(change, dim=1)], dim=1)
 
     def zero_change_output(self, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The decoder's output (B, J, 6) for a zero change, given codes (B, J, E) and mask (B, J)."""

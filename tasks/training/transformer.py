@@ -19,7 +19,7 @@ import torch
 from ...data_schemas.hashing import plain
 from ...models.device import resolve_device
 from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses
-from ...models.skeleton_ae import masked_pose_mse
+from ...models.skeleton_ae import frame_changes, masked_pose_mse
 from ...models.text_encoders import make_text_encoder, resolve_text_encoder_name
 from .ae import build_ae
 from .codec import MotionCodec, positions_from_poses
@@ -124,11 +124,12 @@ def evaluate_transformer(
     error after FK (``*_position_error``, unit-cube units), scored against the true raw poses.
 
     - next frame (teacher forcing, frames 3..T within ``block_size``): the model's prediction,
-      decoded (its change added to the true previous frame), vs ``repeat_last`` P_{t-1} and
-      ``const_velocity`` 2 P_{t-1} - P_{t-2} on the raw poses, and the AE's own floor;
-    - rollout (from the first ``context`` true frames, greedy, up to ``rollout_frames`` frames):
-      the model vs holding frame ``context`` (``repeat_last``), extrapolating its velocity
-      (``const_velocity``) and the training set's mean pose (``mean_pose``).
+      decoded relative to the previous true frame's reconstruction (:meth:`MotionCodec.decode_next`),
+      vs ``repeat_last`` P_{t-1} and ``const_velocity`` 2 P_{t-1} - P_{t-2} on the raw poses, and
+      the AE's own floor (the true tokens decoded the same way);
+    - rollout (from the first ``context`` true frames, greedy, up to ``rollout_frames`` frames,
+      :meth:`MotionCodec.decode_rollout`): the model vs holding frame ``context`` (``repeat_last``),
+      extrapolating its velocity (``const_velocity``) and the training set's mean pose (``mean_pose``).
 
     ``*_over_best_baseline`` divide the model's pose error by the best trivial answer's.
     """
@@ -157,20 +158,20 @@ def evaluate_transformer(
         T = min(horizon, tf.config.block_size)
         truth = cond.poses[:T]
         z = cond.tokens[:, :T]
-        previous = torch.cat([truth[:1], truth[:-1]])[None]  # (1, T, J, 6) the true previous frames
 
-        def dec(tokens: torch.Tensor, previous: torch.Tensor | None, cond: SequenceCondition = cond) -> torch.Tensor:
-            return codec.decode(tokens, cond.code, cond.joint_mask, cond.anchor, previous)[0]
+        def dec(tokens: torch.Tensor, cond: SequenceCondition = cond, T: int = T) -> torch.Tensor:
+            return codec.decode_next(tokens, cond.tokens[:, :T], cond.poses[None, :T], cond.code, cond.joint_mask)[0]
 
-        add("next_frame", dec(tf(cond.text[None], z), previous), truth, rec, 2)
-        add("next_frame_ae_floor", dec(z, previous), truth, rec, 2)
+        add("next_frame", dec(tf(cond.text[None], z)), truth, rec, 2)
+        add("next_frame_ae_floor", dec(z), truth, rec, 2)
         p_rep, p_cv = _held(truth)
         add("next_frame_repeat_last", p_rep, truth, rec, 2)
         add("next_frame_const_velocity", p_cv, truth, rec, 2)
 
         full = cond.poses  # (horizon, J, 6)
         zr, _ = tf.rollout(cond.text[None], cond.tokens[:, :context], horizon - context)
-        add("rollout", dec(zr, None), full, rec, context)
+        rolled = codec.decode_rollout(zr, cond.code, cond.joint_mask, full[None, :context])[0]
+        add("rollout", rolled, full, rec, context)
         p_hold, p_ext = _extrapolated(full, context)
         add("rollout_repeat_last", p_hold, full, rec, context)
         add("rollout_const_velocity", p_ext, full, rec, context)
@@ -224,7 +225,7 @@ class _TransformerTrainer:
     def losses(self, step: int, batch):
         c, codec, dev = self.config, self.codec, self.device
         batch = batch.trimmed().to(dev)
-        z, code, _, anchor = codec.batch_tokens(batch)  # (B, T, K) targets from the frozen encoder
+        z, code, _, _ = codec.batch_tokens(batch)  # (B, T, K) targets from the frozen encoder
         text = self.text_encoder.encode(batch.prompts).to(dev)
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
         z_in = z
@@ -238,19 +239,19 @@ class _TransformerTrainer:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
         with autocast(dev):
             z_hat, l_feat = latent_losses(self.model, text, z, batch.time_mask, z_in)
-            b_idx, t_idx = torch.nonzero(batch.time_mask, as_tuple=True)
+            later = batch.time_mask.clone()
+            later[:, 0] = False  # frame 1 is the anchor: given, never decoded
+            b_idx, t_idx = torch.nonzero(later, as_tuple=True)
             pick = torch.randperm(b_idx.numel(), generator=gen)[: c.recon_frames].to(dev)
             b_idx, t_idx = b_idx[pick], t_idx[pick]
-            previous = batch.poses[b_idx, (t_idx - 1).clamp(min=0)]  # (N, J, 6) the true previous frames
-            with torch.no_grad():
-                zero_out = codec.zero_change_output(code, batch.joint_mask)  # (B, J, 6), once per sequence
-            pred = codec.decode(
+            changes = frame_changes(batch.poses)
+            pred = codec.relative_next(
                 z_hat[b_idx, t_idx][:, None].float(),
+                z[b_idx, t_idx - 1][:, None],
+                batch.poses[b_idx, t_idx - 1][:, None],
+                changes[b_idx, t_idx - 1][:, None],
                 code[b_idx],
                 batch.joint_mask[b_idx],
-                anchor[b_idx],
-                previous[:, None],
-                zero_out[b_idx],
             )[:, 0]
             truth = batch.poses[b_idx, t_idx]
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])

@@ -333,7 +333,9 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
         log=quiet,
     )
     history = json.loads(Path(tf["files"]["json"]).read_text())["history"]
-    for key, factor in (("feat", 0.5), ("loss", 0.8)):  # the total includes L_recon, floored by the AE's own error
+    # The total includes L_recon, floored by the AE's own error; L_recon scores the change from the
+    # previous frame's reconstruction, which pulls on the tokens other than L_feat does (feat 0.52 x at 120 steps).
+    for key, factor in (("feat", 0.6), ("loss", 0.8)):
         values = [r[key] for r in history if key in r]
         assert np.mean(values[-5:]) < factor * np.mean(values[:5]), key
     assert Path(tf["files"]["png"]).stat().st_size > 1000 and Path(tf["files"]["csv"]).read_text().startswith("step")
@@ -448,6 +450,78 @@ def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(sh
     root = batch.poses[:, :, 0][..., [3, 5]]
     valid = batch.time_mask
     torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
+
+
+def _random_codec(shards: Path):
+    """A codec of an untrained tiny AE with random token statistics, and a batch of two sequences."""
+    from skelgen4d.tasks.training.ae import identity_codec
+
+    stream = training.ShardStream(training.shard_files(shards), "train")
+    torch.manual_seed(0)
+    ae = SkeletonAE(TINY_AE).eval()
+    codec = identity_codec(ae, training.compute_pose_stats(stream), torch.device("cpu"))
+    codec.token_mean = torch.randn(codec.token_dim)
+    codec.token_std = torch.rand(codec.token_dim) + 0.5
+    batch = training.collate([r.head(20) for r in list(stream.sequences())[:2]]).trimmed()
+    return codec, batch
+
+
+def test_a_copied_token_decodes_to_constant_velocity_exactly(shards: Path) -> None:
+    """Relative decoding: predicting the previous token is constant velocity, teacher-forced and in a
+    rollout; only a difference of tokens passes through the decoder."""
+    codec, batch = _random_codec(shards)
+    tokens, code, _, _ = codec.batch_tokens(batch)
+    P = batch.poses.double()
+    copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)  # z^_t = z_{t-1}
+    nxt = codec.decode_next(copied, tokens, batch.poses, code, batch.joint_mask).double()
+    valid = batch.joint_mask[:, None, :, None].expand_as(P)
+    const_velocity = 2 * P[:, 1:-1] - P[:, :-2]
+    torch.testing.assert_close(nxt[:, 2:][valid[:, 2:]], const_velocity[valid[:, 2:]], atol=1e-5, rtol=0)
+    torch.testing.assert_close(nxt[:, 1][valid[:, 1]], P[:, 0][valid[:, 1]], atol=1e-5, rtol=0)  # D_1 = 0
+
+    # A rollout that repeats the last context token goes on at that token's decoded velocity.
+    c = 3
+    repeated = torch.cat([tokens[:, :c], tokens[:, c - 1 : c].expand(-1, 10, -1)], dim=1)
+    rolled = codec.decode_rollout(repeated, code, batch.joint_mask, batch.poses[:, :c]).double()
+    torch.testing.assert_close(rolled[:, :c], P[:, :c])
+    velocity = codec.decode(tokens[:, c - 1 : c], code, batch.joint_mask, batch.poses[:, c - 1]).double()
+    velocity = velocity[:, 0] - P[:, c - 1]  # dec(z_c) - dec(enc(0)), the root's step exact
+    k = torch.arange(1, 11, dtype=torch.float64).view(1, -1, 1, 1)
+    v = valid[:, :10]
+    expected = P[:, c - 1 : c] + k * velocity[:, None]
+    torch.testing.assert_close(rolled[:, c:][v], expected[v], atol=1e-4, rtol=0)
+
+    # Any other token moves the frame away from constant velocity.
+    other = codec.decode_next(copied + torch.randn_like(copied), tokens, batch.poses, code, batch.joint_mask)
+    assert (other[:, 2:].double() - nxt[:, 2:])[valid[:, 2:]].abs().max() > 1e-2
+
+
+def test_an_untrained_residual_transformer_is_constant_velocity(shards: Path) -> None:
+    """The residual head (the ablation) starts at zero: next-frame errors equal constant velocity's."""
+    codec, _ = _random_codec(shards)
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=codec.token_dim, text_dim=64, residual=True)).eval()
+    stream = training.ShardStream(training.shard_files(shards), "val")
+    ev = training.evaluate_transformer(tf, codec, stream, HashingTextEncoder(dim=64), rollout_frames=24)
+    assert ev["sequences"] > 0
+    assert ev["next_frame_pose_error"] == pytest.approx(ev["next_frame_const_velocity_pose_error"], rel=1e-4)
+
+
+def test_the_prompt_reaches_every_prediction() -> None:
+    """With text at every position, two prompts give different predictions at every frame; without it
+    (the ablation) the prompt reaches later frames only through attention to the prefix token."""
+    torch.manual_seed(0)
+    z = torch.randn(1, 12, 10)
+    text = torch.randn(2, 16)
+    for every in (True, False):
+        tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=16, text_every=every)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        out = tf(text, z.expand(2, -1, -1))
+        gap = (out[0] - out[1]).norm(dim=-1)  # (T,)
+        assert torch.all(gap > 0)
+        if every:
+            with_every = gap[1:].mean()
+        else:
+            assert with_every > 2 * gap[1:].mean()  # the prefix alone is a much weaker signal later on
 
 
 def test_damaged_shards_and_checkpoints_are_clear_errors(tmp_path: Path) -> None:
