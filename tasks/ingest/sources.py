@@ -17,6 +17,7 @@ from pydantic import BaseModel
 
 from ...data_schemas.errors import InputError
 from ...data_schemas.ingest import SkippedEntry
+from ...data_schemas.zoo import MANIFEST_NAME, ZooManifest, truebones_prompt
 
 MESH_EXTENSIONS = {
     ".glb": "gltf",
@@ -32,14 +33,6 @@ STATIC_EXTENSIONS = {".obj": "mesh", ".ply": "mesh"}
 FRAME_EXTENSIONS = {".obj", ".ply"}
 TRUEBONES_MESH_EXTENSIONS = (".glb", ".gltf", ".fbx")
 WINDOW_MODES = ("all", "first")
-
-
-def truebones_prompt(category: str, action: str) -> str:
-    """The paper's prompt template for Truebones Zoo (also used for generic files: file stem and clip)."""
-    return (
-        f"This model represents a {category} creature or object. "
-        f"This animation shows the {category} performing the action {action}."
-    )
 
 
 class SourceItem(BaseModel):
@@ -388,7 +381,6 @@ def discover_zoo(
 ) -> Discovery:
     """A procedural zoo folder: its animated GLBs (dataset ``zoo``, category and prompt from the
     zoo manifest, so each creature is one character) and its Truebones-style part."""
-    from ..zoo import MANIFEST_NAME, ZooManifest
 
     try:
         manifest = ZooManifest.model_validate_json((root / MANIFEST_NAME).read_text())
