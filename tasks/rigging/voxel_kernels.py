@@ -156,24 +156,37 @@ def distance_transform(solid):
     sites = np.empty(longest, dtype=np.int64)
     bounds = np.empty(longest + 1)
     # Separable: squared distances along z, then the lower envelope of those along y, then x.
+    # A line that is all zero (outside the solid: most of the grid of a thin shape) stays zero.
     for i in range(nx):
         for j in range(ny):
+            empty = True
             for k in range(nz):
                 f[k] = sq[i, j, k]
+                empty = empty and f[k] == 0.0
+            if empty:
+                continue
             _lower_envelope(f, nz, d, sites, bounds)
             for k in range(nz):
                 sq[i, j, k] = d[k]
     for i in range(nx):
         for k in range(nz):
+            empty = True
             for j in range(ny):
                 f[j] = sq[i, j, k]
+                empty = empty and f[j] == 0.0
+            if empty:
+                continue
             _lower_envelope(f, ny, d, sites, bounds)
             for j in range(ny):
                 sq[i, j, k] = d[j]
     for j in range(ny):
         for k in range(nz):
+            empty = True
             for i in range(nx):
                 f[i] = sq[i, j, k]
+                empty = empty and f[i] == 0.0
+            if empty:
+                continue
             _lower_envelope(f, nx, d, sites, bounds)
             for i in range(nx):
                 sq[i, j, k] = math.sqrt(d[i])
