@@ -328,20 +328,12 @@ def voxel_graph(grid: VoxelGrid) -> tuple[np.ndarray, scipy.sparse.csr_matrix]:
     lookup[index[:, 0], index[:, 1], index[:, 2]] = np.arange(len(index))
     offsets = [np.array(o) for o in np.ndindex(3, 3, 3)]
     offsets = [o - 1 for o in offsets if tuple(o - 1) > (0, 0, 0)]  # 13 forward offsets
-    rows, cols, w = [], [], []
-    shape = np.array(solid.shape)
-    for o in offsets:
-        nb = index + o
-        ok = np.all((nb >= 0) & (nb < shape), axis=1)
-        src = np.flatnonzero(ok)
-        dst = lookup[nb[ok, 0], nb[ok, 1], nb[ok, 2]]
-        has = dst >= 0
-        rows.append(src[has])
-        cols.append(dst[has])
-        w.append(np.full(int(has.sum()), np.linalg.norm(o) * grid.size))
-    r, c, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    lengths = np.array([np.linalg.norm(o) * grid.size for o in offsets])
+    from . import voxel_kernels  # numba: loaded where the geometric rigger runs
+
+    indptr, cols, w = voxel_kernels.neighbour_rows(lookup, index, np.array(offsets), lengths)
     k = len(index)
-    return index, scipy.sparse.csr_matrix((w, (r, c)), shape=(k, k))
+    return index, scipy.sparse.csr_matrix((w, cols, indptr), shape=(k, k))
 
 
 def transfer_weights(

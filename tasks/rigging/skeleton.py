@@ -241,7 +241,9 @@ def _place(paths: _Paths, spacing: float) -> Skeleton:
         positions.append(np.stack([np.interp(s, cum, pts[:, a]) for a in range(3)], axis=-1))
         radii.append(np.interp(s, cum, rad))
         # The path's joints form a chain hanging from the joint at its start.
-        parents.append(np.r_[joint_of[start], count_so_far + np.arange(count - 1)])
+        chain = np.arange(count_so_far - 1, count_so_far + count - 1)
+        chain[0] = joint_of[start]
+        parents.append(chain)
         count_so_far += count
         joint_of[end] = count_so_far - 1
     return Skeleton(np.concatenate(positions), np.concatenate(parents).astype(np.int64), np.concatenate(radii))

@@ -191,3 +191,37 @@ def distance_transform(solid):
             for i in range(nx):
                 sq[i, j, k] = math.sqrt(d[i])
     return sq
+
+
+@numba.njit(**_JIT)
+def neighbour_rows(lookup, index, offsets, lengths):
+    """CSR rows of the forward-neighbour graph of the solid voxels.
+
+    Parameters
+    ----------
+    lookup : (X, Y, Z) int64 node of each solid voxel, -1 elsewhere
+    index : (K, 3) int64 voxel of each node, in C order (``np.argwhere``)
+    offsets : (O, 3) int64 forward offsets in lexicographic order; lengths : (O,) their edge weights
+
+    Returns
+    -------
+    indptr (K + 1,), indices, data: each node's edges to its neighbours at the offsets, in order,
+    so each row's columns are ascending (C order and sorted offsets), as scipy's canonical form.
+    """
+    nx, ny, nz = lookup.shape
+    k = index.shape[0]
+    indptr = np.zeros(k + 1, dtype=np.int64)
+    indices = np.empty(k * offsets.shape[0], dtype=np.int64)
+    data = np.empty(k * offsets.shape[0])
+    n = 0
+    for i in range(k):
+        for o in range(offsets.shape[0]):
+            a, b, c = index[i, 0] + offsets[o, 0], index[i, 1] + offsets[o, 1], index[i, 2] + offsets[o, 2]
+            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz:
+                j = lookup[a, b, c]
+                if j >= 0:
+                    indices[n] = j
+                    data[n] = lengths[o]
+                    n += 1
+        indptr[i + 1] = n
+    return indptr, indices[:n].copy(), data[:n].copy()
