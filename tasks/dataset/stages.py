@@ -28,7 +28,7 @@ from ..ingest.base import SampleSpec
 from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
-CODE_VERSION = f"{__version__}+stage1.5"  # 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size
+CODE_VERSION = f"{__version__}+stage1.5"  # 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps
 
 
 class StageConfig(BaseModel):
