@@ -46,6 +46,7 @@ class MotionTransformerConfig:
     dropout: float = 0.0
     residual: bool = False  # True: predict z_{t+1} - z_t (zero-initialised: an untrained model repeats the last token)
     text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
+    guidance: float = 1.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
 
 
 class CausalSelfAttention(nn.Module):
@@ -126,12 +127,20 @@ class MotionTransformer(nn.Module):
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
         return prev + delta
 
-    def next_mean(self, text: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
-        """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D)."""
+    def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
+        """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D).
+
+        ``guidance`` w != 1: classifier-free guidance ``mu_0 + w (mu_text - mu_0)``, ``mu_0`` the
+        prediction for a zero text embedding (what training with text dropout sees).
+        """
         window = history[:, -(self.config.block_size - 1) :]
         # Append a dummy slot: forward() predicts frame k from frames < k, so the last output is the next frame.
         padded = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)
-        return self.forward(text, padded)[:, -1]
+        if guidance == 1.0:
+            return self.forward(text, padded)[:, -1]
+        both = self.forward(torch.cat([text, torch.zeros_like(text)]), padded.repeat(2, 1, 1))[:, -1]
+        cond, uncond = both.chunk(2)
+        return uncond + guidance * (cond - uncond)
 
     @torch.no_grad()
     def rollout(
@@ -141,14 +150,16 @@ class MotionTransformer(nn.Module):
         steps: int,
         sigma: float = 0.0,
         generator: torch.Generator | None = None,
+        guidance: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``steps`` latents after ``context`` (B, t0, D): z ~ N(mu, sigma^2 I), sigma 0 = greedy.
 
+        ``guidance``: see :meth:`next_mean` (1, the default, is the plain policy GRPO trains).
         returns (latents (B, t0 + steps, D), means (B, steps, D)); the window slides past block_size.
         """
         z, means = context, []
         for _ in range(steps):
-            mu = self.next_mean(text, z)
+            mu = self.next_mean(text, z, guidance)
             noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
             z = torch.cat([z, (mu + sigma * noise).unsqueeze(1)], dim=1)
             means.append(mu)

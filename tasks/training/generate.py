@@ -55,7 +55,12 @@ class MotionGenerator:
         text = self.text_encoder.encode([prompt]).to(dev).expand(samples, -1)
         gen = torch.Generator(device=dev).manual_seed(int(seed))
         z, _ = self.model.rollout(
-            text, z1.expand(samples, -1, -1), frames - 1, sigma=temperature * self.sigma, generator=gen
+            text,
+            z1.expand(samples, -1, -1),
+            frames - 1,
+            sigma=temperature * self.sigma,
+            generator=gen,
+            guidance=self.model.config.guidance,
         )
         poses = codec.decode(z, code.expand(samples, -1, -1), mask.expand(samples, -1), anchor.expand(samples, -1, -1))
         poses[:, 0] = anchor[0]

@@ -50,6 +50,7 @@ class TransformerTrainConfig:
     lambda_recon: float = 1.0  # l2
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.5  # share of history tokens replaced by the model's own predictions
+    text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05
@@ -228,6 +229,9 @@ class _TransformerTrainer:
         z, code, _, _ = codec.batch_tokens(batch)  # (B, T, K) targets from the frozen encoder
         text = self.text_encoder.encode(batch.prompts).to(dev)
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
+        if c.text_dropout > 0:
+            keep = (torch.rand(text.shape[0], generator=gen) >= c.text_dropout).to(dev)
+            text = text * keep.unsqueeze(-1).to(text.dtype)
         z_in = z
         if c.own_rollout > 0:
             with torch.no_grad():

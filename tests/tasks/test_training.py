@@ -524,6 +524,19 @@ def test_the_prompt_reaches_every_prediction() -> None:
             assert with_every > 2 * gap[1:].mean()  # the prefix alone is a much weaker signal later on
 
 
+def test_classifier_free_guidance_extrapolates_from_the_unconditional_prediction() -> None:
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=16)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.1)
+    history, text = torch.randn(2, 7, 10), torch.randn(2, 16)
+    cond, uncond = tf.next_mean(text, history), tf.next_mean(torch.zeros_like(text), history)
+    assert not torch.allclose(cond, uncond)
+    torch.testing.assert_close(tf.next_mean(text, history, guidance=0.0), uncond)
+    torch.testing.assert_close(tf.next_mean(text, history, guidance=3.0), uncond + 3 * (cond - uncond))
+    _, means = tf.rollout(text, history[:, :2], 4, guidance=3.0)
+    torch.testing.assert_close(means[:, 0], tf.next_mean(text, history[:, :2], guidance=3.0))
+
+
 def test_damaged_shards_and_checkpoints_are_clear_errors(tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 
