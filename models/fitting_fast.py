@@ -22,6 +22,8 @@ if TYPE_CHECKING:
 # scipy's sparse modules (a few tenths of a second of start-up) are imported where the sparse LM
 # needs them: a fit whose frames all converge in the sweeps never loads them.
 
+LIGHT_BONE_WEIGHT = 0.5  # a bone whose vertices' weights sum below this (half a vertex) is not fitted
+
 # ----------------------------------------------------------------------------------------------
 # fast: Kabsch sweeps (compiled) + Levenberg-Marquardt on per-bone rigid transforms, from moments
 #
@@ -393,10 +395,23 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     )
     skin_mats = np.zeros((t, j, 4, 4))
     skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
-    # Bones that move no vertex follow their parent rigidly (their bind-relative pose is kept).
-    for bone in np.flatnonzero(np.diff(moments.pair_start) == 0):
+    # Bones that carry (almost) no weight are left free by the data: their fitted turns are noise
+    # that flips their own and their only child's local poses (geometric rigs: 1-4 % of the
+    # joint-frames of a zoo bird or beetle turned > 1 rad between frames). They follow rigidly (their
+    # bind-relative pose is kept): a bone its parent, a root its heaviest child, so that the root
+    # still carries the body's motion.
+    weight = np.bincount(problem.weight_indices.ravel(), weights=problem.weights.ravel(), minlength=j)[:j] * (
+        np.diff(moments.pair_start) > 0
+    )
+    for bone in np.flatnonzero(weight < LIGHT_BONE_WEIGHT):  # parents first
         parent = problem.parents[bone]
-        skin_mats[:, bone] = skin_mats[:, parent] if parent >= 0 else np.eye(4)
+        children = np.flatnonzero(problem.parents == bone)
+        if parent >= 0:
+            skin_mats[:, bone] = skin_mats[:, parent]
+        elif len(children):
+            skin_mats[:, bone] = skin_mats[:, children[np.argmax(weight[children])]]
+        else:
+            skin_mats[:, bone] = np.eye(4)
     world = skin_mats @ problem.bind  # rigid to rounding: sweeps and LM keep rotations orthonormal
     smoothness = temporal_energy(moments, rot, trans) / n
     return _track(

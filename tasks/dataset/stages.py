@@ -28,7 +28,8 @@ from ..ingest.base import SampleSpec
 from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
-CODE_VERSION = f"{__version__}+stage1.5"  # 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps
+# 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps; 1.6: light bones
+CODE_VERSION = f"{__version__}+stage1.6"
 
 
 class StageConfig(BaseModel):

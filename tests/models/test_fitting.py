@@ -313,6 +313,30 @@ def test_sweeps_start_each_frame_at_constant_velocity():
     assert sweeps[1] > 5 and sweeps[2:].max() <= 2, sweeps
 
 
+def test_light_bones_follow_rigidly_instead_of_spinning():
+    """A bone whose vertices' weights sum below half a vertex is left free by the data: it follows
+    its parent rigidly, and a light root its heaviest child (so the root still carries the motion)."""
+    _, rig, poses = synthetic(frames=8, joints=5)  # parents -1, 0, 1, 1, 3
+    idx, w = rig.weight_indices.copy(), rig.weights.copy()
+    idx[idx == 0] = 1  # the root's and joint 2's weight goes to joint 1 ...
+    idx[idx == 2] = 1
+    idx[0], w[0] = [0, 1], [0.1, 0.9]  # ... but for a tenth and a fifth of a vertex
+    idx[1], w[1] = [2, 1], [0.2, 0.8]
+    light = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices, idx, w)
+    world = fitting.poses_to_world(poses, rig.parents)
+    shell = fitting.FitProblem(np.zeros((8, len(idx), 3)), rig.rest_vertices, rig.parents, rig.bind_matrices, idx, w)
+    targets = fitting.skin_problem(shell, world @ np.linalg.inv(rig.bind_matrices))
+    problem = fitting.FitProblem.from_sequence(MeshSequence(targets, np.zeros((0, 3)), np.arange(8) / 30), light)
+    track = fitting.fit(problem, fitting.FitConfig())
+    fitted = fitting.poses_to_world(track.poses.astype(np.float64), rig.parents)
+    skin = fitted @ np.linalg.inv(problem.bind)  # (T, J, 4, 4) each bone's skinning transform (unit cube)
+    np.testing.assert_allclose(skin[:, 0], skin[:, 1], atol=1e-5)  # the light root follows joint 1
+    np.testing.assert_allclose(skin[:, 2], skin[:, 1], atol=1e-5)  # light joint 2 follows its parent
+    # Only the two vertices with a share on a light bone miss (by that share of its true motion).
+    error = np.linalg.norm(fitting.skin_problem(problem, skin) - problem.targets, axis=-1)  # (T, N)
+    assert error[:, 2:].max() < 1e-4 and error[:, :2].max() < 0.2 * np.abs(problem.targets).max()
+
+
 def test_fast_does_not_depend_on_the_thread_count():
     sequence, rig, _ = synthetic(frames=40, amplitude=0.5)
     problem = fitting.FitProblem.from_sequence(sequence, rig)
