@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 # scipy's sparse modules (a few tenths of a second of start-up) are imported where the sparse LM
 # needs them: a fit whose frames all converge in the sweeps never loads them.
 
-LIGHT_BONE_WEIGHT = 0.5  # a bone whose vertices' weights sum below this (half a vertex) is not fitted
+MIN_BONE_VERTICES = 3  # a bone that weights fewer vertices is not fitted: it follows rigidly
 
 # ----------------------------------------------------------------------------------------------
 # fast: Kabsch sweeps (compiled) + Levenberg-Marquardt on per-bone rigid transforms, from moments
@@ -395,15 +395,15 @@ def solve_fast(problem: FitProblem, config: FitConfig) -> PoseTrack:
     )
     skin_mats = np.zeros((t, j, 4, 4))
     skin_mats[..., :3, :3], skin_mats[..., :3, 3], skin_mats[..., 3, 3] = rot, trans, 1
-    # Bones that carry (almost) no weight are left free by the data: their fitted turns are noise
-    # that flips their own and their only child's local poses (geometric rigs: 1-4 % of the
-    # joint-frames of a zoo bird or beetle turned > 1 rad between frames). They follow rigidly (their
-    # bind-relative pose is kept): a bone its parent, a root its heaviest child, so that the root
-    # still carries the body's motion.
-    weight = np.bincount(problem.weight_indices.ravel(), weights=problem.weights.ravel(), minlength=j)[:j] * (
-        np.diff(moments.pair_start) > 0
-    )
-    for bone in np.flatnonzero(weight < LIGHT_BONE_WEIGHT):  # parents first
+    # A rigid transform needs three points: a bone that weights fewer vertices is left free by the
+    # data, and its fitted turns are noise that flips its own and its only child's local poses
+    # (geometric rigs of the demo zoo: 1-4 % of some creatures' joint-frames turned > 1 rad between
+    # frames). Such bones follow rigidly (their bind-relative pose is kept): a bone its parent, a
+    # root its heaviest child, so that the root still carries the body's motion.
+    live = problem.weights > 0
+    counts = np.bincount(problem.weight_indices[live], minlength=j)[:j] * (np.diff(moments.pair_start) > 0)
+    weight = np.bincount(problem.weight_indices[live], weights=problem.weights[live], minlength=j)[:j]
+    for bone in np.flatnonzero(counts < MIN_BONE_VERTICES):  # parents first
         parent = problem.parents[bone]
         children = np.flatnonzero(problem.parents == bone)
         if parent >= 0:

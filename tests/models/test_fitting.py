@@ -314,13 +314,13 @@ def test_sweeps_start_each_frame_at_constant_velocity():
 
 
 def test_light_bones_follow_rigidly_instead_of_spinning():
-    """A bone whose vertices' weights sum below half a vertex is left free by the data: it follows
-    its parent rigidly, and a light root its heaviest child (so the root still carries the motion)."""
+    """A bone that weights fewer than three vertices is left free by the data: it follows its parent
+    rigidly, and such a root its heaviest child (so the root still carries the motion)."""
     _, rig, poses = synthetic(frames=8, joints=5)  # parents -1, 0, 1, 1, 3
     idx, w = rig.weight_indices.copy(), rig.weights.copy()
     idx[idx == 0] = 1  # the root's and joint 2's weight goes to joint 1 ...
     idx[idx == 2] = 1
-    idx[0], w[0] = [0, 1], [0.1, 0.9]  # ... but for a tenth and a fifth of a vertex
+    idx[0], w[0] = [0, 1], [0.1, 0.9]  # ... but for one vertex each
     idx[1], w[1] = [2, 1], [0.2, 0.8]
     light = Rig(rig.joint_names, rig.parents, rig.bind_matrices, rig.rest_vertices, idx, w)
     world = fitting.poses_to_world(poses, rig.parents)
