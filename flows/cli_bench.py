@@ -76,9 +76,9 @@ def bench_fit_command(sources, solvers, large, device, rig, max_frames, as_json)
 @click.option(
     "--repeat",
     type=int,
-    default=1,
-    show_default=True,
-    help="Alternate the plain loop and the 1-worker flow this often; the best of each is compared.",
+    default=None,
+    help="With SOURCES: run every sequence this often and keep its best time [default: 3]. Without: "
+    "alternate the plain loop and the 1-worker flow this often; the best of each is compared [default: 1].",
 )
 @click.option("--keep", type=click.Path(file_okay=False), default=None, help="Keep the bench folder here.")
 @click.option("--json", "as_json", is_flag=True)
@@ -88,24 +88,27 @@ def bench_dataset_command(sources, sequences, workers, frames, rig, windows, rep
     if sources:
         from ..tasks.bench import bench_dataset_files
 
-        figures = bench_dataset_files(list(sources), rig=rig or "geometric", frames=frames, windows=windows)
+        figures = bench_dataset_files(
+            list(sources), rig=rig or "geometric", frames=frames, windows=windows, repeat=repeat or 3
+        )
         lines = [f"{'file':<28} {'seqs':>5} {'ok':>4} {'verts':>7} {'joints':>6} {'seconds':>8}"]
         lines += [
             f"{name:<28} {f['sequences']:>5} {f['succeeded']:>4} {f['vertices']:>7} {f['joints']:>6} "
             f"{f['seconds']:>8.2f}"
             for name, f in figures["files"].items()
         ]
-        lines.append(
-            f"median {figures['median_seconds_per_1k_vertices']} s per 1k vertices; slowest "
-            f"{figures['slowest']['id'] if figures['slowest'] else '-'}: {figures['slowest_vs_median']}x the median"
-        )
+        lines += [
+            f"median {figures[f'median_seconds_per_1k{suffix}_vertices']} s per 1k{label} vertices; slowest "
+            f"{figures[f'slowest{suffix}'] or '-'}: {figures[f'slowest_vs_median{suffix}']}x the median"
+            for suffix, label in (("", ""), ("_distinct", " distinct"))
+        ]
         _emit(figures, as_json, "\n".join(lines))
         return
     from .benchmarks import bench_dataset
 
     with _flow_server():
         figures = bench_dataset(
-            sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat, rig=rig or "source"
+            sequences=sequences, workers=workers, frames=frames, keep=keep, repeat=repeat or 1, rig=rig or "source"
         )
     _emit(figures, as_json, json.dumps(figures, indent=1))
 

@@ -34,7 +34,7 @@ class FitConfig:
     device: str = "cpu"  # "cpu", "cuda" or "auto" (torch solvers)
     # fast
     sweeps: int = 500  # at most, per frame; frames still above the tolerance then go to LM
-    sweep_min_gain: float = 1e-5  # a frame is converged when a sweep lowers its error by a smaller fraction
+    sweep_min_gain: float = 1e-3  # a frame is converged when a sweep lowers its error by a smaller fraction
     # Over-relaxation of each bone's sweep step (1: plain Gauss-Seidel; see kernels.kabsch_sweeps).
     sweep_relaxation: float = 1.4
     max_lm_steps: int = 20

@@ -359,17 +359,28 @@ def bench_rig(
 
 
 def bench_dataset_files(
-    sources: list[str], rig: str = "geometric", frames: int | None = 24, windows: str = "all", solver: str = "fast"
+    sources: list[str],
+    rig: str = "geometric",
+    frames: int | None = 24,
+    windows: str = "all",
+    solver: str = "fast",
+    repeat: int = 3,
 ) -> dict:
     """The dataset stages (no Prefect) over real files: seconds per file and per sequence.
 
     Every clip and window of every file under ``sources`` goes through
-    :func:`skelgen4d.tasks.dataset.process_item` on a scratch data root, after one warm-up
-    sequence (imports, compiled kernels). Reported: per file its sequences, vertices, joints and
-    seconds (ingest + rig + fit); per sequence the seconds per 1,000 vertices, and the slowest
-    sequence against the median of that figure (the bounded-fit target: at most 2x).
+    :func:`skelgen4d.tasks.dataset.process_item` on a fresh scratch data root ``repeat`` times,
+    after one warm-up sequence (imports, compiled kernels); a sequence's seconds (ingest + rig +
+    fit) are its best run, as ``timeit`` does, so one scheduler hiccup does not pick the slowest.
+    Reported: per file its sequences, vertices, joints and seconds; per sequence the seconds per
+    1,000 vertices, and the slowest sequence against the median of that figure (the bounded-fit
+    target: at most 2x), both per 1,000 of the file's vertices and per 1,000 distinct vertex
+    positions (glTF splits a vertex at every UV or normal seam, 1-4x on the real files; the rigger
+    welds them back, see :func:`skelgen4d.tasks.rigging.mesh.weld`).
     """
+    from ..data_schemas.sequence import load_sequence
     from . import dataset
+    from .rigging.mesh import weld
 
     config = dataset.StageConfig(frames=frames, windows=windows, rig=rig, solver=solver)
     items = []
@@ -378,10 +389,22 @@ def bench_dataset_files(
         found = dataset.discover_items(source, "generic", config)
         items += found.items
         skipped += found.skipped
+    runs: list[list] = []
     with tempfile.TemporaryDirectory(prefix="skelgen4d-bench-") as tmp:
         if items:
             dataset.process_item(items[0], Path(tmp) / "warm-up", config)
-        outcomes = [dataset.process_item(item, Path(tmp) / "data", config) for item in items]
+        for run in range(max(1, repeat)):
+            runs.append([dataset.process_item(item, Path(tmp) / f"data-{run}", config) for item in items])
+        # Each sequence's best run (its stage seconds too).
+        outcomes = [
+            min(tries, key=lambda o: sum(s.seconds for s in o.stages.values())) for tries in zip(*runs, strict=True)
+        ]
+        distinct = {
+            o.id: len(weld(sequence.vertices[0], sequence.faces)[0])
+            for o in outcomes
+            if o.kind == "mesh" and o.vertices
+            for sequence in [load_sequence(o.sequence_path)[0]]
+        }
     per_file: dict[str, dict] = {}
     per_sequence = []
     for outcome in outcomes:
@@ -393,12 +416,13 @@ def bench_dataset_files(
         entry["succeeded"] += outcome.status == "succeeded"
         entry["seconds"] += seconds
         entry["vertices"], entry["joints"] = outcome.vertices, max(entry["joints"], outcome.joints)
-        if outcome.kind == "mesh" and outcome.vertices:
+        if outcome.id in distinct:
             fit = outcome.stages.get("fit")
             per_sequence.append(
                 {
                     "id": outcome.id,
                     "vertices": outcome.vertices,
+                    "distinct_vertices": distinct[outcome.id],
                     "joints": outcome.joints,
                     "frames": outcome.frames,
                     "status": outcome.status,
@@ -407,22 +431,25 @@ def bench_dataset_files(
                     "rig_seconds": round(outcome.stages["rig"].seconds, 3) if "rig" in outcome.stages else None,
                     "fit_seconds": round(fit.seconds, 3) if fit else None,
                     "seconds_per_1k_vertices": seconds / outcome.vertices * 1000,
+                    "seconds_per_1k_distinct_vertices": seconds / distinct[outcome.id] * 1000,
                 }
             )
-    rates = [s["seconds_per_1k_vertices"] for s in per_sequence]
-    median = statistics.median(rates) if rates else 0.0
-    slowest = max(per_sequence, key=lambda s: s["seconds_per_1k_vertices"], default=None)
-    for s in per_sequence:
-        s["seconds_per_1k_vertices"] = round(s["seconds_per_1k_vertices"], 4)
-    return {
-        "config": config.model_dump(),
+    figures = {
+        "config": config.model_dump() | {"repeat": max(1, repeat)},
         "files": {Path(k).name: v | {"seconds": round(v["seconds"], 3)} for k, v in per_file.items()},
         "sequences": len(outcomes),
         "succeeded": sum(o.status == "succeeded" for o in outcomes),
         "skipped": len(skipped),
         "total_seconds": round(sum(v["seconds"] for v in per_file.values()), 2),
-        "median_seconds_per_1k_vertices": round(median, 4),
-        "slowest": slowest,
-        "slowest_vs_median": round(slowest["seconds_per_1k_vertices"] / median, 2) if slowest and median else None,
-        "per_sequence": per_sequence,
     }
+    for suffix in ("", "_distinct"):
+        rate = f"seconds_per_1k{suffix}_vertices"
+        median = statistics.median(s[rate] for s in per_sequence) if per_sequence else 0.0
+        slowest = max(per_sequence, key=lambda s: s[rate], default=None)
+        figures[f"median_{rate}"] = round(median, 4)
+        figures[f"slowest{suffix}"] = slowest["id"] if slowest else None
+        figures[f"slowest_vs_median{suffix}"] = round(slowest[rate] / median, 2) if slowest and median else None
+    for s in per_sequence:
+        for rate in ("seconds_per_1k_vertices", "seconds_per_1k_distinct_vertices"):
+            s[rate] = round(s[rate], 4)
+    return figures | {"per_sequence": per_sequence}

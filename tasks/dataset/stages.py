@@ -29,7 +29,7 @@ from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
 # 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps; 1.6: light bones
-CODE_VERSION = f"{__version__}+stage1.6"
+CODE_VERSION = f"{__version__}+stage1.7"
 
 
 class StageConfig(BaseModel):

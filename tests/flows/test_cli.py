@@ -118,3 +118,17 @@ def test_ingest_rig_and_fit_load_neither_prefect_nor_torch(tmp_path, shared_file
         loaded = modules_after(f"from skelgen4d.flows.cli import main\nmain({args!r}, standalone_mode=False)", tmp_path)
         assert not loaded & set(NEVER_FOR_STAGE1), (args[0], sorted(loaded & set(NEVER_FOR_STAGE1)))
     assert (tmp_path / "rig.npz").exists() and list((tmp_path / "root" / "sequences").glob("Fox__*.npz"))
+
+
+def test_bench_dataset_over_real_files_reports_both_vertex_counts(shared_file):
+    """The bounded-fit figure over a real file: every window timed, per 1,000 of the file's vertices
+    and per 1,000 distinct positions (the Flamingo's glTF splits 64 of its vertices at seams)."""
+    out = skelgen4d("bench", "dataset", str(shared_file("real/Flamingo.glb")), "--repeat", "2", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    figures = json.loads(out.stdout)
+    assert figures["sequences"] == len(figures["per_sequence"]) == 2 and figures["config"]["repeat"] == 2
+    for row in figures["per_sequence"]:
+        assert row["distinct_vertices"] == 273 < row["vertices"] == 337
+        assert row["seconds"] + 0.002 >= row["rig_seconds"] + row["fit_seconds"] > 0  # each rounded to 1 ms
+        assert row["seconds_per_1k_distinct_vertices"] > row["seconds_per_1k_vertices"] > 0
+    assert figures["slowest_vs_median"] >= 1 and figures["slowest_vs_median_distinct"] >= 1

@@ -644,7 +644,8 @@ def test_flamingo_and_parrot_geometric_fits_are_bounded(shared_file):
         rig = rig_mesh(sequence.vertices[0], sequence.faces, "geometric", config=dense)
         problem = fitting.FitProblem.from_sequence(sequence, rig)
         full = fitting.fit(problem, fitting.FitConfig())
-        short = fitting.fit(problem, fitting.FitConfig(sweeps=20))
+        # A gain threshold of 1e-5 keeps the sweeps going to their cap, so LM gets most frames.
+        short = fitting.fit(problem, fitting.FitConfig(sweeps=20, sweep_min_gain=1e-5))
         assert short.extra["lm_frames"] >= 12, name
         assert short.iterations <= 20 + fitting.FitConfig().max_lm_steps
         assert short.mse <= 1.01 * full.mse, name
