@@ -45,6 +45,7 @@ class MotionTransformerConfig:
     n_embd: int = 128
     dropout: float = 0.0
     residual: bool = False  # True: predict z_{t+1} - z_t (zero-initialised: an untrained model repeats the last token)
+    copy_gate: bool = True  # predict a_d z_t,d + head(h_t): a learned per-dimension share of the last token
     text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
     guidance: float = 1.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
 
@@ -95,6 +96,9 @@ class MotionTransformer(nn.Module):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
         nn.init.zeros_(self.head.weight)  # start at the mean token (or, residual, at repeating the last one)
         nn.init.zeros_(self.head.bias)
+        # (D,) the copy gate starts closed (the mean token); the data opens it toward each
+        # dimension's lag-1 autocorrelation, the AR(1) predictor, which decays in a rollout.
+        self.copy = nn.Parameter(torch.zeros(c.latent_dim)) if c.copy_gate and not c.residual else None
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -122,10 +126,10 @@ class MotionTransformer(nn.Module):
         for block in self.blocks:
             x = block(x)
         delta = self.head(self.ln_f(x))  # (B, T, D)
-        if not self.config.residual:
+        if not self.config.residual and self.copy is None:
             return delta
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
-        return prev + delta
+        return prev + delta if self.config.residual else self.copy * prev + delta
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
         """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D).

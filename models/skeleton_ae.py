@@ -52,7 +52,7 @@ class SkeletonAEConfig:
     pos_freqs: int = 16  # sin/cos pairs per structural quantity (index, depth, parent)
     gated: bool = True  # joint-code-gated (FiLM-like) linear paths in the first encoder layer and the read-out
     cond_dim: int = POSE_DIM  # per-joint anchor-pose channels appended to the joint code (0: absolute poses)
-    slot_dim: int = 4  # per-joint-slot latent channels beside the pooled latent (0: the pooled latent only)
+    slot_dim: int = 8  # per-joint-slot latent channels beside the pooled latent (0: the pooled latent only)
 
     @property
     def total_dim(self) -> int:

@@ -41,7 +41,7 @@ from .loop import (
     stage_key,
     with_steps,
 )
-from .transformer import TransformerTrainConfig, evaluate_transformer, train_transformer
+from .transformer import TransformerTrainConfig, evaluate_transformer, token_autocorrelation, train_transformer
 
 __all__ = [
     "CODE_VERSION",
@@ -73,6 +73,7 @@ __all__ = [
     "split_of",
     "split_streams",
     "stage_key",
+    "token_autocorrelation",
     "train_ae",
     "train_grpo",
     "train_transformer",

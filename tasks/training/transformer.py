@@ -49,7 +49,7 @@ class TransformerTrainConfig:
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
-    own_rollout: float = 0.5  # share of history tokens replaced by the model's own predictions
+    own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
@@ -82,6 +82,25 @@ def token_stats(codec: MotionCodec, stream: ShardStream, batch_size: int = 16) -
     mean = s1 / n
     std = (s2 / n - mean**2).clamp(min=1e-8).sqrt().clamp(min=1e-3)
     return mean.float().cpu(), std.float().cpu()
+
+
+@torch.no_grad()
+def token_autocorrelation(codec: MotionCodec, stream: ShardStream, batch_size: int = 16) -> torch.Tensor:
+    """(K,) lag-1 autocorrelation of each standardised token dimension over the training frames.
+
+    The least-squares coefficient of ``z_t,d ~ a_d z_t-1,d``: the transformer's copy gate starts
+    there (the AR(1) predictor, which decays toward the mean token in a rollout).
+    """
+    num = den = None
+    for recs in stream.batches(batch_size):
+        batch = collate(recs, stream.max_joints).trimmed().to(codec.device)
+        z = codec.batch_tokens(batch)[0].double()  # (B, T, K)
+        both = (batch.time_mask[:, 1:] & batch.time_mask[:, :-1]).unsqueeze(-1).double()  # consecutive frames
+        prod, sq = (z[:, 1:] * z[:, :-1] * both).sum((0, 1)), (z[:, :-1].pow(2) * both).sum((0, 1))
+        num, den = (prod, sq) if num is None else (num + prod, den + sq)
+    if num is None:
+        raise ValueError("no training frames to measure the tokens' autocorrelation on")
+    return (num / den.clamp(min=1e-12)).clamp(-1.0, 1.0).float().cpu()
 
 
 def _held(seq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -338,6 +357,8 @@ def train_transformer(
         mean, std = token_stats(codec, splits.train)
         codec.token_mean, codec.token_std = mean.to(dev), std.to(dev)
     trainer = _TransformerTrainer(config, codec, splits, text_encoder, ae_state, dev)
+    if not prior and trainer.model.copy is not None:
+        trainer.model.copy.data.copy_(token_autocorrelation(codec, splits.train).to(dev))
     result = run_stage(run, trainer, prior, dev, log, stop_after)
     if "metrics" in result:
         m = result["metrics"]

@@ -328,7 +328,15 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
         files,
         ae["checkpoint"],
         tmp_path / "out",
-        replace(tiny_tf_config(120), batch_size=2, lr=3e-3, val_fraction=0.0, own_rollout=0.0, input_noise=0.0),
+        replace(
+            tiny_tf_config(120),
+            model=replace(TINY_TF, copy_gate=False),  # from the mean token: the gate starts near the optimum
+            batch_size=2,
+            lr=3e-3,
+            val_fraction=0.0,
+            own_rollout=0.0,
+            input_noise=0.0,
+        ),
         device="cpu",
         log=quiet,
     )
@@ -504,6 +512,29 @@ def test_an_untrained_residual_transformer_is_constant_velocity(shards: Path) ->
     ev = training.evaluate_transformer(tf, codec, stream, HashingTextEncoder(dim=64), rollout_frames=24)
     assert ev["sequences"] > 0
     assert ev["next_frame_pose_error"] == pytest.approx(ev["next_frame_const_velocity_pose_error"], rel=1e-4)
+
+
+def test_the_copy_gate_starts_at_each_token_dimensions_autocorrelation(shards: Path) -> None:
+    """The gate starts at the least-squares AR(1) coefficient of each token dimension: an untrained
+    model then predicts ``a_d z_t-1,d``, whose token error is the AR(1) residual, below both the
+    mean token's (gate closed) and the last token's (gate fully open)."""
+    codec, _ = _random_codec(shards)
+    train = training.ShardStream(training.shard_files(shards), "train")
+    a = training.token_autocorrelation(codec, train)
+    assert a.shape == (codec.token_dim,) and torch.all(a.abs() <= 1)
+    errors = {}
+    for name, gate in (("ar1", a), ("closed", torch.zeros_like(a)), ("open", torch.ones_like(a))):
+        se = n = 0.0
+        for recs in train.batches(8):
+            batch = training.collate(recs, train.max_joints).trimmed()
+            z = codec.batch_tokens(batch)[0]
+            both = (batch.time_mask[:, 1:] & batch.time_mask[:, :-1]).unsqueeze(-1)
+            se += float(((z[:, 1:] - gate * z[:, :-1]).pow(2) * both).sum())
+            n += float(both.sum())
+        errors[name] = se / n
+    assert errors["ar1"] < errors["closed"] and errors["ar1"] < errors["open"], errors
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=codec.token_dim, text_dim=64))
+    assert tf.copy is not None and torch.all(tf.copy == 0)
 
 
 def test_the_prompt_reaches_every_prediction() -> None:
