@@ -46,6 +46,9 @@ class MotionTransformerConfig:
     dropout: float = 0.0
     residual: bool = False  # True: predict z_{t+1} - z_t (zero-initialised: an untrained model repeats the last token)
     copy_gate: bool = True  # predict a_d z_t,d + head(h_t): a learned per-dimension share of the last token
+    # Each position also reads the state: the sum of all history tokens' first ``state_dims``
+    # dimensions (0: no state; the trainer leaves out the root's steps, i.e. where it stands).
+    state_dims: int = 0
     text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
     guidance: float = 1.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
 
@@ -99,6 +102,10 @@ class MotionTransformer(nn.Module):
         # (D,) the copy gate starts closed (the mean token); the data opens it toward each
         # dimension's lag-1 autocorrelation, the AR(1) predictor, which decays in a rollout.
         self.copy = nn.Parameter(torch.zeros(c.latent_dim)) if c.copy_gate and not c.residual else None
+        self.state_in = nn.Linear(c.state_dims, c.n_embd) if c.state_dims else None
+        if self.state_in is not None:
+            nn.init.normal_(self.state_in.weight, mean=0.0, std=0.02)
+            nn.init.zeros_(self.state_in.bias)
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -109,11 +116,16 @@ class MotionTransformer(nn.Module):
         elif isinstance(module, nn.Embedding):
             nn.init.normal_(module.weight, mean=0.0, std=0.02)
 
-    def forward(self, text: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    def forward(self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced predictions.
 
-        text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T
+        text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T;
+        state_offset : (B, state_dims) the summed tokens before ``z[:, 0]`` (a window that slid)
         returns z_hat : (B, T, D), z_hat[:, t] predicts z[:, t] from text and z[:, :t]
+
+        The tokens are frame changes, so their running sum tells how far the motion has got from
+        its anchor (for an AE trained to be linear in changes, the latent of ``P_t - P_1``): the
+        history alone says how it moves, the state also where it is, so a rollout can notice drift.
         """
         T = z.shape[1]
         if self.config.block_size < T:
@@ -123,6 +135,12 @@ class MotionTransformer(nn.Module):
         x = tokens + self.wpe(torch.arange(T, device=z.device))
         if self.config.text_every:
             x = x + torch.cat([torch.zeros_like(c_text), c_text.expand(-1, T - 1, -1)], dim=1)
+        if self.state_in is not None:
+            S = self.config.state_dims
+            state = torch.cumsum(torch.cat([torch.zeros_like(z[:, :1, :S]), z[:, :-1, :S]], dim=1), dim=1)  # (B, T, S)
+            if state_offset is not None:
+                state = state + state_offset.unsqueeze(1)
+            x = x + self.state_in(state)
         for block in self.blocks:
             x = block(x)
         delta = self.head(self.ln_f(x))  # (B, T, D)
@@ -137,12 +155,18 @@ class MotionTransformer(nn.Module):
         ``guidance`` w != 1: classifier-free guidance ``mu_0 + w (mu_text - mu_0)``, ``mu_0`` the
         prediction for a zero text embedding (what training with text dropout sees).
         """
-        window = history[:, -(self.config.block_size - 1) :]
+        keep = self.config.block_size - 1
+        window = history[:, -keep:]
+        offset = history[:, :-keep, : self.config.state_dims].sum(1) if history.shape[1] > keep else None
         # Append a dummy slot: forward() predicts frame k from frames < k, so the last output is the next frame.
         padded = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)
         if guidance == 1.0:
-            return self.forward(text, padded)[:, -1]
-        both = self.forward(torch.cat([text, torch.zeros_like(text)]), padded.repeat(2, 1, 1))[:, -1]
+            return self.forward(text, padded, offset)[:, -1]
+        both = self.forward(
+            torch.cat([text, torch.zeros_like(text)]),
+            padded.repeat(2, 1, 1),
+            None if offset is None else offset.repeat(2, 1),
+        )[:, -1]
         cond, uncond = both.chunk(2)
         return uncond + guidance * (cond - uncond)
 

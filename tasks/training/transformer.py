@@ -51,6 +51,9 @@ class TransformerTrainConfig:
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
+    state_input: bool = (
+        True  # the model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims)
+    )
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05
@@ -337,6 +340,8 @@ def train_transformer(
     dev = resolve_device(device)
     codec = MotionCodec(ae, stats, dev)
     config.model.latent_dim, config.model.text_dim = codec.token_dim, text_encoder.dim
+    if config.state_input:  # the state sums the frame-change latents, not the root's steps (where it stands)
+        config.model.state_dims = codec.ae.config.total_dim
     run = StageRun(
         "transformer",
         Path(out_dir) / STAGE_CHECKPOINTS["transformer"],

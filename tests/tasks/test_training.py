@@ -537,6 +537,28 @@ def test_the_copy_gate_starts_at_each_token_dimensions_autocorrelation(shards: P
     assert tf.copy is not None and torch.all(tf.copy == 0)
 
 
+def test_the_state_reaches_past_the_sliding_window() -> None:
+    """With the state input, two histories that share their last window but not what came before
+    it predict differently (the summed tokens differ); without it (``state_dims`` 0) identically.
+    The state sums only its first ``state_dims`` dimensions."""
+    torch.manual_seed(0)
+    text = torch.randn(1, 16)
+    window = TINY_TF.block_size - 1
+    recent = torch.randn(1, window, 10)
+    early = torch.randn(2, 5, 10)
+    histories = torch.cat([early, recent.expand(2, -1, -1)], dim=1)  # (2, 5 + window, 10)
+    same_state = histories.clone()
+    same_state[1, :5, :6] = histories[0, :5, :6]  # the dims the state leaves out differ only
+    for dims, expect_same in ((6, False), (0, True)):
+        tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=16, state_dims=dims)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        mu = tf.next_mean(text.expand(2, -1), histories)
+        assert torch.allclose(mu[0], mu[1]) == expect_same, dims
+        if dims:
+            mu = tf.next_mean(text.expand(2, -1), same_state)
+            assert torch.allclose(mu[0], mu[1], atol=1e-6)
+
+
 def test_the_prompt_reaches_every_prediction() -> None:
     """With text at every position, two prompts give different predictions at every frame; without it
     (the ablation) the prompt reaches later frames only through attention to the prefix token."""
