@@ -67,6 +67,7 @@ class ZooManifest(BaseModel):
     # Filled per run, not saved: which files this run (re)wrote and which it left as they were.
     written: list[str] = Field(default_factory=list, exclude=True)
     skipped: list[str] = Field(default_factory=list, exclude=True)
+    removed: list[str] = Field(default_factory=list, exclude=True)
 
 
 MANIFEST_NAME = "zoo_manifest.json"

@@ -43,11 +43,16 @@ def write_zoo(
         truebones/<Creature>/<action>.bvh     one BVH per action, the GLB skin's joint names
         zoo_manifest.json                     :class:`ZooManifest`
 
+    A zoo written before into the same folder by other settings leaves nothing behind: the files
+    its manifest lists that this zoo does not write are removed when they still hold the bytes it
+    wrote (a file changed since is kept), so a dataset run over the folder sees only this zoo.
+
     Returns
     -------
-    :class:`ZooManifest` (with ``written`` / ``skipped`` listing this run's file actions).
+    :class:`ZooManifest` (with ``written`` / ``skipped`` / ``removed`` listing this run's file actions).
     """
     out = Path(out_dir)
+    previous = _previous_files(out / MANIFEST_NAME)
     files: dict[str, str] = {}
     written: list[str] = []
     skipped: list[str] = []
@@ -92,4 +97,35 @@ def write_zoo(
     text = json.dumps(manifest.model_dump(mode="json"), indent=2, sort_keys=False) + "\n"
     (written if _write_if_changed(out / MANIFEST_NAME, text.encode("utf-8")) else skipped).append(MANIFEST_NAME)
     manifest.written, manifest.skipped = written, skipped
+    manifest.removed = _remove_stale(out, {k: v for k, v in previous.items() if k not in files})
     return manifest
+
+
+def _previous_files(manifest: Path) -> dict[str, str]:
+    """The files (relative path -> sha256) an earlier zoo's manifest lists; none if unreadable."""
+    try:
+        files = json.loads(manifest.read_text(encoding="utf-8")).get("files", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return (
+        {k: v for k, v in files.items() if isinstance(k, str) and isinstance(v, str)} if isinstance(files, dict) else {}
+    )
+
+
+def _remove_stale(out: Path, stale: dict[str, str]) -> list[str]:
+    """Remove the earlier zoo's files that still hold its bytes, then their emptied folders."""
+    removed = []
+    root = out.resolve()
+    for relative, sha in sorted(stale.items()):
+        path = (out / relative).resolve()
+        if root not in path.parents or not path.is_file() or path.is_symlink():
+            continue  # only regular files inside the zoo folder
+        if hashlib.sha256(path.read_bytes()).hexdigest() != sha:
+            continue  # changed since the zoo wrote it: not the zoo's any more
+        path.unlink()
+        removed.append(relative)
+        for parent in path.parents:
+            if parent == root or any(parent.iterdir()):
+                break
+            parent.rmdir()
+    return removed

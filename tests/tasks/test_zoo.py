@@ -321,3 +321,21 @@ def test_a_speed_change_is_a_change_of_cadence(creatures) -> None:
     low = p[:-1, 1] <= np.quantile(p[:, 1], 0.3)
     assert np.median(v_foot[low] / speed[low]) < 0.3
     np.testing.assert_allclose(np.linalg.det(clip.local_rotations), 1.0, atol=1e-9)
+
+
+def test_a_smaller_zoo_over_a_bigger_one_leaves_only_itself(tmp_path) -> None:
+    """A zoo of 3 written where one of 4 was: the fourth creature's files go (its folder too), a
+    file the user changed since stays, and the folder then holds exactly the new manifest's files."""
+    out = tmp_path / "zoo"
+    big = write_zoo(out, seed=0, count=4, vertices=300)
+    fourth = big.creatures[-1]
+    edited = out / fourth.actions[0].bvh
+    edited.write_text("my own edit")
+    small = write_zoo(out, seed=0, count=3, vertices=300)
+    assert fourth.name not in {c.name for c in small.creatures}
+    gone = {f for f in big.files if f not in small.files} - {fourth.actions[0].bvh}
+    assert gone and sorted(small.removed) == sorted(gone)
+    on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
+    assert on_disk == set(small.files) | {MANIFEST_NAME, fourth.actions[0].bvh}
+    assert edited.read_text() == "my own edit"
+    assert write_zoo(out, seed=0, count=3, vertices=300).removed == []
