@@ -53,6 +53,28 @@ def forward_kinematics(
     return world
 
 
+def forward_kinematics_padded(local: torch.Tensor, parents: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """World transforms of a batch of different skeletons padded to one joint count.
+
+    Parameters
+    ----------
+    local : (B, J, 4, 4) local joint transforms
+    parents : (B, J) long parent indices (-1 for roots and padding), parents before children
+    depth : (B, J) long joint depths (root 0)
+
+    Returns
+    -------
+    (B, J, 4, 4) joint-to-world transforms (:func:`forward_kinematics` per skeleton, in one pass
+    per depth level of the deepest skeleton)
+    """
+    world = local
+    gather = parents.clamp(min=0)[..., None, None].expand_as(local)  # (B, J, 4, 4)
+    for level in range(1, int(depth.max()) + 1 if depth.numel() else 1):
+        posed = torch.gather(world, 1, gather) @ local
+        world = torch.where((depth == level)[..., None, None], posed, world)
+    return world
+
+
 def pose_to_local(pose: torch.Tensor) -> torch.Tensor:
     """The paper's per-joint pose (..., J, 6) = (axis-angle, translation) -> (..., J, 4, 4)."""
     return rigid_matrix(axis_angle_to_matrix(pose[..., :3]), pose[..., 3:])

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ...models.device import resolve_device
+from ...models.kinematics import forward_kinematics_padded, pose_to_local
 from ...models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
 from .codec import MotionCodec, positions_from_poses
 from .data import (
@@ -41,6 +42,10 @@ class AETrainConfig:
     batch_size: int = 32  # sequences per step (diverse skeletons per step matter more than frames)
     frames_per_step: int = 96  # frames sampled from them
     mix: float = 0.5  # std of the random combination weights of frame changes (augmentation; 0: none)
+    # Weight of the joint-position loss: FK of (previous pose + change), decoded against true, over
+    # the true change's own position motion. Pose-unit errors weigh a root turn like a toe's; positions
+    # weigh it by the body it moves.
+    position_weight: float = 0.2
     lr: float = 6e-3
     min_lr_ratio: float = 0.05
     warmup: int = 50
@@ -163,7 +168,25 @@ class _AETrainer:
         with autocast(self.device):
             recon = ae.decode(ae.encode(frames, code[b_idx], masks), code[b_idx], masks)
             loss = masked_pose_mse(recon, frames, masks)
+            if c.position_weight > 0:
+                loss = loss + c.position_weight * self._position_loss(batch, b_idx, t_idx, recon, frames, masks)
         yield loss, {}
+
+    def _position_loss(self, batch, b_idx, t_idx, recon, frames, masks) -> torch.Tensor:
+        """Squared joint-position error of ``previous + decoded change`` over that of ``previous``
+        against ``previous + true change`` (the frame's own position motion), masked joints only."""
+        scale = self.codec.change_scale(frames.shape[-2])
+        previous = batch.poses[b_idx, (t_idx - 1).clamp(min=0)]  # (N, J, 6) raw
+        parents, depth = batch.parents[b_idx], batch.depth[b_idx]
+
+        def positions(poses):
+            return forward_kinematics_padded(pose_to_local(poses.float()), parents, depth)[..., :3, 3]
+
+        target = positions(previous + frames.float() * scale)
+        m = masks.unsqueeze(-1).float()
+        error = ((positions(previous + recon.float() * scale) - target).pow(2) * m).sum()
+        motion = ((positions(previous) - target).pow(2) * m).sum()
+        return error / motion.clamp(min=1e-12)
 
     def validate(self) -> dict:
         self.model.eval()

@@ -1,4 +1,4 @@
-"""Rotation conversions against a reference twin (scipy), near zero angle, and gradcheck."""
+"""Rotation conversions against a reference twin (scipy), near zero angle, and gradcheck; padded FK."""
 
 from __future__ import annotations
 
@@ -109,3 +109,22 @@ def test_the_fast_solver_never_imports_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert out.stdout.strip() == "False", out.stdout + out.stderr
+
+
+def test_padded_forward_kinematics_equals_the_per_skeleton_one() -> None:
+    """A batch of different skeletons padded to one joint count (the AE's position loss) gives each
+    skeleton's own forward kinematics; padded joints keep their local transform."""
+    from skelgen4d.models.kinematics import forward_kinematics, forward_kinematics_padded, pose_to_local
+    from skelgen4d.models.skeleton_ae import joint_depths
+
+    skeletons = [np.array([-1, 0, 1, 2, 1, 0, 5, 6, 7]), np.array([-1, 0, 0, 2]), np.array([-1])]
+    joints = max(len(p) for p in skeletons)
+    parents = torch.full((len(skeletons), joints), -1, dtype=torch.long)
+    depth = torch.zeros((len(skeletons), joints), dtype=torch.long)
+    for b, p in enumerate(skeletons):
+        parents[b, : len(p)], depth[b, : len(p)] = torch.as_tensor(p), torch.as_tensor(joint_depths(p))
+    local = pose_to_local(torch.as_tensor(RNG.normal(size=(len(skeletons), joints, 6))))
+    world = forward_kinematics_padded(local, parents, depth)
+    for b, p in enumerate(skeletons):
+        torch.testing.assert_close(world[b, : len(p)], forward_kinematics(local[b, : len(p)], p))
+        torch.testing.assert_close(world[b, len(p) :], local[b, len(p) :])

@@ -720,3 +720,28 @@ def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path
         third = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
         assert third["ae"]["cached"] and third["transformer"]["cached"] and not third["grpo"]["cached"]
         assert Path(third["checkpoints"]["grpo"]).exists()
+
+
+def test_the_ae_position_loss_is_zero_for_an_exact_change_and_one_for_none(small_shards: Path) -> None:
+    """The AE's position term is the decoded change's joint-position error over the true change's
+    own motion: 0 when the change is reproduced, 1 when nothing moves, and it reaches the weights."""
+    from skelgen4d.tasks.training.ae import _AETrainer
+    from skelgen4d.tasks.training.data import compute_pose_stats
+
+    files = training.shard_files(small_shards)
+    splits = training.split_streams(files, 0.0, 0)
+    config = replace(tiny_ae_config(1), position_weight=1.0)
+    trainer = _AETrainer(config, splits.train, {}, compute_pose_stats(splits.train), torch.device("cpu"))
+    batch = training.collate(list(splits.train.sequences())[:3], splits.train.max_joints)
+    b_idx, t_idx = torch.nonzero(batch.time_mask, as_tuple=True)
+    keep = t_idx > 0
+    b_idx, t_idx = b_idx[keep][:40], t_idx[keep][:40]
+    anchor = batch.poses[:, 0]
+    frames = trainer.codec.frames_in(batch.poses, anchor)[b_idx, t_idx]
+    masks = batch.joint_mask[b_idx]
+    exact = trainer._position_loss(batch, b_idx, t_idx, frames.clone(), frames, masks)
+    still = trainer._position_loss(batch, b_idx, t_idx, torch.zeros_like(frames), frames, masks)
+    assert float(exact) < 1e-10 and float(still) == pytest.approx(1.0, rel=1e-5)
+    wrong = (frames + 0.1 * torch.randn_like(frames)).requires_grad_(True)
+    trainer._position_loss(batch, b_idx, t_idx, wrong, frames, masks).backward()
+    assert wrong.grad is not None and wrong.grad.abs().sum() > 0
