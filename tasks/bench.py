@@ -358,6 +358,11 @@ def bench_rig(
     }
 
 
+def _stage_seconds(outcome) -> float:
+    """A sequence outcome's ingest + rig + fit seconds."""
+    return sum(stage.seconds for stage in outcome.stages.values())
+
+
 def bench_dataset_files(
     sources: list[str],
     rig: str = "geometric",
@@ -395,10 +400,7 @@ def bench_dataset_files(
             dataset.process_item(items[0], Path(tmp) / "warm-up", config)
         for run in range(max(1, repeat)):
             runs.append([dataset.process_item(item, Path(tmp) / f"data-{run}", config) for item in items])
-        # Each sequence's best run (its stage seconds too).
-        outcomes = [
-            min(tries, key=lambda o: sum(s.seconds for s in o.stages.values())) for tries in zip(*runs, strict=True)
-        ]
+        outcomes = [min(tries, key=_stage_seconds) for tries in zip(*runs, strict=True)]  # each one's best run
         distinct = {
             o.id: len(weld(sequence.vertices[0], sequence.faces)[0])
             for o in outcomes
@@ -408,7 +410,7 @@ def bench_dataset_files(
     per_file: dict[str, dict] = {}
     per_sequence = []
     for outcome in outcomes:
-        seconds = sum(s.seconds for s in outcome.stages.values())
+        seconds = _stage_seconds(outcome)
         entry = per_file.setdefault(
             outcome.source, {"sequences": 0, "succeeded": 0, "seconds": 0.0, "vertices": 0, "joints": 0}
         )

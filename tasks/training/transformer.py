@@ -51,9 +51,8 @@ class TransformerTrainConfig:
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
-    state_input: bool = (
-        True  # the model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims)
-    )
+    # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
+    state_input: bool = True
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05

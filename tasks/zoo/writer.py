@@ -104,12 +104,9 @@ def write_zoo(
 def _previous_files(manifest: Path) -> dict[str, str]:
     """The files (relative path -> sha256) an earlier zoo's manifest lists; none if unreadable."""
     try:
-        files = json.loads(manifest.read_text(encoding="utf-8")).get("files", {})
-    except (OSError, ValueError, AttributeError):
+        return ZooManifest.model_validate_json(manifest.read_bytes()).files
+    except (OSError, ValueError):
         return {}
-    return (
-        {k: v for k, v in files.items() if isinstance(k, str) and isinstance(v, str)} if isinstance(files, dict) else {}
-    )
 
 
 def _remove_stale(out: Path, stale: dict[str, str]) -> list[str]:
@@ -117,8 +114,10 @@ def _remove_stale(out: Path, stale: dict[str, str]) -> list[str]:
     removed = []
     root = out.resolve()
     for relative, sha in sorted(stale.items()):
+        if (out / relative).is_symlink():
+            continue  # a link the zoo never writes
         path = (out / relative).resolve()
-        if root not in path.parents or not path.is_file() or path.is_symlink():
+        if root not in path.parents or not path.is_file():
             continue  # only regular files inside the zoo folder
         if hashlib.sha256(path.read_bytes()).hexdigest() != sha:
             continue  # changed since the zoo wrote it: not the zoo's any more

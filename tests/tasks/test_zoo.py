@@ -331,11 +331,18 @@ def test_a_smaller_zoo_over_a_bigger_one_leaves_only_itself(tmp_path) -> None:
     fourth = big.creatures[-1]
     edited = out / fourth.actions[0].bvh
     edited.write_text("my own edit")
+    # A stale path the user replaced by a link to a copy of the zoo's own bytes is not the zoo's file.
+    linked = out / fourth.actions[1].bvh
+    keep = tmp_path / "kept.bvh"
+    keep.write_bytes(linked.read_bytes())
+    linked.unlink()
+    linked.symlink_to(keep)
     small = write_zoo(out, seed=0, count=3, vertices=300)
     assert fourth.name not in {c.name for c in small.creatures}
-    gone = {f for f in big.files if f not in small.files} - {fourth.actions[0].bvh}
+    gone = {f for f in big.files if f not in small.files} - {fourth.actions[0].bvh, fourth.actions[1].bvh}
     assert gone and sorted(small.removed) == sorted(gone)
     on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()}
-    assert on_disk == set(small.files) | {MANIFEST_NAME, fourth.actions[0].bvh}
+    assert on_disk == set(small.files) | {MANIFEST_NAME, fourth.actions[0].bvh, fourth.actions[1].bvh}
+    assert linked.is_symlink() and keep.is_file()
     assert edited.read_text() == "my own edit"
     assert write_zoo(out, seed=0, count=3, vertices=300).removed == []
