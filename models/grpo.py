@@ -14,8 +14,9 @@ condition, given by the trainer) the dynamics reward is ``min(r~_dyn, target)``,
 rewarded up to the data's amount and not beyond it (uncapped, the term pays for any extra motion,
 sampling jitter included, which works against smoothness).
 
-The policy is Gaussian over standardised latents, ``z_t ~ N(mu_theta, sigma^2 I)`` with one shared
-sigma, so ``log p(P | c) = sum_t log N(z_t; mu_t, sigma^2 I)``. The fine-tuned policy may learn its
+The policy is Gaussian over standardised latents, ``z_t ~ N(mu_theta, diag(sigma_d)^2)`` (one shared
+sigma times fixed per-dimension shares; with equal shares DESIGN.md's shared-sigma form), so
+``log p(P | c) = sum_t log N(z_t; mu_t, diag(sigma_d)^2)``. The fine-tuned policy may learn its
 own sigma; against the frozen reference ``N(mu_ref, sigma_ref^2 I)`` the KL per step is then
 ``D (log(sigma_ref / sigma) + sigma^2 / (2 sigma_ref^2) - 1/2) + ||mu - mu_ref||^2 / (2 sigma_ref^2)``,
 which for ``sigma = sigma_ref`` is ``||mu - mu_ref||^2 / (2 sigma^2)`` (DESIGN.md's shared-sigma form).
@@ -112,25 +113,28 @@ def group_advantages(rewards: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 
 def gaussian_log_prob(z: torch.Tensor, mu: torch.Tensor, sigma: float | torch.Tensor) -> torch.Tensor:
-    """(N, T, D) samples and means -> (N, T) per-step ``log N(z; mu, sigma^2 I)``; ``sigma`` a float or a
-    0-d tensor (a learned std gets its gradient)."""
+    """(N, T, D) samples and means -> (N, T) per-step ``log N(z; mu, diag(sigma)^2)``; ``sigma`` a float,
+    a 0-d tensor or a (D,) tensor of per-dimension stds (a learned std gets its gradient)."""
     D = z.shape[-1]
-    log_sigma = torch.log(torch.as_tensor(sigma, dtype=z.dtype, device=z.device))
-    return -(z - mu).pow(2).sum(-1) / (2 * sigma**2) - D * (log_sigma + 0.5 * math.log(2 * math.pi))
+    sigma = torch.as_tensor(sigma, dtype=z.dtype, device=z.device).expand(D)  # (D,)
+    return -((z - mu) / sigma).pow(2).sum(-1) / 2 - (torch.log(sigma).sum() + D * 0.5 * math.log(2 * math.pi))
 
 
 def gaussian_kl(
     mu: torch.Tensor, mu_ref: torch.Tensor, sigma: float | torch.Tensor, sigma_ref: float | None = None
 ) -> torch.Tensor:
-    """(N, T, D) -> (N,) ``KL(N(mu, sigma^2 I) || N(mu_ref, sigma_ref^2 I))`` summed over steps.
+    """(N, T, D) -> (N,) ``KL(N(mu, diag(sigma)^2) || N(mu_ref, diag(sigma_ref)^2))`` summed over steps.
 
-    ``sigma_ref`` defaults to ``sigma``: then ``sum_t ||mu - mu_ref||^2 / (2 sigma^2)``.
+    ``sigma``, ``sigma_ref``: floats, 0-d or (D,) tensors. ``sigma_ref`` defaults to ``sigma``: then
+    ``sum_t sum_d (mu - mu_ref)^2 / (2 sigma_d^2)``.
     """
     sigma_ref = sigma if sigma_ref is None else sigma_ref
     T, D = mu.shape[-2], mu.shape[-1]
-    ratio = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device) / sigma_ref
-    spread = T * D * (ratio.pow(2) / 2 - torch.log(ratio) - 0.5)  # 0 when sigma = sigma_ref
-    return (mu - mu_ref).pow(2).sum((-1, -2)) / (2 * sigma_ref**2) + spread
+    sigma = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device).expand(D)
+    sigma_ref = torch.as_tensor(sigma_ref, dtype=mu.dtype, device=mu.device).expand(D)
+    ratio = sigma / sigma_ref
+    spread = T * (ratio.pow(2) / 2 - torch.log(ratio) - 0.5).sum()  # 0 when sigma = sigma_ref
+    return ((mu - mu_ref) / sigma_ref).pow(2).sum((-1, -2)) / 2 + spread
 
 
 def grpo_loss(

@@ -19,7 +19,11 @@ after 250 steps), so the ablation stays off.
 
 Latents are the frozen AE's ``z_t`` standardised with the training set's mean/std (stored with
 the checkpoint), so one shared ``sigma`` is meaningful across dimensions: the Gaussian policy of
-Motion-GRPO and the sampling temperature both act in this space.
+Motion-GRPO and the sampling temperature both act in this space. Its std per dimension is
+``sigma * noise_scale``: ``noise_scale`` (a buffer of RMS 1, set by the trainer from each
+dimension's own one-step residual) keeps the noise off dimensions the model predicts well. With one
+std for all, the root's step dimensions (residual 0.06 and 0.17 on the demo's data against a shared
+0.46) were sampled with 3 to 8 times their own error, and the creature drifted at random.
 
 Positions are learned and relative to the window's first frame; training uses random windows, so
 generation beyond ``block_size`` simply slides the window (text token + the last frames).
@@ -102,6 +106,7 @@ class MotionTransformer(nn.Module):
         # (D,) the copy gate starts closed (the mean token); the data opens it toward each
         # dimension's lag-1 autocorrelation, the AR(1) predictor, which decays in a rollout.
         self.copy = nn.Parameter(torch.zeros(c.latent_dim)) if c.copy_gate and not c.residual else None
+        self.register_buffer("noise_scale", torch.ones(c.latent_dim))  # (D,) per-dimension share of sigma
         self.state_in = nn.Linear(c.state_dims, c.n_embd) if c.state_dims else None
         if self.state_in is not None:
             nn.init.normal_(self.state_in.weight, mean=0.0, std=0.02)
@@ -180,7 +185,8 @@ class MotionTransformer(nn.Module):
         generator: torch.Generator | None = None,
         guidance: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample ``steps`` latents after ``context`` (B, t0, D): z ~ N(mu, sigma^2 I), sigma 0 = greedy.
+        """Sample ``steps`` latents after ``context`` (B, t0, D): ``z ~ N(mu, diag(sigma * noise_scale)^2)``,
+        sigma 0 = greedy.
 
         ``guidance``: see :meth:`next_mean` (1, the default, is the plain policy GRPO trains).
         returns (latents (B, t0 + steps, D), means (B, steps, D)); the window slides past block_size.
@@ -189,7 +195,7 @@ class MotionTransformer(nn.Module):
         for _ in range(steps):
             mu = self.next_mean(text, z, guidance)
             noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
-            z = torch.cat([z, (mu + sigma * noise).unsqueeze(1)], dim=1)
+            z = torch.cat([z, (mu + sigma * self.noise_scale * noise).unsqueeze(1)], dim=1)
             means.append(mu)
         return z, torch.stack(means, dim=1) if means else context[:, :0]
 
@@ -234,8 +240,8 @@ def generate_motion(
     """Roll out ``P_2..P_T`` from ``P_1`` and a prompt embedding.
 
     text (C,); first_pose (J, 6) raw (un-normalised); parents, depth (J,) long; pose_mean/std (6,);
-    latent_mean/std (D,). Sampling: ``z_t ~ N(mu_theta, (temperature * sigma)^2)`` in the
-    standardised latent space (``sigma``: the policy's shared std), seeded; temperature 0 = greedy.
+    latent_mean/std (D,). Sampling: ``z_t ~ N(mu_theta, diag(temperature * sigma * noise_scale)^2)``
+    in the standardised latent space (``sigma``: the policy's shared std), seeded; temperature 0 = greedy.
     Any ``frames``: the context window slides beyond ``block_size``.
 
     returns (samples, frames, J, 6) raw poses; frame 1 is ``first_pose`` itself when ``keep_first``

@@ -41,7 +41,13 @@ from .loop import (
     stage_key,
     with_steps,
 )
-from .transformer import TransformerTrainConfig, evaluate_transformer, token_autocorrelation, train_transformer
+from .transformer import (
+    TransformerTrainConfig,
+    evaluate_transformer,
+    policy_noise,
+    token_autocorrelation,
+    train_transformer,
+)
 
 __all__ = [
     "CODE_VERSION",
@@ -66,6 +72,7 @@ __all__ = [
     "evaluate_transformer",
     "finished_result",
     "load_checkpoint",
+    "policy_noise",
     "positions_from_poses",
     "save_checkpoint",
     "shard_files",

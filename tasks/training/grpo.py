@@ -69,7 +69,8 @@ class GRPOTrainConfig:
 
 
 class GaussianPolicy(torch.nn.Module):
-    """``z_t ~ N(mu_theta(c, z_<t), sigma^2 I)``: the transformer's means and one shared std.
+    """``z_t ~ N(mu_theta(c, z_<t), diag(sigma * noise_scale)^2)``: the transformer's means, one shared
+    std ``sigma`` and the transformer's fixed per-dimension shares of it (``noise_scale``).
 
     ``sigma = sigma_ref * exp(sigma_gain * log_scale)`` when learned (``log_scale`` starts at 0, so
     the policy starts as the reference); the gain gives the std a learning rate of its own under the
@@ -87,6 +88,10 @@ class GaussianPolicy(torch.nn.Module):
         """The policy's std (0-d tensor, with gradient when learned)."""
         return self.sigma_ref * torch.exp(self.gain * self.log_scale)
 
+    def std(self, sigma: float | torch.Tensor | None = None) -> torch.Tensor:
+        """(D,) the per-dimension std for the shared ``sigma`` (default: the policy's own)."""
+        return (self.sigma if sigma is None else sigma) * self.transformer.noise_scale
+
     def forward(self, text: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Teacher-forced means, as :meth:`MotionTransformer.forward`."""
         return self.transformer(text, z)
@@ -99,6 +104,8 @@ def transformer_from_state(state: dict) -> MotionTransformer:
     weights = state["model"]
     if "log_scale" in weights:
         weights = {k.removeprefix("transformer."): v for k, v in weights.items() if k.startswith("transformer.")}
+    # A checkpoint from before the per-dimension std samples as it did then: one std for all.
+    weights = {"noise_scale": torch.ones_like(tf.noise_scale), **weights}
     tf.load_state_dict(weights)
     return tf
 
@@ -154,7 +161,7 @@ def evaluate_policy(
             acc[name] = acc.get(name, 0.0) + float(v.mean())
         if ref is not None:
             mu, mu_ref = policy(text, z)[:, 1:], ref(text, z)[:, 1:]
-            kl_sum += float(gaussian_kl(mu, mu_ref, policy.sigma, ref.sigma_ref).mean())
+            kl_sum += float(gaussian_kl(mu, mu_ref, policy.std(), ref.std()).mean())
         zg, _ = policy.transformer.rollout(text[:1], z[:1, :1], config.horizon)
         greedy += float(_rewards_of(codec, cond, zg, config.rewards)["total"][0])
     n = max(len(conds), 1)
@@ -204,22 +211,22 @@ class _GRPOTrainer:
         self.model.eval()
         sigma_old = float(self.model.sigma.detach())
         text, z, means = _sample_groups(self.model.transformer, conds, K, c.horizon, sigma_old, gen)
-        noise = (z[:, 1:] - means) / sigma_old if sigma_old > 0 else torch.zeros_like(means)
+        std_old = self.model.std(sigma_old)  # (D,)
+        noise = (z[:, 1:] - means) / std_old if sigma_old > 0 else torch.zeros_like(means)
         self.model.train()
         # The std's gradient is the reparameterised one of the same group-normalised reward (the
         # samples rebuilt as means + sigma * noise, means fixed): the score-function estimate of one
         # scalar over horizon x D noise dimensions is far too noisy to move it in a short run.
         learn = self.model.log_scale.requires_grad
         with torch.set_grad_enabled(learn):
-            sigma = self.model.sigma.float()
-            z_sigma = torch.cat([z[:, :1], means + sigma * noise], dim=1) if learn else z
+            z_sigma = torch.cat([z[:, :1], means + self.model.std().float() * noise], dim=1) if learn else z
             rewards = [
                 _rewards_of(self.codec, cd, z_sigma[g * K : (g + 1) * K], c.rewards) for g, cd in enumerate(conds)
             ]
             total = torch.stack([r["total"] for r in rewards]).float()  # (G, K)
         with torch.no_grad():
             adv = group_advantages(total.detach(), c.grpo.adv_eps)
-            logp_old = gaussian_log_prob(z[:, 1:], means, sigma_old).view(G, K, -1)
+            logp_old = gaussian_log_prob(z[:, 1:], means, std_old).view(G, K, -1)
             mu_ref = self.ref(text, z)[:, 1:]
         spread = total.detach().std(-1, unbiased=False, keepdim=True) + c.grpo.adv_eps
         sigma_loss = -(total / spread).mean() if learn else None
@@ -229,9 +236,9 @@ class _GRPOTrainer:
         for epoch in range(c.grpo.ppo_epochs):
             with autocast(dev):
                 mu = self.model(text, z)[:, 1:]  # teacher-forced means along the sampled tokens
-                sigma = self.model.sigma.float()
-                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), sigma.detach()).view(G, K, -1)
-                kl = gaussian_kl(mu.float(), mu_ref.float(), sigma, self.ref.sigma_ref).view(G, K)
+                std = self.model.std().float()
+                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), std.detach()).view(G, K, -1)
+                kl = gaussian_kl(mu.float(), mu_ref.float(), std, self.ref.std().float()).view(G, K)
                 loss = grpo_loss(logp, adv, kl, c.grpo.beta, logp_old, c.grpo.clip_eps)
             if sigma_loss is not None and epoch == 0:
                 loss = loss + sigma_loss

@@ -38,7 +38,7 @@ from ...data_schemas.errors import InputError
 from ...data_schemas.hashing import digest, plain
 
 # Bump when a change here or in models/ changes what training produces (part of every cache key).
-CODE_VERSION = f"train-5/{__version__}"
+CODE_VERSION = f"train-6/{__version__}"
 
 # Where each stage's checkpoint lives under a training output folder (its metrics sit beside it).
 STAGE_CHECKPOINTS = {"ae": "ae/ae.pt", "transformer": "transformer/transformer.pt", "grpo": "grpo/grpo.pt"}

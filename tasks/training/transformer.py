@@ -9,7 +9,6 @@ noised, and a share of it is replaced by the model's own (detached) predictions 
 from __future__ import annotations
 
 import copy
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -214,21 +213,35 @@ def evaluate_transformer(
     return out
 
 
+NOISE_SCALE_FLOOR = 0.05  # of sigma: a dimension predicted exactly still gets some std (finite log-probs)
+
+
 @torch.no_grad()
-def policy_sigma(
+def policy_noise(
     tf: MotionTransformer, codec: MotionCodec, stream: ShardStream, text_encoder, batch_size: int = 16
-) -> float:
-    """RMS one-step token residual on the training split: the MLE of a shared Gaussian std."""
+) -> tuple[float, torch.Tensor]:
+    """One-step token residuals on the training split -> (sigma, noise_scale (D,)).
+
+    The RMS residual of each dimension is the MLE of a diagonal Gaussian's std; ``sigma`` is their
+    RMS over dimensions (the shared std's MLE) and ``noise_scale`` each dimension's share of it (RMS
+    1 before the floor of ``NOISE_SCALE_FLOOR``).
+    """
     tf.eval()
-    se, n = 0.0, 0
+    se, n = None, 0.0
     for recs in stream.batches(batch_size):
         batch = collate([r.head(tf.config.block_size) for r in recs]).trimmed().to(codec.device)
         z, _, _, _ = codec.batch_tokens(batch)
         z_hat = tf(text_encoder.encode(batch.prompts).to(codec.device), z)
-        w = batch.time_mask[:, 1:].unsqueeze(-1).float()  # skip frame 1 (the anchor, predicted from text alone)
-        se += float(((z_hat - z)[:, 1:].pow(2) * w).sum())
-        n += float(w.sum()) * z.shape[-1]
-    return math.sqrt(se / max(n, 1))
+        w = batch.time_mask[:, 1:].unsqueeze(-1).double()  # skip frame 1 (the anchor, predicted from text alone)
+        part = ((z_hat - z)[:, 1:].double().pow(2) * w).sum((0, 1))
+        se = part if se is None else se + part
+        n += float(w.sum())
+    if se is None or n == 0:
+        raise ValueError("no training frames to measure the policy's noise on")
+    per_dim = (se / n).sqrt()  # (D,)
+    sigma = float(per_dim.pow(2).mean().sqrt())
+    scale = (per_dim / max(sigma, 1e-12)).clamp(min=NOISE_SCALE_FLOOR)
+    return sigma, scale.float().cpu()
 
 
 class _TransformerTrainer:
@@ -296,8 +309,15 @@ class _TransformerTrainer:
         for name, stream in self.splits.evaluation().items():
             ev = evaluate_transformer(self.model, self.codec, stream, self.text_encoder, self.config.rollout_frames)
             figures.update({f"{name}_{k}": v for k, v in ev.items()})
-        self.sigma = policy_sigma(self.model, self.codec, self.splits.train, self.text_encoder)
-        figures.update(policy_sigma=self.sigma, text_encoder=self.text_encoder.name)
+        self.sigma, scale = policy_noise(self.model, self.codec, self.splits.train, self.text_encoder)
+        self.model.noise_scale.copy_(scale.to(self.device))
+        figures.update(
+            policy_sigma=self.sigma,
+            noise_scale_min=float(scale.min()),
+            noise_scale_max=float(scale.max()),
+            noise_scale_root_steps=scale[-2:].tolist() if self.codec.anchored else None,
+            text_encoder=self.text_encoder.name,
+        )
         return figures
 
     def state(self) -> dict:

@@ -59,3 +59,15 @@ def test_log_prob_with_a_learned_sigma_matches_torch_and_has_its_gradient() -> N
     expected = float(((z - mu) ** 2).sum() / np.exp(-2.0) - n)
     assert float(log_sigma.grad) == pytest.approx(expected, rel=1e-5)
     torch.testing.assert_close(gaussian_log_prob(z, mu, 0.5), torch.distributions.Normal(mu, 0.5).log_prob(z).sum(-1))
+
+
+def test_per_dimension_stds_match_torch_in_log_prob_and_kl() -> None:
+    g = torch.Generator().manual_seed(2)
+    z, mu, mu_ref = (torch.randn(2, 3, 4, generator=g) for _ in range(3))
+    std = torch.tensor([0.05, 0.3, 1.0, 2.0])
+    torch.testing.assert_close(gaussian_log_prob(z, mu, std), torch.distributions.Normal(mu, std).log_prob(z).sum(-1))
+    for scale in (1.0, 0.5):  # the same shares, the shared part equal or halved
+        expected = torch.distributions.kl_divergence(
+            torch.distributions.Normal(mu, scale * std), torch.distributions.Normal(mu_ref, std)
+        ).sum((-1, -2))
+        torch.testing.assert_close(gaussian_kl(mu, mu_ref, scale * std, std), expected)

@@ -30,6 +30,7 @@ from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransfo
 from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
 from skelgen4d.models.text_encoders import CachedTextEncoder, ClipTextEncoder, HashingTextEncoder, make_text_encoder
 from skelgen4d.tasks import training
+from skelgen4d.tasks.training.transformer import NOISE_SCALE_FLOOR
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -535,6 +536,39 @@ def test_the_copy_gate_starts_at_each_token_dimensions_autocorrelation(shards: P
     assert errors["ar1"] < errors["closed"] and errors["ar1"] < errors["open"], errors
     tf = MotionTransformer(replace(TINY_TF, latent_dim=codec.token_dim, text_dim=64))
     assert tf.copy is not None and torch.all(tf.copy == 0)
+
+
+def test_the_policy_noise_is_each_token_dimensions_own_residual(shards: Path) -> None:
+    """``policy_noise``: sigma is the shared std's MLE (the RMS residual over all dimensions) and
+    ``noise_scale`` each dimension's RMS residual over it (a reference twin: the residuals summed
+    frame by frame); a rollout's samples then spread by ``sigma * noise_scale`` per dimension."""
+    codec, _ = _random_codec(shards)
+    train = training.ShardStream(training.shard_files(shards), "train")
+    encoder = make_text_encoder("hash")
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=codec.token_dim, text_dim=encoder.dim)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    sigma, scale = training.policy_noise(tf, codec, train, encoder)
+    se, n = torch.zeros(codec.token_dim, dtype=torch.float64), 0
+    for rec in train.sequences():
+        batch = training.collate([rec.head(tf.config.block_size)]).trimmed()
+        z = codec.batch_tokens(batch)[0][0]  # (T, K)
+        z_hat = tf(encoder.encode([rec.prompt]), z[None])[0].detach()
+        for t in range(1, int(batch.time_mask.sum())):
+            se += (z_hat[t] - z[t]).double().pow(2)
+            n += 1
+    per_dim = (se / n).sqrt()
+    assert sigma == pytest.approx(float(per_dim.pow(2).mean().sqrt()), rel=1e-5)
+    expected = (per_dim / sigma).clamp(min=NOISE_SCALE_FLOOR).float()
+    torch.testing.assert_close(scale, expected, rtol=1e-4, atol=1e-6)
+    assert float(scale.max() / scale.min()) > 1.5  # the dimensions do differ: one std would not fit them
+    tf.noise_scale.copy_(scale)
+    text = encoder.encode(["a dog walks"]).expand(4000, -1)
+    z, means = tf.rollout(
+        text, torch.zeros(4000, 1, codec.token_dim), 1, sigma=0.5, generator=torch.Generator().manual_seed(0)
+    )
+    spread = (z[:, 1] - means[:, 0]).std(0)
+    torch.testing.assert_close(spread, 0.5 * scale, rtol=0.08, atol=1e-4)
 
 
 def test_the_state_reaches_past_the_sliding_window() -> None:
