@@ -54,7 +54,7 @@ class MotionTransformerConfig:
     # dimensions (0: no state; the trainer leaves out the root's steps, i.e. where it stands).
     state_dims: int = 0
     text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
-    guidance: float = 1.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
+    guidance: float = 3.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
 
 
 class CausalSelfAttention(nn.Module):

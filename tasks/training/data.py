@@ -429,14 +429,18 @@ def collate(
     max_joints: int = MAX_JOINTS,
     crop: int | None = None,
     rng: np.random.Generator | None = None,
+    from_start: float = 0.0,
 ) -> Batch:
     """Pad ``records`` to (B, T, max_joints); with ``crop`` take a window of at most ``crop`` frames
-    (random start from ``rng``, else the first frames)."""
+    (random start from ``rng``, else the first frames; a share ``from_start`` of the windows starts
+    at the clip's first frame, where generation starts)."""
     windows = []
     for r in records:
         start = 0
         if crop is not None and r.frames > crop and rng is not None:
             start = int(rng.integers(0, r.frames - crop + 1))
+            if from_start > 0 and rng.random() < from_start:
+                start = 0
         stop = start + (crop if crop is not None else r.frames)
         windows.append((r.poses[start:stop], r.positions[start:stop]))
     B, T = len(records), max(w[0].shape[0] for w in windows)
@@ -465,7 +469,12 @@ def collate(
 
 
 def batch_stream(
-    stream: ShardStream, batch_size: int, seed: int, start_step: int = 0, crop: int | None = None
+    stream: ShardStream,
+    batch_size: int,
+    seed: int,
+    start_step: int = 0,
+    crop: int | None = None,
+    from_start: float = 0.0,
 ) -> Iterator[tuple[int, Batch]]:
     """Endless (step, batch) pairs over epochs, step numbers from ``start_step + 1``.
 
@@ -482,12 +491,16 @@ def batch_stream(
             if len(pending) == batch_size:
                 step += 1
                 if step > start_step:
-                    yield step, collate(pending, stream.max_joints, crop, np.random.default_rng([int(seed), step, 23]))
+                    rng = np.random.default_rng([int(seed), step, 23])
+                    yield step, collate(pending, stream.max_joints, crop, rng, from_start)
                 pending = []
         if pending:  # the epoch's last, smaller batch
             step += 1
             if step > start_step:
-                yield step, collate(pending, stream.max_joints, crop, np.random.default_rng([int(seed), step, 23]))
+                yield (
+                    step,
+                    collate(pending, stream.max_joints, crop, np.random.default_rng([int(seed), step, 23]), from_start),
+                )
         epoch += 1
 
 

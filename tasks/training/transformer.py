@@ -44,6 +44,7 @@ class TransformerTrainConfig:
     steps: int = 1000
     batch_size: int = 16
     crop: int = 48  # training window (frames); generation slides beyond block_size
+    from_start: float = 0.5  # share of training windows that start at the clip's first frame, as generation does
     recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
@@ -255,7 +256,8 @@ class _TransformerTrainer:
         self.sigma: float | None = None
 
     def batches(self, start: int):
-        return batch_stream(self.splits.train, self.config.batch_size, self.config.seed, start, crop=self.crop)
+        c = self.config
+        return batch_stream(self.splits.train, c.batch_size, c.seed, start, crop=self.crop, from_start=c.from_start)
 
     def losses(self, step: int, batch):
         c, codec, dev = self.config, self.codec, self.device

@@ -78,17 +78,23 @@ def travelling_clip(
 
 
 def transition_clip(
-    first: SkeletonMotion, second: SkeletonMotion, frames: int, start: int, blend: int
+    first: SkeletonMotion,
+    second: SkeletonMotion,
+    frames: int,
+    start: int,
+    blend: int,
+    turn: float = 0.0,
+    speed_change: float = 0.0,
 ) -> SkeletonMotion:
     """``first`` until frame ``start``, then a ``blend``-frame cross-fade into ``second`` (e.g. idle -> walk).
 
-    Both are continued to ``frames`` (:func:`travelling_clip`); joint rotations are blended
-    (quaternion lerp), and so are the root's steps and height, so the root's speed ramps from the
-    first motion's to the second's over the blend.
+    Both are continued to ``frames`` (:func:`travelling_clip`; ``turn`` and ``speed_change`` are the
+    second's); joint rotations are blended (quaternion lerp), and so are the root's steps and height,
+    so the root's speed ramps from the first motion's to the second's over the blend.
 
     Returns a :class:`SkeletonMotion` of ``frames`` frames at ``first``'s fps.
     """
-    a, b = travelling_clip(first, frames), travelling_clip(second, frames)
+    a, b = travelling_clip(first, frames), travelling_clip(second, frames, turn, speed_change)
     u = np.clip((np.arange(frames) - start) / max(blend, 1), 0.0, 1.0)
     w = u * u * (3 - 2 * u)  # smoothstep: no jerk where the blend starts or ends
     rotations = _blend_rotations(a.local_rotations, b.local_rotations, w)
@@ -108,21 +114,33 @@ def transition_clip(
     )
 
 
+START_BLEND_SECONDS = 0.5  # how long a clip takes to get from standing into its action
+
+
 def lengthen(motions: dict[str, SkeletonMotion], seconds: float, rng: np.random.Generator) -> dict[str, SkeletonMotion]:
     """Every clip continued to a seeded length around ``seconds`` (0.6 to 1.4 times, so clip lengths
     vary); locomotion also gets a seeded turn (up to 90 degrees either way) and speed change (up to
-    +-30%), and an in-place action simply loops. A creature with an idle and a walk also gets
-    ``idle_to_walk``: it stands for a seeded while, then walks off (:func:`transition_clip`)."""
+    +-30%), and an in-place action simply loops. With an idle, every other clip starts standing, in
+    the idle's first pose, and gets into its action over ``START_BLEND_SECONDS`` (:func:`transition_clip`),
+    so all clips of a creature start from one pose and only the action tells them apart (as a
+    generator starts from the mesh's one rest pose and a prompt). A creature with an idle and a walk
+    also gets ``idle_to_walk``: it stands for a seeded while, then walks off."""
     out = {}
+    idle = motions.get("idle")
     for action, motion in motions.items():
         frames = max(motion.frames, round(seconds * motion.fps * rng.uniform(0.6, 1.4)))
         moving = action in LOCOMOTION
         turn = float(rng.uniform(-0.5, 0.5) * math.pi) if moving else 0.0
         speed = float(rng.uniform(0.0, 0.3)) if moving else 0.0
-        out[action] = travelling_clip(motion, frames, turn, speed)
-    if "idle" in motions and "walk" in motions:  # a start from standing: idle, then walk off
-        idle = motions["idle"]
+        if idle is None or action == "idle":
+            out[action] = travelling_clip(motion, frames, turn, speed)
+        else:
+            blend = round(START_BLEND_SECONDS * motion.fps)
+            out[action] = transition_clip(idle, motion, frames, 0, blend, turn, speed)
+    if idle is not None and "walk" in motions:  # a longer stand: idle, then walk off
         frames = max(idle.frames, round(seconds * idle.fps * rng.uniform(0.8, 1.4)))
         start = int(rng.integers(frames // 5, frames // 2))
-        out["idle_to_walk"] = transition_clip(idle, motions["walk"], frames, start, round(0.5 * idle.fps))
+        out["idle_to_walk"] = transition_clip(
+            idle, motions["walk"], frames, start, round(START_BLEND_SECONDS * idle.fps)
+        )
     return out

@@ -157,6 +157,26 @@ def test_batch_stream_resume_replays_the_same_batches(shards: Path) -> None:
     assert len({tuple(ids) for _, ids, _ in full}) > 1
 
 
+def test_a_share_of_training_windows_starts_at_the_clip_start(shards: Path) -> None:
+    """``from_start``: that share of cropped windows starts at frame 1 (where generation starts), the
+    rest anywhere; 0 keeps random starts only."""
+    recs = [r for r in training.ShardStream(training.shard_files(shards), "all").sequences() if r.frames > 12]
+    assert recs
+
+    def first_frame_share(from_start: float) -> float:
+        hits = total = 0
+        for seed in range(40):
+            batch = training.collate(recs, crop=12, rng=np.random.default_rng(seed), from_start=from_start)
+            for b, r in enumerate(recs):
+                hits += bool(np.array_equal(batch.poses[b, :12, : r.joints].numpy(), r.poses[:12]))
+                total += 1
+        return hits / total
+
+    assert first_frame_share(1.0) == 1.0
+    low, half = first_frame_share(0.0), first_frame_share(0.5)
+    assert low < 0.3 and 0.4 < half - low < 0.6, (low, half)
+
+
 # ---------------------------------------------------------------------------------------------
 # Masks
 

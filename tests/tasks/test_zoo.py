@@ -346,3 +346,24 @@ def test_a_smaller_zoo_over_a_bigger_one_leaves_only_itself(tmp_path) -> None:
     assert linked.is_symlink() and keep.is_file()
     assert edited.read_text() == "my own edit"
     assert write_zoo(out, seed=0, count=3, vertices=300).removed == []
+
+
+def test_lengthened_clips_all_start_standing_and_get_going() -> None:
+    """With ``seconds``, every clip of a creature starts in the idle's first pose (only the action
+    tells them apart) and is into its own motion after the start blend: a walk then travels at a
+    walk's speed."""
+    from skelgen4d.tasks.zoo.locomotion import START_BLEND_SECONDS
+
+    dog = make_creature("quadruped", seed=4, vertices=300, seconds=4.0)
+    idle = dog.motions["idle"]
+    for action, clip in dog.motions.items():
+        np.testing.assert_allclose(clip.local_rotations[0], idle.local_rotations[0], atol=1e-12, err_msg=action)
+        np.testing.assert_allclose(clip.local_translations[0], idle.local_translations[0], atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(clip.local_rotations), 1.0, atol=1e-9)
+    walk = make_creature("quadruped", seed=4, vertices=300).motions["walk"]
+    walk_speed = (walk.local_translations[-1, 0, 2] - walk.local_translations[0, 0, 2]) / (walk.frames - 1)
+    clip = dog.motions["walk"]
+    speed = np.linalg.norm(np.diff(clip.local_translations[:, 0, [0, 2]], axis=0), axis=1)
+    blend = round(START_BLEND_SECONDS * clip.fps)
+    assert speed[:2].max() < 0.1 * walk_speed  # standing at first
+    assert speed[blend + 5 :].min() > 0.6 * walk_speed  # walking (with the lengthened walk's +-30% speed change)
