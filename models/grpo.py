@@ -17,9 +17,10 @@ sampling jitter included, which works against smoothness).
 The policy is Gaussian over standardised latents, ``z_t ~ N(mu_theta, diag(sigma_d)^2)`` (one shared
 sigma times fixed per-dimension shares; with equal shares DESIGN.md's shared-sigma form), so
 ``log p(P | c) = sum_t log N(z_t; mu_t, diag(sigma_d)^2)``. The fine-tuned policy may learn its
-own sigma; against the frozen reference ``N(mu_ref, sigma_ref^2 I)`` the KL per step is then
-``D (log(sigma_ref / sigma) + sigma^2 / (2 sigma_ref^2) - 1/2) + ||mu - mu_ref||^2 / (2 sigma_ref^2)``,
-which for ``sigma = sigma_ref`` is ``||mu - mu_ref||^2 / (2 sigma^2)`` (DESIGN.md's shared-sigma form).
+own sigma; against the frozen reference ``N(mu_ref, diag(sigma_ref,d)^2)`` the KL per step is then
+``sum_d log(sigma_ref,d / sigma_d) + sigma_d^2 / (2 sigma_ref,d^2) - 1/2 + (mu_d - mu_ref,d)^2 / (2 sigma_ref,d^2)``,
+which for ``sigma = sigma_ref`` is ``sum_d (mu_d - mu_ref,d)^2 / (2 sigma_d^2)`` (with equal shares,
+DESIGN.md's shared-sigma form).
 
 The paper gives no values for the constants; the defaults below are ours, chosen for geometry in
 the frame-0 unit cube at 30 fps (a zoo walk has r~_dyn around 0.05 to 0.3; its idle around 0.01).

@@ -483,6 +483,10 @@ def batch_stream(
     """
     if len(stream) == 0:
         raise ValueError(f"no {stream.split} sequences with success == True in {len(stream.files)} shard files")
+
+    def batch(step: int, records: list[SeqRecord]) -> Batch:
+        return collate(records, stream.max_joints, crop, np.random.default_rng([int(seed), step, 23]), from_start)
+
     step, epoch = 0, 0
     while True:
         pending: list[SeqRecord] = []
@@ -491,16 +495,12 @@ def batch_stream(
             if len(pending) == batch_size:
                 step += 1
                 if step > start_step:
-                    rng = np.random.default_rng([int(seed), step, 23])
-                    yield step, collate(pending, stream.max_joints, crop, rng, from_start)
+                    yield step, batch(step, pending)
                 pending = []
         if pending:  # the epoch's last, smaller batch
             step += 1
             if step > start_step:
-                yield (
-                    step,
-                    collate(pending, stream.max_joints, crop, np.random.default_rng([int(seed), step, 23]), from_start),
-                )
+                yield step, batch(step, pending)
         epoch += 1
 
 
