@@ -107,6 +107,9 @@ class MotionTransformer(nn.Module):
         # dimension's lag-1 autocorrelation, the AR(1) predictor, which decays in a rollout.
         self.copy = nn.Parameter(torch.zeros(c.latent_dim)) if c.copy_gate and not c.residual else None
         self.register_buffer("noise_scale", torch.ones(c.latent_dim))  # (D,) per-dimension share of sigma
+        # Prompt whitening (set by the trainer from the training prompts; identity = raw embeddings).
+        self.register_buffer("text_mean", torch.zeros(c.text_dim))  # (C,)
+        self.register_buffer("text_whiten", torch.eye(c.text_dim))  # (C, C)
         self.state_in = nn.Linear(c.state_dims, c.n_embd) if c.state_dims else None
         if self.state_in is not None:
             nn.init.normal_(self.state_in.weight, mean=0.0, std=0.02)
@@ -120,6 +123,15 @@ class MotionTransformer(nn.Module):
                 nn.init.zeros_(module.bias)
         elif isinstance(module, nn.Embedding):
             nn.init.normal_(module.weight, mean=0.0, std=0.02)
+
+    def text_features(self, text: torch.Tensor) -> torch.Tensor:
+        """(B, C) prompt embeddings -> (B, C) whitened: ``(e - text_mean) @ text_whiten``.
+
+        A zero embedding is the empty prompt (text dropout, guidance's unconditional branch) and
+        stays zero.
+        """
+        given = text.abs().sum(-1, keepdim=True) > 0
+        return torch.where(given, (text - self.text_mean) @ self.text_whiten, torch.zeros_like(text))
 
     def forward(self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced predictions.
@@ -135,7 +147,7 @@ class MotionTransformer(nn.Module):
         T = z.shape[1]
         if self.config.block_size < T:
             raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
-        c_text = self.psi(text).unsqueeze(1)  # (B, 1, n_embd)
+        c_text = self.psi(self.text_features(text)).unsqueeze(1)  # (B, 1, n_embd)
         tokens = torch.cat([c_text, self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
         x = tokens + self.wpe(torch.arange(T, device=z.device))
         if self.config.text_every:

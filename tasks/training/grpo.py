@@ -104,8 +104,10 @@ def transformer_from_state(state: dict) -> MotionTransformer:
     weights = state["model"]
     if "log_scale" in weights:
         weights = {k.removeprefix("transformer."): v for k, v in weights.items() if k.startswith("transformer.")}
-    # A checkpoint from before the per-dimension std samples as it did then: one std for all.
-    weights = {"noise_scale": torch.ones_like(tf.noise_scale), **weights}
+    # A checkpoint from before the per-dimension std samples as it did then: one std for all; one
+    # from before prompt whitening reads the raw embeddings.
+    defaults = {name: getattr(tf, name).clone() for name in ("noise_scale", "text_mean", "text_whiten")}
+    weights = {**defaults, **weights}
     tf.load_state_dict(weights)
     return tf
 

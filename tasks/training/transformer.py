@@ -19,7 +19,7 @@ from ...data_schemas.hashing import plain
 from ...models.device import resolve_device
 from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses
 from ...models.skeleton_ae import frame_changes, masked_pose_mse
-from ...models.text_encoders import make_text_encoder, resolve_text_encoder_name
+from ...models.text_encoders import make_text_encoder, prompt_whitening, resolve_text_encoder_name
 from .ae import build_ae
 from .codec import MotionCodec, positions_from_poses
 from .data import (
@@ -51,6 +51,7 @@ class TransformerTrainConfig:
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
+    text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
     state_input: bool = True
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
@@ -385,6 +386,11 @@ def train_transformer(
     trainer = _TransformerTrainer(config, codec, splits, text_encoder, ae_state, dev)
     if not prior and trainer.model.copy is not None:
         trainer.model.copy.data.copy_(token_autocorrelation(codec, splits.train).to(dev))
+    if not prior and config.text_whiten:
+        prompts = sorted({rec.prompt for rec in splits.train.sequences()})
+        mean, whiten = prompt_whitening(text_encoder.encode(prompts))
+        trainer.model.text_mean.copy_(mean.to(dev))
+        trainer.model.text_whiten.copy_(whiten.to(dev))
     result = run_stage(run, trainer, prior, dev, log, stop_after)
     if "metrics" in result:
         m = result["metrics"]

@@ -28,7 +28,13 @@ from skelgen4d.models.grpo import (
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
 from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
 from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
-from skelgen4d.models.text_encoders import CachedTextEncoder, ClipTextEncoder, HashingTextEncoder, make_text_encoder
+from skelgen4d.models.text_encoders import (
+    CachedTextEncoder,
+    ClipTextEncoder,
+    HashingTextEncoder,
+    make_text_encoder,
+    prompt_whitening,
+)
 from skelgen4d.tasks import training
 from skelgen4d.tasks.training.transformer import NOISE_SCALE_FLOOR
 
@@ -642,6 +648,36 @@ def test_classifier_free_guidance_extrapolates_from_the_unconditional_prediction
     torch.testing.assert_close(tf.next_mean(text, history, guidance=3.0), uncond + 3 * (cond - uncond))
     _, means = tf.rollout(text, history[:, :2], 4, guidance=3.0)
     torch.testing.assert_close(means[:, 0], tf.next_mean(text, history[:, :2], guidance=3.0))
+
+
+def test_whitened_prompts_weigh_every_direction_alike_and_the_empty_prompt_stays_empty() -> None:
+    """Whitening against a twin from the SVD ``X = U S V^T`` of the centred training embeddings:
+    ``X @ whiten = U diag(S / sqrt(S^2 / N + ridge * max(S^2) / N)) V^T``. A direction the prompts do
+    not span (an unseen creature's name) is dropped; the empty prompt stays zero."""
+    prompts = [f"a {c}, action {a}." for c in ("dog", "horse", "cat") for a in ("walk", "idle", "idle to walk")]
+    emb = HashingTextEncoder(dim=64).encode(prompts)  # (9, 64)
+    mean, whiten = prompt_whitening(emb, ridge=1e-2)
+    n = len(prompts)
+    centred = emb.double() - emb.double().mean(0)
+    u, s, vt = torch.linalg.svd(centred, full_matrices=False)
+    keep = s > 1e-6 * s.max()
+    lam = s[keep] ** 2 / n
+    twin = (u[:, keep] * (s[keep] / (lam + 1e-2 * lam.max()).sqrt())) @ vt[keep]
+    w = centred @ whiten.double()  # (9, 64)
+    torch.testing.assert_close(w, twin, atol=1e-4, rtol=1e-4)
+    # dog walk vs horse walk: whitened, the shared action counts as much as the differing creature
+    cos = torch.nn.functional.cosine_similarity
+    assert cos(w[0], w[3], dim=0) > cos(centred[0], centred[3], dim=0) + 0.1
+    r = torch.randn(64, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    outside = r - vt[keep].T @ (vt[keep] @ r)  # orthogonal to every training prompt
+    assert float((outside @ whiten.double()).norm()) < 1e-4 * float(outside.norm())
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=64)).eval()
+    tf.text_mean.copy_(mean)
+    tf.text_whiten.copy_(whiten)
+    assert torch.equal(tf.text_features(torch.zeros(2, 64)), torch.zeros(2, 64))
+    torch.testing.assert_close(tf.text_features(emb), (emb - mean) @ whiten)
+    single_mean, single = prompt_whitening(emb[:1])  # one prompt spans nothing: the raw embedding
+    assert torch.equal(single, torch.eye(64)) and torch.equal(single_mean, torch.zeros(64))
 
 
 def test_damaged_shards_and_checkpoints_are_clear_errors(tmp_path: Path) -> None:
