@@ -76,12 +76,15 @@ def prompt_whitening(embeddings: torch.Tensor, ridge: float = 1e-2) -> tuple[tor
     Fewer than two distinct prompts span nothing: the identity is returned.
     """
     x = embeddings.double()
+    identity = torch.zeros(x.shape[1]), torch.eye(x.shape[1])
+    if x.shape[0] < 2:
+        return identity
     mean = x.mean(0)
-    eig, vec = torch.linalg.eigh((x - mean).T @ (x - mean) / max(x.shape[0], 1))
-    top = float(eig.max().clamp(min=0.0))
+    eig, vec = torch.linalg.eigh((x - mean).T @ (x - mean) / x.shape[0])
+    top = float(eig.max())
+    if top <= 0.0:  # identical prompts
+        return identity
     keep = eig > 1e-9 * top
-    if x.shape[0] < 2 or top <= 0.0:
-        return torch.zeros(x.shape[1]), torch.eye(x.shape[1])
     v = vec[:, keep]  # (C, k)
     return mean.float(), ((v * (eig[keep] + ridge * top).rsqrt()) @ v.T).float()
 
