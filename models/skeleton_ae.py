@@ -53,6 +53,9 @@ class SkeletonAEConfig:
     gated: bool = True  # joint-code-gated (FiLM-like) linear paths in the first encoder layer and the read-out
     cond_dim: int = POSE_DIM  # per-joint anchor-pose channels appended to the joint code (0: absolute poses)
     slot_dim: int = 8  # per-joint-slot latent channels beside the pooled latent (0: the pooled latent only)
+    # < 1: a frame's change is its innovation against a prediction that pulls every non-root joint's
+    # rotation toward the anchor, P_t - A - leak (P_{t-1} - A) (1: the plain change P_t - P_{t-1}).
+    leak: float = 1.0
 
     @property
     def total_dim(self) -> int:
@@ -205,12 +208,47 @@ def root_displacements(poses: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.zeros_like(planar[..., :1, :]), planar[..., 1:, :] - planar[..., :-1, :]], dim=-2)
 
 
-def frame_changes(poses: torch.Tensor) -> torch.Tensor:
-    """(..., T, J, 6) raw poses -> (..., T, J, 6) ``P_t - P_{t-1}`` (frame 1: 0) with the root's horizontal
-    channels zeroed (they travel as :func:`root_displacements`)."""
-    change = torch.cat([torch.zeros_like(poses[..., :1, :, :]), poses[..., 1:, :, :] - poses[..., :-1, :, :]], dim=-3)
+def leaked(previous: torch.Tensor, anchor: torch.Tensor, leak: float) -> torch.Tensor:
+    """The prediction a change is taken against: ``A + leak (P - A)`` on the non-root joints' rotation
+    channels, ``P`` elsewhere. previous (..., J, 6) raw; anchor broadcastable to it."""
+    if leak == 1.0:
+        return previous
+    out = previous.clone()
+    out[..., 1:, :3] = anchor[..., 1:, :3] + leak * (previous[..., 1:, :3] - anchor[..., 1:, :3])
+    return out
+
+
+def frame_changes(poses: torch.Tensor, leak: float = 1.0) -> torch.Tensor:
+    """(..., T, J, 6) raw poses -> (..., T, J, 6) changes ``P_t - leaked(P_{t-1})`` (frame 1: 0) with the
+    root's horizontal channels zeroed (they travel as :func:`root_displacements`).
+
+    The anchor of :func:`leaked` is frame 1; ``leak`` 1 gives ``P_t - P_{t-1}``.
+    """
+    previous = torch.cat([poses[..., :1, :, :], poses[..., :-1, :, :]], dim=-3)
+    change = poses - leaked(previous, poses[..., :1, :, :], leak)
     change[..., 0, list(ROOT_PLANAR)] = 0.0
     return change
+
+
+def leaky_cumsum(x: torch.Tensor, leak: float, start: torch.Tensor | None = None) -> torch.Tensor:
+    """Running sums along time of (..., T, J, 6): ``S_t = leak S_{t-1} + x_t`` on the non-root joints'
+    rotation channels and ``S_t = S_{t-1} + x_t`` elsewhere, from ``S_0 = start`` (..., J, 6; default 0).
+
+    The inverse of :func:`frame_changes` relative to the anchor: ``P_t - A = leaky_cumsum(D)_t``.
+    """
+    s = torch.cumsum(x, dim=-3)
+    if start is not None:
+        s = s + start.unsqueeze(-3)
+    if leak == 1.0:
+        return s
+    t = torch.arange(x.shape[-3], device=x.device, dtype=x.dtype)
+    powers = torch.tril(leak ** (t[:, None] - t[None, :]).clamp(min=0))  # (T, T): leak^(t-k) for k <= t
+    rotations = torch.einsum("tk,...kjc->...tjc", powers, x[..., 1:, :3])
+    if start is not None:
+        rotations = rotations + (leak ** (t + 1))[:, None, None] * start[..., 1:, :3].unsqueeze(-3)
+    out = s.clone()
+    out[..., 1:, :3] = rotations
+    return out
 
 
 def anchor_code_input(anchor: torch.Tensor) -> torch.Tensor:
@@ -222,19 +260,23 @@ def anchor_code_input(anchor: torch.Tensor) -> torch.Tensor:
 
 
 def assemble_poses(
-    anchor: torch.Tensor, change: torch.Tensor, steps: torch.Tensor, previous: torch.Tensor | None = None
+    anchor: torch.Tensor,
+    change: torch.Tensor,
+    steps: torch.Tensor,
+    previous: torch.Tensor | None = None,
+    leak: float = 1.0,
 ) -> torch.Tensor:
     """Inverse of the change representation: raw poses from the anchor, per-frame changes and root steps.
 
     anchor (..., J, 6) raw ``P_1``; change (..., T, J, 6) raw per-frame changes (root horizontal
     channels ignored); steps (..., T, 2) root displacements. ``previous`` (..., T, J, 6) gives each
     frame's previous pose (teacher forcing: the true previous frame); without it the changes are
-    integrated from the anchor (a rollout; frame 1 is the anchor when its change is 0).
-    Returns (..., T, J, 6).
+    integrated from the anchor (a rollout; frame 1 is the anchor when its change is 0). ``leak``:
+    see :func:`frame_changes`. Returns (..., T, J, 6).
     """
     change = change.clone()
     change[..., 0, ROOT_PLANAR[0]] = steps[..., 0]
     change[..., 0, ROOT_PLANAR[1]] = steps[..., 1]
     if previous is not None:
-        return previous + change
-    return anchor.unsqueeze(-3) + torch.cumsum(change, dim=-3)
+        return leaked(previous, anchor.unsqueeze(-3), leak) + change
+    return anchor.unsqueeze(-3) + leaky_cumsum(change, leak)

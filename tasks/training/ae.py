@@ -18,7 +18,7 @@ import torch
 
 from ...models.device import resolve_device
 from ...models.kinematics import forward_kinematics_padded, pose_to_local
-from ...models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
+from ...models.skeleton_ae import SkeletonAE, SkeletonAEConfig, leaked, masked_pose_mse
 from .codec import MotionCodec, positions_from_poses
 from .data import (
     PoseStats,
@@ -37,7 +37,9 @@ from .loop import STAGE_CHECKPOINTS, Log, StageRun, autocast, look_for, run_stag
 class AETrainConfig:
     """Skeleton AE training: model, steps, batch, schedule, split."""
 
-    model: SkeletonAEConfig = field(default_factory=SkeletonAEConfig)
+    # Changes are innovations against a leak of 0.95 toward the anchor: a rollout's errors in the
+    # joints' rotations then fade as 0.95^k instead of adding up.
+    model: SkeletonAEConfig = field(default_factory=lambda: SkeletonAEConfig(leak=0.95))
     steps: int = 800
     batch_size: int = 32  # sequences per step (diverse skeletons per step matter more than frames)
     frames_per_step: int = 96  # frames sampled from them
@@ -176,7 +178,8 @@ class _AETrainer:
         """Squared joint-position error of ``previous + decoded change`` over that of ``previous``
         against ``previous + true change`` (the frame's own position motion), masked joints only."""
         scale = self.codec.change_scale(frames.shape[-2])
-        previous = batch.poses[b_idx, (t_idx - 1).clamp(min=0)]  # (N, J, 6) raw
+        # (N, J, 6) raw: what the change is added to (P_{t-1}, or its leaked prediction)
+        previous = leaked(batch.poses[b_idx, (t_idx - 1).clamp(min=0)], batch.poses[b_idx, 0], self.codec.leak)
         parents, depth = batch.parents[b_idx], batch.depth[b_idx]
 
         def positions(poses):
@@ -244,7 +247,7 @@ def train_ae(
     dev = resolve_device(device)
     seed_all(config.seed)
     splits = split_streams(files, config.val_fraction, config.unseen_creatures)
-    stats = PoseStats.from_state(prior["stats"]) if prior else compute_pose_stats(splits.train)
+    stats = PoseStats.from_state(prior["stats"]) if prior else compute_pose_stats(splits.train, config.model.leak)
     trainer = _AETrainer(config, splits.train, splits.evaluation(), stats, dev)
     result = run_stage(run, trainer, prior, dev, log, stop_after)
     if "metrics" in result:

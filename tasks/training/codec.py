@@ -2,7 +2,11 @@
 
 A token of frame ``t`` is ``[z_t, s_t]``: the AE latent of the frame's change ``D_t = P_t - P_{t-1}``
 (conditioned on the anchor pose ``P_1`` of the sequence or window) and the root's horizontal step
-into the frame, standardised with the training split's statistics.
+into the frame, standardised with the training split's statistics. With the AE's ``leak`` < 1 the
+non-root joints' rotation channels of ``D_t`` are innovations against a pull toward the anchor,
+``P_t - P_1 - leak (P_{t-1} - P_1)`` (:func:`~skelgen4d.models.skeleton_ae.frame_changes`); every
+``P_{t-1}`` below then stands for that leaked prediction, and a rollout's errors in those channels
+fade as ``leak^k`` instead of adding up.
 
 Predicted tokens are decoded relative to the reconstruction of the previous change:
 ``P^_t = P_{t-1} + D_{t-1} + dec(z^_t) - dec(z_{t-1})`` under teacher forcing
@@ -27,6 +31,8 @@ from ...models.skeleton_ae import (
     anchor_code_input,
     assemble_poses,
     frame_changes,
+    leaked,
+    leaky_cumsum,
     root_displacements,
 )
 from .data import Batch, PoseStats
@@ -70,6 +76,11 @@ class MotionCodec:
         return self.ae.config.cond_dim > 0
 
     @property
+    def leak(self) -> float:
+        """The AE's change definition (:func:`~skelgen4d.models.skeleton_ae.frame_changes`; 1: plain changes)."""
+        return float(getattr(self.ae.config, "leak", 1.0))
+
+    @property
     def token_dim(self) -> int:
         """D + 2 (anchored: latent and root step) or D."""
         return self.ae.config.total_dim + (2 if self.anchored else 0)
@@ -91,7 +102,7 @@ class MotionCodec:
     def frames_in(self, poses: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         """(..., T, J, 6) raw poses -> the AE's per-frame inputs (normalised changes or poses)."""
         if self.anchored:
-            return frame_changes(poses) / self.change_scale(poses.shape[-2])
+            return frame_changes(poses, self.leak) / self.change_scale(poses.shape[-2])
         return (poses - self.mean) / self.std
 
     def frames_out(self, out: torch.Tensor, anchor_out: torch.Tensor | None = None) -> torch.Tensor:
@@ -152,7 +163,7 @@ class MotionCodec:
         if not self.anchored:
             return self.frames_out(out)
         change = self.frames_out(out, self.zero_change_output(code, mask) if zero_out is None else zero_out)
-        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous)
+        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous, self.leak)
 
     def decoded_changes(self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Standardised tokens (B, T, K) -> the decoder's raw changes (B, T, J, 6), the root's steps in place.
@@ -180,8 +191,10 @@ class MotionCodec:
         """
         if not self.anchored:
             return self.decode(predicted, code, mask, poses[:, 0])
-        changes = frame_changes(poses)
-        nxt = self.relative_next(predicted[:, 1:], tokens[:, :-1], poses[:, :-1], changes[:, :-1], code, mask)
+        changes = frame_changes(poses, self.leak)
+        nxt = self.relative_next(
+            predicted[:, 1:], tokens[:, :-1], poses[:, :-1], changes[:, :-1], code, mask, poses[:, :1]
+        )
         return torch.cat([poses[:, :1], nxt], dim=1)
 
     def relative_next(
@@ -192,6 +205,7 @@ class MotionCodec:
         previous_change: torch.Tensor,
         code: torch.Tensor,
         mask: torch.Tensor,
+        anchor: torch.Tensor,
     ) -> torch.Tensor:
         """Next frames decoded relative to the previous true frame's own reconstruction.
 
@@ -203,12 +217,13 @@ class MotionCodec:
 
         predicted, previous_tokens (N, T, K) standardised; previous (N, T, J, 6) raw ``P_{t-1}``;
         previous_change (N, T, J, 6) :func:`frame_changes` of ``P_{t-1}`` (root steps zeroed);
-        code (N, J, E); mask (N, J). Returns (N, T, J, 6).
+        code (N, J, E); mask (N, J); anchor (N, 1, J, 6) raw, the window's first frame (with a leak
+        < 1 the changes, and so ``P_{t-1}``'s share of the prediction, are relative to it). Returns (N, T, J, 6).
         """
         dec_hat = self.decoded_changes(predicted, code, mask)
         dec_prev = self.decoded_changes(previous_tokens, code, mask)
         dec_prev[..., 0, list(ROOT_PLANAR)] = 0.0
-        return previous + previous_change + dec_hat - dec_prev
+        return leaked(previous, anchor, self.leak) + previous_change + dec_hat - dec_prev
 
     def decode_rollout(
         self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor, context: torch.Tensor
@@ -231,7 +246,8 @@ class MotionCodec:
         planar = change[:, :, 0, list(ROOT_PLANAR)]
         change = change - zero.unsqueeze(1)
         change[:, :, 0, list(ROOT_PLANAR)] = planar  # the tokens' steps are exact
-        return torch.cat([context, context[:, -1:] + torch.cumsum(change, dim=1)], dim=1)
+        anchor = context[:, :1]  # (B, 1, J, 6): the changes are relative to the window's first frame
+        return torch.cat([context, anchor + leaky_cumsum(change, self.leak, context[:, -1] - context[:, 0])], dim=1)
 
     def zero_change_output(self, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The decoder's output (B, J, 6) for a zero change, given codes (B, J, E) and mask (B, J)."""

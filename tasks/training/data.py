@@ -534,11 +534,12 @@ class PoseStats:
         return PoseStats(*(state[k].numpy() for k in PoseStats._arrays), int(state["frames"]))
 
 
-def compute_pose_stats(stream: ShardStream, min_std: float = 1e-3) -> PoseStats:
+def compute_pose_stats(stream: ShardStream, leak: float = 1.0, min_std: float = 1e-3) -> PoseStats:
     """One streaming pass over the stream's sequences (float64 sums).
 
-    Changes are frame-to-frame (``P_t - P_{t-1}``), with the root's horizontal channels excluded
-    (they travel as steps).
+    Changes are frame-to-frame (``P_t - P_{t-1}``; with ``leak`` < 1 the innovations of
+    :func:`~skelgen4d.models.skeleton_ae.frame_changes`, anchored at each sequence's first frame), with
+    the root's horizontal channels excluded (they travel as steps).
     """
     s1, s2, n = np.zeros(6), np.zeros(6), 0
     c2, cn = np.zeros((2, 6)), np.zeros((2, 6))
@@ -550,7 +551,9 @@ def compute_pose_stats(stream: ShardStream, min_std: float = 1e-3) -> PoseStats:
         s1 += p.sum((0, 1))
         s2 += (p * p).sum((0, 1))
         n += p.shape[0] * p.shape[1]
-        change = np.diff(p, axis=0)  # (T-1, J, 6)
+        previous = p[:-1].copy()
+        previous[:, 1:, :3] = p[0, 1:, :3] + leak * (previous[:, 1:, :3] - p[0, 1:, :3])
+        change = p[1:] - previous  # (T-1, J, 6)
         c2[0] += (change[:, 0] ** 2).sum(0)
         cn[0] += change.shape[0]
         c2[1] += (change[:, 1:] ** 2).sum((0, 1))

@@ -285,7 +285,7 @@ class _TransformerTrainer:
             b_idx, t_idx = torch.nonzero(later, as_tuple=True)
             pick = torch.randperm(b_idx.numel(), generator=gen)[: c.recon_frames].to(dev)
             b_idx, t_idx = b_idx[pick], t_idx[pick]
-            changes = frame_changes(batch.poses)
+            changes = frame_changes(batch.poses, codec.leak)
             pred = codec.relative_next(
                 z_hat[b_idx, t_idx][:, None].float(),
                 z[b_idx, t_idx - 1][:, None],
@@ -293,6 +293,7 @@ class _TransformerTrainer:
                 changes[b_idx, t_idx - 1][:, None],
                 code[b_idx],
                 batch.joint_mask[b_idx],
+                batch.poses[b_idx, 0][:, None],
             )[:, 0]
             truth = batch.poses[b_idx, t_idx]
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])

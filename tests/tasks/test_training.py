@@ -27,7 +27,14 @@ from skelgen4d.models.grpo import (
 )
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
 from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
-from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, masked_pose_mse
+from skelgen4d.models.skeleton_ae import (
+    SkeletonAE,
+    SkeletonAEConfig,
+    assemble_poses,
+    frame_changes,
+    leaky_cumsum,
+    masked_pose_mse,
+)
 from skelgen4d.models.text_encoders import (
     CachedTextEncoder,
     ClipTextEncoder,
@@ -487,14 +494,48 @@ def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(sh
     torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
 
 
-def _random_codec(shards: Path):
+def _leak_twin(leak: float, joints: int) -> torch.Tensor:
+    """(J, 6) per-channel leak: ``leak`` on the non-root joints' rotations, 1 elsewhere."""
+    lam = torch.ones(joints, 6, dtype=torch.float64)
+    lam[1:, :3] = leak
+    return lam
+
+
+@pytest.mark.parametrize("leak", [1.0, 0.9])
+def test_leaky_changes_invert_exactly_against_a_frame_by_frame_twin(leak: float) -> None:
+    """Innovations ``P_t - A - leak (P_{t-1} - A)`` (non-root rotations; plain changes elsewhere)
+    against a loop over frames; assembling them (from the anchor, or teacher-forced from the true
+    previous frames) gives the poses back, and a rollout's leaky sums match the twin's recursion."""
+    torch.manual_seed(0)
+    P = torch.randn(2, 12, 4, 6, dtype=torch.float64)  # (B, T, J, 6)
+    lam = _leak_twin(leak, 4)
+    twin = torch.zeros_like(P)
+    for t in range(1, P.shape[1]):
+        twin[:, t] = P[:, t] - (P[:, 0] + lam * (P[:, t - 1] - P[:, 0]))
+    twin[:, :, 0, [3, 5]] = 0.0  # the root's horizontal channels travel as steps
+    D = frame_changes(P, leak)
+    torch.testing.assert_close(D, twin)
+    steps = torch.cat([torch.zeros_like(P[:, :1, 0, :2]), P[:, 1:, 0][..., [3, 5]] - P[:, :-1, 0][..., [3, 5]]], 1)
+    previous = torch.cat([P[:, :1], P[:, :-1]], dim=1)
+    torch.testing.assert_close(assemble_poses(P[:, 0], D, steps, None, leak), P)
+    torch.testing.assert_close(assemble_poses(P[:, 0], D, steps, previous, leak), P)
+
+    x, start = torch.randn(2, 9, 4, 6, dtype=torch.float64), torch.randn(2, 4, 6, dtype=torch.float64)
+    s, sums = start, []
+    for t in range(x.shape[1]):
+        s = lam * s + x[:, t]
+        sums.append(s)
+    torch.testing.assert_close(leaky_cumsum(x, leak, start), torch.stack(sums, 1))
+
+
+def _random_codec(shards: Path, leak: float = 1.0):
     """A codec of an untrained tiny AE with random token statistics, and a batch of two sequences."""
     from skelgen4d.tasks.training.ae import identity_codec
 
     stream = training.ShardStream(training.shard_files(shards), "train")
     torch.manual_seed(0)
-    ae = SkeletonAE(TINY_AE).eval()
-    codec = identity_codec(ae, training.compute_pose_stats(stream), torch.device("cpu"))
+    ae = SkeletonAE(replace(TINY_AE, leak=leak)).eval()
+    codec = identity_codec(ae, training.compute_pose_stats(stream, leak), torch.device("cpu"))
     codec.token_mean = torch.randn(codec.token_dim)
     codec.token_std = torch.rand(codec.token_dim) + 0.5
     batch = training.collate([r.head(20) for r in list(stream.sequences())[:2]]).trimmed()
@@ -529,6 +570,41 @@ def test_a_copied_token_decodes_to_constant_velocity_exactly(shards: Path) -> No
     # Any other token moves the frame away from constant velocity.
     other = codec.decode_next(copied + torch.randn_like(copied), tokens, batch.poses, code, batch.joint_mask)
     assert (other[:, 2:].double() - nxt[:, 2:])[valid[:, 2:]].abs().max() > 1e-2
+
+
+def test_with_a_leak_a_copied_token_repeats_the_innovation_and_a_rollout_fades_toward_the_anchor(
+    shards: Path,
+) -> None:
+    """Leak 0.9: predicting the previous token is the leaked prediction plus the previous innovation,
+    teacher-forced; a rollout repeating a token follows the twin's recursion from the last context
+    frame, so the joints' rotations stay bounded instead of growing linearly."""
+    leak = 0.9
+    codec, batch = _random_codec(shards, leak)
+    tokens, code, _, _ = codec.batch_tokens(batch)
+    P = batch.poses.double()
+    J = P.shape[2]
+    lam = _leak_twin(leak, J)
+    valid = batch.joint_mask[:, None, :, None].expand_as(P)
+    D = frame_changes(P, leak)
+    copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)
+    nxt = codec.decode_next(copied, tokens, batch.poses, code, batch.joint_mask).double()
+    expected = P[:, :1] + lam * (P[:, 1:-1] - P[:, :1]) + D[:, 1:-1]
+    expected[:, :, 0, [3, 5]] = (2 * P[:, 1:-1] - P[:, :-2])[:, :, 0][..., [3, 5]]  # steps: constant velocity
+    torch.testing.assert_close(nxt[:, 2:][valid[:, 2:]], expected[valid[:, 2:]], atol=1e-5, rtol=0)
+
+    c, steps = 3, 40
+    repeated = torch.cat([tokens[:, :c], tokens[:, c - 1 : c].expand(-1, steps, -1)], dim=1)
+    rolled = codec.decode_rollout(repeated, code, batch.joint_mask, batch.poses[:, :c]).double()
+    velocity = codec.decode(tokens[:, c - 1 : c], code, batch.joint_mask, batch.poses[:, c - 1]).double()
+    change = velocity[:, 0] - P[:, c - 1]  # dec(z_c) - dec(enc(0)): no leak on the anchor itself
+    pose, twin = P[:, c - 1], []
+    for _ in range(steps):
+        pose = P[:, 0] + lam * (pose - P[:, 0]) + change
+        twin.append(pose)
+    v = batch.joint_mask[:, None, :, None].expand(-1, steps, -1, 6)
+    torch.testing.assert_close(rolled[:, c:][v], torch.stack(twin, 1)[v], atol=1e-4, rtol=0)
+    rotations = (rolled[:, -1, 1:, :3] - P[:, 0, 1:, :3]).abs().max()
+    assert rotations <= (P[:, c - 1, 1:, :3] - P[:, 0, 1:, :3]).abs().max() + change[:, 1:, :3].abs().max() / (1 - leak)
 
 
 def test_an_untrained_residual_transformer_is_constant_velocity(shards: Path) -> None:
