@@ -37,9 +37,9 @@ from .loop import STAGE_CHECKPOINTS, Log, StageRun, autocast, look_for, run_stag
 class AETrainConfig:
     """Skeleton AE training: model, steps, batch, schedule, split."""
 
-    # Changes are innovations against a leak of 0.95 toward the anchor: a rollout's errors in the
-    # joints' rotations then fade as 0.95^k instead of adding up.
-    model: SkeletonAEConfig = field(default_factory=lambda: SkeletonAEConfig(leak=0.95))
+    # Changes are innovations against a leak of 0.9 toward the anchor: a rollout's errors in the
+    # joints' rotations then fade as 0.9^k instead of adding up (0.95 and 0.9 measured in the README).
+    model: SkeletonAEConfig = field(default_factory=lambda: SkeletonAEConfig(leak=0.9))
     steps: int = 800
     batch_size: int = 32  # sequences per step (diverse skeletons per step matter more than frames)
     frames_per_step: int = 96  # frames sampled from them
