@@ -78,7 +78,7 @@ class MotionCodec:
     @property
     def leak(self) -> float:
         """The AE's change definition (:func:`~skelgen4d.models.skeleton_ae.frame_changes`; 1: plain changes)."""
-        return float(getattr(self.ae.config, "leak", 1.0))
+        return float(self.ae.config.leak)
 
     @property
     def token_dim(self) -> int:

@@ -29,7 +29,7 @@ from ...data_schemas.hashing import digest
 from ...data_schemas.shards import SHARD_SCHEMA_VERSION, row_arrays, rows_to_table
 from ...data_schemas.shards import shard_files as current_shard_files
 from ...models.rotations import unwrap_axis_angle
-from ...models.skeleton_ae import MAX_JOINTS, joint_depths
+from ...models.skeleton_ae import MAX_JOINTS, joint_depths, leaked
 
 SPLITS = ("train", "val", "unseen", "all")
 
@@ -551,9 +551,7 @@ def compute_pose_stats(stream: ShardStream, leak: float = 1.0, min_std: float = 
         s1 += p.sum((0, 1))
         s2 += (p * p).sum((0, 1))
         n += p.shape[0] * p.shape[1]
-        previous = p[:-1].copy()
-        previous[:, 1:, :3] = p[0, 1:, :3] + leak * (previous[:, 1:, :3] - p[0, 1:, :3])
-        change = p[1:] - previous  # (T-1, J, 6)
+        change = p[1:] - leaked(torch.from_numpy(p[:-1]), torch.from_numpy(p[0]), leak).numpy()  # (T-1, J, 6)
         c2[0] += (change[:, 0] ** 2).sum(0)
         cn[0] += change.shape[0]
         c2[1] += (change[:, 1:] ** 2).sum((0, 1))
