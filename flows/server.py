@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import os
 import runpy
+import shutil
 import signal
 import socket
 import subprocess
@@ -106,31 +107,44 @@ WATCH_INTERVAL = 0.25
 STOP_GRACE = 10.0
 
 
-def watched_command(module: str, *args: str, parent: int | None = None) -> list[str]:
+def watched_command(
+    module: str, *args: str, parent: int | None = None, scratch: str | os.PathLike | None = None
+) -> list[str]:
     """The command that runs ``python -m MODULE ARGS`` under the parent watchdog (:func:`watch_parent`).
 
     Parameters
     ----------
     module : the module to run as ``__main__`` (``prefect``, ``uvicorn``); args : its arguments
     parent : the process whose death stops the child (default: this process)
+    scratch : a temporary folder of the parent's (the server's log, home) that the watchdog
+        removes when the parent dies, since a SIGKILLed parent cannot
     """
     parent = os.getpid() if parent is None else parent
-    return [sys.executable, "-m", "skelgen4d.flows.server", "--watch-parent", str(parent), module, *args]
+    owned = ["--scratch", str(scratch)] if scratch is not None else []
+    return [sys.executable, "-m", "skelgen4d.flows.server", "--watch-parent", str(parent), *owned, module, *args]
 
 
-def watch_parent(parent: int, interval: float = WATCH_INTERVAL, grace: float = STOP_GRACE) -> threading.Thread:
+def watch_parent(
+    parent: int,
+    interval: float = WATCH_INTERVAL,
+    grace: float = STOP_GRACE,
+    scratch: str | os.PathLike | None = None,
+) -> threading.Thread:
     """Stop this process when ``parent`` is no longer its parent (it died: the child was re-parented).
 
-    A daemon thread polls ``os.getppid()``; on a change it sends this process SIGTERM (a server
-    shuts down cleanly) and, if it is still alive ``grace`` seconds later, leaves with exit 1.
-    Polling, not ``PR_SET_PDEATHSIG``: that signal fires when the parent *thread* that forked the
-    child exits, so a server started from a short-lived worker thread would be killed while its
-    run goes on.
+    A daemon thread polls ``os.getppid()``; on a change it removes ``scratch`` (if given), sends
+    this process SIGTERM (a server shuts down cleanly) and, if it is still alive ``grace`` seconds
+    later, leaves with exit 1. The folder goes first: this process's open files in it stay usable
+    until it exits, and after SIGTERM there may be no time left. Polling, not
+    ``PR_SET_PDEATHSIG``: that signal fires when the parent *thread* that forked the child exits,
+    so a server started from a short-lived worker thread would be killed while its run goes on.
     """
 
     def run() -> None:
         while os.getppid() == parent:
             time.sleep(interval)
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(grace)
         os._exit(1)
@@ -141,22 +155,28 @@ def watch_parent(parent: int, interval: float = WATCH_INTERVAL, grace: float = S
 
 
 def _watched_main(argv: list[str]) -> None:
-    """``--watch-parent PID MODULE ARGS...``: run MODULE as ``__main__`` while PID lives."""
+    """``--watch-parent PID [--scratch DIR] MODULE ARGS...``: run MODULE as ``__main__`` while PID lives."""
     if len(argv) < 3 or argv[0] != "--watch-parent" or not argv[1].isdigit():
-        raise SystemExit("usage: python -m skelgen4d.flows.server --watch-parent PID MODULE [ARGS...]")
-    parent, module = int(argv[1]), argv[2]
+        raise SystemExit("usage: python -m skelgen4d.flows.server --watch-parent PID [--scratch DIR] MODULE [ARGS...]")
+    parent, rest = int(argv[1]), argv[2:]
+    scratch = None
+    if rest[0] == "--scratch" and len(rest) >= 3:
+        scratch, rest = rest[1], rest[2:]
     if os.getppid() != parent:  # the parent died before this child got here
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
         raise SystemExit(1)
-    watch_parent(parent)
-    sys.argv = [module, *argv[3:]]
+    watch_parent(parent, scratch=scratch)
+    module = rest[0]
+    sys.argv = [module, *rest[1:]]
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 
 
-def _server_command() -> list[str]:
-    return watched_command("prefect", "server", "start", "--no-prompt")
+def _server_command(scratch: str | os.PathLike | None = None) -> list[str]:
+    return watched_command("prefect", "server", "start", "--no-prompt", scratch=scratch)
 
 
-def _ephemeral_command(port: int) -> list[str]:
+def _ephemeral_command(port: int, scratch: str | os.PathLike | None = None) -> list[str]:
     """The API-only server Prefect's ``SubprocessASGIServer`` runs, under the parent watchdog."""
     import prefect
 
@@ -174,6 +194,7 @@ def _ephemeral_command(port: int) -> list[str]:
         "error",
         "--lifespan",
         "on",
+        scratch=scratch,
     )
 
 
@@ -387,7 +408,9 @@ def running_server(
         home = owned_home.name
     Path(home).mkdir(parents=True, exist_ok=True)
     port = port or free_port(host)
-    server = ServerProcess(host, port, server_env(host, port, database_url, home), Path(home) / "server.log")
+    env = server_env(host, port, database_url, home)
+    command = _server_command(scratch=home if owned_home is not None else None)
+    server = ServerProcess(host, port, env, Path(home) / "server.log", command)
     try:
         server.wait_healthy(timeout)
         yield server.url
@@ -480,7 +503,7 @@ def ephemeral_server(timeout: float = 120.0) -> Iterator[ServerProcess | None]:
     }
     env.pop("PREFECT_API_URL", None)
     with tempfile.TemporaryDirectory(prefix="skelgen4d-ephemeral-") as folder:
-        server = ServerProcess("127.0.0.1", port, env, Path(folder) / "server.log", _ephemeral_command(port))
+        server = ServerProcess("127.0.0.1", port, env, Path(folder) / "server.log", _ephemeral_command(port, folder))
         try:
             server.wait_healthy(timeout)
             with use_server(server.url):

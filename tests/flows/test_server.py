@@ -1,4 +1,5 @@
-"""The ephemeral Prefect server of a run stops with the run, even when the run is SIGKILLed.
+"""The ephemeral Prefect server of a run stops with the run, even when the run is SIGKILLed, and
+leaves no temporary folder behind.
 
 Prefect's own ephemeral server (stopped by an ``atexit`` hook) outlived 3 of 3 SIGKILLed runs here;
 ``ephemeral_server`` runs the same API server under a parent watchdog."""
@@ -28,7 +29,7 @@ RUN = textwrap.dedent(
         return 1
 
     with ephemeral_server() as server:
-        print(server.process.pid, server.url, flush=True)
+        print(server.process.pid, server.url, server.log_path.parent, flush=True)
         print("ran", hello(), flush=True)
         time.sleep(600)
     """
@@ -58,7 +59,7 @@ def test_server_stops_after_sigkill_of_its_run(prefect_env):
             [sys.executable, "-c", RUN], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=prefect_env
         )
         try:
-            pid_text, url = run.stdout.readline().split()
+            pid_text, url, folder = run.stdout.readline().split()
             assert run.stdout.readline().strip() == "ran 1", run.stderr.read()[-3000:]
             server = int(pid_text)
             assert alive(server) and health(url)
@@ -72,6 +73,7 @@ def test_server_stops_after_sigkill_of_its_run(prefect_env):
             os.kill(server, signal.SIGKILL)
             pytest.fail(f"the server {server} outlived its SIGKILLed run")
         assert not health(url, timeout=1.0)
+        assert not Path(folder).exists(), f"the SIGKILLed run left its server folder {folder}"
 
 
 def test_server_stops_with_its_block_and_a_configured_url_starts_none(monkeypatch, tmp_path):
@@ -86,10 +88,17 @@ def test_server_stops_with_its_block_and_a_configured_url_starts_none(monkeypatc
     assert "PREFECT_API_URL" not in os.environ
 
 
-def test_watched_child_refuses_an_orphaned_start():
-    """A child whose parent is already gone when it starts stops at once (exit 1)."""
-    done = subprocess.run(watched_command("http.server", "0", parent=1), capture_output=True, timeout=60)
+def test_watched_child_refuses_an_orphaned_start(tmp_path):
+    """A child whose parent is already gone when it starts stops at once (exit 1), and removes
+    the scratch folder the parent gave it."""
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    (scratch / "server.log").write_text("")
+    done = subprocess.run(
+        watched_command("http.server", "0", parent=1, scratch=scratch), capture_output=True, timeout=60
+    )
     assert done.returncode == 1
+    assert not scratch.exists()
 
 
 def watched_children(parent: int) -> list[int]:
@@ -109,8 +118,13 @@ def watched_children(parent: int) -> list[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_sigkill_of_the_dataset_command_leaves_no_server(prefect_env, tmp_path):
-    """`skelgen4d dataset run` owns its API server: killing the command stops the server too."""
+    """`skelgen4d dataset run` owns its API server: killing the command stops the server too, and
+    the server's temporary folder goes with it."""
     from skelgen4d.tasks.zoo import write_zoo
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    prefect_env = prefect_env | {"TMPDIR": str(scratch)}
 
     source = tmp_path / "zoo"
     write_zoo(source, count=2, seed=3)
@@ -134,6 +148,7 @@ def test_sigkill_of_the_dataset_command_leaves_no_server(prefect_env, tmp_path):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, f"the server(s) {left} outlived the SIGKILLed dataset command"
+    assert not list(scratch.glob("skelgen4d-ephemeral-*")), "the server's folder outlived the command"
 
 
 def test_a_port_taken_by_another_server_is_not_mistaken_for_ours(tmp_path):
