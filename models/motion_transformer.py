@@ -231,6 +231,25 @@ def latent_losses(
 
 
 @torch.no_grad()
+def own_history(
+    model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, swap: torch.Tensor, passes: int = 1
+) -> torch.Tensor:
+    """The history a rollout-trained step reads: ``z`` with the ``swap``ped tokens replaced by the
+    model's own predictions, made ``passes`` times (parallel scheduled sampling).
+
+    text : (B, C); z : (B, T, D) true latents; swap : (B, T) bool, True where the model's token is
+    used (position 0, the anchor, should stay False). Pass k predicts from pass k-1's mixed history,
+    so a swapped token carries up to k steps of compounding error; with every later token swapped
+    and ``passes >= T - 1`` the history is the model's greedy rollout from the anchor.
+    returns (B, T, D)
+    """
+    mixed = z
+    for _ in range(max(1, passes)):
+        mixed = torch.where(swap.unsqueeze(-1), model(text, mixed), z)
+    return mixed
+
+
+@torch.no_grad()
 def generate_motion(
     model: MotionTransformer,
     ae,

@@ -17,7 +17,7 @@ import torch
 
 from ...data_schemas.hashing import plain
 from ...models.device import resolve_device
-from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses
+from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses, own_history
 from ...models.skeleton_ae import frame_changes, masked_pose_mse
 from ...models.text_encoders import make_text_encoder, prompt_whitening, resolve_text_encoder_name
 from .ae import build_ae
@@ -50,6 +50,9 @@ class TransformerTrainConfig:
     lambda_recon: float = 1.0  # l2
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
+    # Passes of that replacement (models.motion_transformer.own_history): pass k predicts from
+    # pass k-1's mixed history, so its tokens carry up to k steps of the model's own compounding error.
+    own_rollout_passes: int = 1
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
@@ -271,11 +274,9 @@ class _TransformerTrainer:
             text = text * keep.unsqueeze(-1).to(text.dtype)
         z_in = z
         if c.own_rollout > 0:
-            with torch.no_grad():
-                own = self.model(text, z)  # the model's own prediction of each frame
             swap = (torch.rand(z.shape[:2], generator=gen) < c.own_rollout).to(dev)
             swap[:, 0] = False  # the anchor frame is always given
-            z_in = torch.where(swap.unsqueeze(-1), own, z)
+            z_in = own_history(self.model, text, z, swap, c.own_rollout_passes)
         if c.input_noise > 0:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
         with autocast(dev):

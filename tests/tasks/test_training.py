@@ -26,7 +26,7 @@ from skelgen4d.models.grpo import (
     motion_rewards,
 )
 from skelgen4d.models.kinematics import forward_kinematics, pose_to_local
-from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig
+from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig, own_history
 from skelgen4d.models.skeleton_ae import SkeletonAE, SkeletonAEConfig, frame_changes, masked_pose_mse
 from skelgen4d.models.text_encoders import (
     CachedTextEncoder,
@@ -690,6 +690,26 @@ def test_classifier_free_guidance_extrapolates_from_the_unconditional_prediction
     torch.testing.assert_close(tf.next_mean(text, history, guidance=3.0), uncond + 3 * (cond - uncond))
     _, means = tf.rollout(text, history[:, :2], 4, guidance=3.0)
     torch.testing.assert_close(means[:, 0], tf.next_mean(text, history[:, :2], guidance=3.0))
+
+
+def test_own_history_passes_compound_into_the_free_rollout() -> None:
+    """Parallel scheduled sampling: with every token after the anchor swapped, pass k makes the
+    first k tokens those of the model's greedy rollout from the anchor (T - 1 passes: the whole
+    rollout); one pass is the one-step prediction from the true history; unswapped tokens stay."""
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=16, state_dims=4)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    z, text = torch.randn(2, 9, 10), torch.randn(2, 16)
+    swap = torch.ones(2, 9, dtype=torch.bool)
+    swap[:, 0] = False
+    rolled, _ = tf.rollout(text, z[:, :1], 8)  # (2, 9, 10)
+    torch.testing.assert_close(own_history(tf, text, z, swap, 1)[:, 1:], tf(text, z)[:, 1:])
+    three = own_history(tf, text, z, swap, 3)
+    torch.testing.assert_close(three[:, :4], rolled[:, :4])
+    assert not torch.allclose(three[:, 5:], rolled[:, 5:])  # four steps on: not yet the rollout
+    torch.testing.assert_close(own_history(tf, text, z, swap, 8), rolled)
+    some = swap & (torch.rand(2, 9) < 0.5)
+    assert torch.equal(own_history(tf, text, z, some, 3)[~some], z[~some])
 
 
 def test_whitened_prompts_weigh_every_direction_alike_and_the_empty_prompt_stays_empty() -> None:
