@@ -26,13 +26,14 @@ from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .animate import find_generator
 from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards, successful_rows
-from .evaluation.text_control import FEATURE, ground_truth_control, pooled_accuracy, text_control
+from .evaluation.text_control import FEATURE, ground_truth_control, pair_accuracy, pooled_accuracy, text_control
 from .training import (
     STAGE_CHECKPOINTS,
     MotionGenerator,
     finished_result,
     load_checkpoint,
     positions_from_poses,
+    split_of,
     unseen_categories,
 )
 
@@ -170,6 +171,14 @@ def held_out_creatures(checkpoints: str | os.PathLike[str], categories: list[str
     return unseen_categories(categories, count)
 
 
+def trained_pairs(checkpoints: str | os.PathLike[str], rows: list, unseen: set[str]) -> set[tuple[str, str]]:
+    """The (character, prompt) pairs of seen creatures with a sequence in the transformer's training
+    split (its config's ``val_fraction``): text control on them asks for a motion training showed."""
+    path = Path(checkpoints) / STAGE_CHECKPOINTS["transformer"]
+    fraction = float(load_checkpoint(path)["config"].get("val_fraction", 0.0)) if path.exists() else 0.0
+    return {(c, prompt) for c, seq_id, prompt, *_ in rows if c not in unseen and split_of(seq_id, fraction) == "train"}
+
+
 def stage1_figures(data_root: str | os.PathLike[str]) -> dict:
     """The last dataset run's success rates and reconstruction errors (``reports/report.json``)."""
     path = Path(data_root) / "reports" / "report.json"
@@ -254,9 +263,13 @@ def evaluation_report(
     truth = ground_truth_control(rows, frames)
     chance = [v["chance"] for v in control.values()]
     seen = set(characters) - unseen
+    trained = trained_pairs(checkpoints, rows, unseen)
+    held_out = {(c, prompt) for c, _, prompt, *_ in rows if c in seen} - trained
     report["text_control"] = {
         "action_accuracy": pooled_accuracy(control, seen),
         "unseen_action_accuracy": pooled_accuracy(control, unseen),
+        "trained_pair_accuracy": pair_accuracy(control, trained),
+        "held_out_pair_accuracy": pair_accuracy(control, held_out),
         "gt_action_accuracy": pooled_accuracy(truth, seen),
         "gt_unseen_action_accuracy": pooled_accuracy(truth, unseen),
         "chance": float(np.mean(chance)) if chance else None,
@@ -283,6 +296,8 @@ def summary(report: dict) -> dict:
             for k in (
                 "action_accuracy",
                 "unseen_action_accuracy",
+                "trained_pair_accuracy",
+                "held_out_pair_accuracy",
                 "gt_action_accuracy",
                 "gt_unseen_action_accuracy",
                 "chance",
@@ -406,6 +421,8 @@ def report_markdown(report: dict) -> str:
             f"sequence of that character ({tc['feature']}): "
             f"action accuracy {_fmt(tc['action_accuracy'])} on seen creatures, "
             f"{_fmt(tc['unseen_action_accuracy'])} on unseen ones (chance {_fmt(tc['chance'])}). "
+            f"Seen creatures' (character, action) pairs that training showed: {_fmt(tc.get('trained_pair_accuracy'))}; "
+            f"pairs held out with their sequences: {_fmt(tc.get('held_out_pair_accuracy'))}. "
             f"The ceiling, the data's own accuracy (each sequence's last frames classified the same way): "
             f"{_fmt(tc.get('gt_action_accuracy'))} seen, {_fmt(tc.get('gt_unseen_action_accuracy'))} unseen.",
             "",

@@ -107,16 +107,30 @@ def text_control(generator, rows: list[Row], frames: int, samples: int, temperat
         actions = sorted({r[2] for r in mine})
         refs = _references(mine, frames)
         parents, first = np.asarray(mine[0][5]), mine[0][4]
-        correct = total = 0
+        per_prompt: dict[str, int] = {}
         for k, prompt in enumerate(actions):
             poses = generator.generate(
                 first, parents, prompt, frames, temperature=temperature, seed=seed + 1000 + k, samples=samples
             )
-            for motion in positions_from_poses(torch.as_tensor(poses), parents).numpy():
-                correct += int(_nearest_action(refs, mine, motion_features(motion, parents)) == prompt)
-                total += 1
-        out[name] = _entry(len(actions), correct, total)
+            motions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
+            per_prompt[prompt] = sum(
+                _nearest_action(refs, mine, motion_features(m, parents)) == prompt for m in motions
+            )
+        correct = int(sum(per_prompt.values()))
+        out[name] = _entry(len(actions), correct, samples * len(actions)) | {"correct_per_prompt": per_prompt}
     return out
+
+
+def pair_accuracy(per_character: dict[str, dict], pairs: set[tuple[str, str]]) -> float | None:
+    """Correct over total pooled over the (character, prompt) ``pairs`` of :func:`text_control`'s
+    result (None when none was classified), e.g. the pairs training saw apart from the held-out ones."""
+    correct = total = 0
+    for name, entry in per_character.items():
+        samples = entry["total"] // max(entry["actions"], 1)
+        for prompt, hits in entry.get("correct_per_prompt", {}).items():
+            if (name, prompt) in pairs:
+                correct, total = correct + hits, total + samples
+    return correct / total if total else None
 
 
 def pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:

@@ -21,6 +21,8 @@ ablation) is served through the same interface.
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import torch
 
 from ...models.kinematics import forward_kinematics, pose_to_local
@@ -257,3 +259,57 @@ class MotionCodec:
     def normalised(self, poses: torch.Tensor) -> torch.Tensor:
         """Raw poses -> the per-channel normalised units every pose error is reported in."""
         return (poses - self.mean) / self.std
+
+
+class WindowTokenCache:
+    """Standardised tokens and joint codes of training windows, each encoded once.
+
+    The codec is frozen and a window's tokens depend only on its own frames (anchored at its
+    first), so a window drawn again (every from-start window, random ones in later epochs) is
+    served from memory instead of re-running the encoder: the encoder was 40% of a transformer
+    training step on the demo's data. The least recently used windows go past ``max_bytes``.
+    """
+
+    def __init__(self, codec: MotionCodec, max_bytes: int = 256 * 2**20):
+        self.codec, self.max_bytes = codec, int(max_bytes)
+        self._entries: OrderedDict[tuple[str, int, int], tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.bytes = self.hits = self.misses = 0
+
+    def tokens(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """A trimmed batch with ``starts`` -> (standardised tokens (B, T, K), codes (B, J, E)).
+
+        Equal to :meth:`MotionCodec.batch_tokens` on each window's valid frames and joints; zero on
+        padding (which no prediction or loss reads: attention is causal and losses are masked).
+        """
+        if len(batch.starts) != len(batch.ids):
+            raise ValueError("the batch does not say where its windows start (collate sets Batch.starts)")
+        lengths, joints = batch.time_mask.sum(1).tolist(), batch.joint_mask.sum(1).tolist()
+        keys = list(zip(batch.ids, batch.starts, lengths))
+        found = {b: self._entries.get(k) for b, k in enumerate(keys)}
+        missing = [b for b, entry in found.items() if entry is None]
+        if missing:
+            z, code, _, _ = self.codec.batch_tokens(batch.select(missing))
+            for row, b in enumerate(missing):
+                found[b] = (z[row, : lengths[b]].clone(), code[row, : joints[b]].clone())
+                self._store(keys[b], found[b])
+        self.hits += len(keys) - len(missing)
+        self.misses += len(missing)
+        z_first, code_first = found[0]
+        tokens = z_first.new_zeros(batch.time_mask.shape + z_first.shape[-1:])  # (B, T, K)
+        codes = code_first.new_zeros(batch.joint_mask.shape + code_first.shape[-1:])  # (B, J, E)
+        for b, key in enumerate(keys):
+            if key in self._entries:
+                self._entries.move_to_end(key)
+            z_b, code_b = found[b]
+            tokens[b, : z_b.shape[0]], codes[b, : code_b.shape[0]] = z_b, code_b
+        return tokens, codes
+
+    def _store(self, key: tuple[str, int, int], entry: tuple[torch.Tensor, torch.Tensor]) -> None:
+        size = sum(t.numel() * t.element_size() for t in entry)
+        if size > self.max_bytes:
+            return
+        self._entries[key] = entry
+        self.bytes += size
+        while self.bytes > self.max_bytes:
+            _, old = self._entries.popitem(last=False)
+            self.bytes -= sum(t.numel() * t.element_size() for t in old)

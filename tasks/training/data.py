@@ -397,6 +397,7 @@ class Batch:
     prompts: list[str]
     ids: list[str]
     records: list[SeqRecord] = field(default_factory=list, repr=False)
+    starts: list[int] = field(default_factory=list)  # each window's first frame in its sequence
 
     def to(self, device: torch.device) -> Batch:
         """The batch with its tensors on ``device``."""
@@ -421,7 +422,24 @@ class Batch:
             self.prompts,
             self.ids,
             self.records,
+            self.starts,
         )
+
+    def select(self, rows: list[int]) -> Batch:
+        """The sub-batch of ``rows`` (in that order), trimmed."""
+        index = torch.as_tensor(rows, dtype=torch.long, device=self.poses.device)
+        return Batch(
+            self.poses[index],
+            self.positions[index],
+            self.joint_mask[index],
+            self.time_mask[index],
+            self.parents[index],
+            self.depth[index],
+            [self.prompts[i] for i in rows],
+            [self.ids[i] for i in rows],
+            [self.records[i] for i in rows] if self.records else [],
+            [self.starts[i] for i in rows] if self.starts else [],
+        ).trimmed()
 
 
 def collate(
@@ -434,7 +452,7 @@ def collate(
     """Pad ``records`` to (B, T, max_joints); with ``crop`` take a window of at most ``crop`` frames
     (random start from ``rng``, else the first frames; a share ``from_start`` of the windows starts
     at the clip's first frame, where generation starts)."""
-    windows = []
+    windows, starts = [], []
     for r in records:
         start = 0
         if crop is not None and r.frames > crop and rng is not None:
@@ -442,6 +460,7 @@ def collate(
             if from_start > 0 and rng.random() < from_start:
                 start = 0
         stop = start + (crop if crop is not None else r.frames)
+        starts.append(start)
         windows.append((r.poses[start:stop], r.positions[start:stop]))
     B, T = len(records), max(w[0].shape[0] for w in windows)
     poses = np.zeros((B, T, max_joints, 6), np.float32)
@@ -465,6 +484,7 @@ def collate(
         [r.prompt for r in records],
         [r.id for r in records],
         list(records),
+        starts,
     )
 
 

@@ -21,7 +21,7 @@ from ...models.motion_transformer import MotionTransformer, MotionTransformerCon
 from ...models.skeleton_ae import frame_changes, masked_pose_mse
 from ...models.text_encoders import make_text_encoder, prompt_whitening, resolve_text_encoder_name
 from .ae import build_ae
-from .codec import MotionCodec, positions_from_poses
+from .codec import MotionCodec, WindowTokenCache, positions_from_poses
 from .data import (
     PoseStats,
     SeqRecord,
@@ -258,6 +258,7 @@ class _TransformerTrainer:
         self.model = MotionTransformer(config.model).to(device)
         self.crop = min(config.crop, config.model.block_size)
         self.sigma: float | None = None
+        self.window_tokens = WindowTokenCache(codec)
 
     def batches(self, start: int):
         c = self.config
@@ -266,7 +267,7 @@ class _TransformerTrainer:
     def losses(self, step: int, batch):
         c, codec, dev = self.config, self.codec, self.device
         batch = batch.trimmed().to(dev)
-        z, code, _, _ = codec.batch_tokens(batch)  # (B, T, K) targets from the frozen encoder
+        z, code = self.window_tokens.tokens(batch)  # (B, T, K) targets from the frozen encoder
         text = self.text_encoder.encode(batch.prompts).to(dev)
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
         if c.text_dropout > 0:

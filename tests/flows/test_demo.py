@@ -153,6 +153,10 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
     control = report["text_control"]
     assert len(control["unseen_creatures"]) == 1 and 0 < control["chance"] < 1
     assert control["action_accuracy"] is None or 0 <= control["action_accuracy"] <= 1
+    # Seen creatures' pairs split into those training showed and those held out with their sequences.
+    for key in ("trained_pair_accuracy", "held_out_pair_accuracy"):
+        assert control[key] is None or 0 <= control[key] <= 1
+    assert control["trained_pair_accuracy"] is not None
     # The classifier's ceiling: the data's own sequences, classified the same way.
     assert set(control["ground_truth_per_character"]) == set(control["per_character"])
     assert control["gt_action_accuracy"] is None or 0 <= control["gt_action_accuracy"] <= 1

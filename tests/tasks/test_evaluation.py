@@ -473,6 +473,20 @@ def test_ground_truth_control_tells_distinct_actions_apart_and_not_identical_one
     assert pooled_accuracy(truth, {"Eel"}) is None
 
 
+def test_pair_accuracy_pools_the_named_character_prompt_pairs_only():
+    from skelgen4d.tasks.evaluation.text_control import pair_accuracy, pooled_accuracy
+
+    control = {  # text_control's shape: 2 samples per prompt
+        "Dog": {"actions": 2, "correct": 3, "total": 4, "correct_per_prompt": {"walk": 2, "run": 1}},
+        "Cat": {"actions": 2, "correct": 0, "total": 4, "correct_per_prompt": {"walk": 0, "idle": 0}},
+    }
+    assert pair_accuracy(control, {("Dog", "walk"), ("Cat", "walk")}) == pytest.approx(2 / 4)
+    assert pair_accuracy(control, {("Dog", "run")}) == pytest.approx(1 / 2)
+    assert pair_accuracy(control, {("Dog", "swim"), ("Eel", "walk")}) is None
+    every = {(c, p) for c, e in control.items() for p in e["correct_per_prompt"]}
+    assert pair_accuracy(control, every) == pooled_accuracy(control, {"Dog", "Cat"}) == pytest.approx(3 / 8)
+
+
 def test_anytop_reference_answers_ground_truth_is_the_ceiling_and_holding_still_covers_less():
     from skelgen4d.tasks.evaluation import ShardCharacter
     from skelgen4d.tasks.evaluation_report import EvaluationConfig, hold_first_pose, reference_figures

@@ -183,6 +183,28 @@ def test_a_share_of_training_windows_starts_at_the_clip_start(shards: Path) -> N
     assert low < 0.3 and 0.4 < half - low < 0.6, (low, half)
 
 
+def test_cached_window_tokens_equal_freshly_encoded_ones(shards: Path) -> None:
+    """The trainer's window cache serves a window drawn again from memory: tokens and joint codes
+    equal the encoder's on every valid frame and joint, windows of one batch mixing hits and misses;
+    a cache too small for one window stores nothing and still answers."""
+    from skelgen4d.tasks.training.codec import WindowTokenCache
+
+    codec, _ = _random_codec(shards, leak=0.9)
+    recs = [r for r in training.ShardStream(training.shard_files(shards), "all").sequences() if r.frames > 12]
+    cache, tiny = WindowTokenCache(codec), WindowTokenCache(codec, max_bytes=16)
+    for seed in (0, 1, 0, 2):  # seed 0 again: every window a hit
+        batch = training.collate(recs, crop=12, rng=np.random.default_rng(seed), from_start=0.5).trimmed()
+        fresh_z, fresh_code, _, _ = codec.batch_tokens(batch)
+        for served in (cache.tokens(batch), tiny.tokens(batch)):
+            z, code = served
+            torch.testing.assert_close(z[batch.time_mask], fresh_z[batch.time_mask], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(code[batch.joint_mask], fresh_code[batch.joint_mask], atol=1e-5, rtol=1e-5)
+    assert cache.hits >= len(recs) and cache.misses < 4 * len(recs)
+    assert tiny.hits == 0 and tiny.bytes == 0
+    with pytest.raises(ValueError, match="where its windows start"):
+        cache.tokens(replace(batch, starts=[]))
+
+
 # ---------------------------------------------------------------------------------------------
 # Masks
 
