@@ -65,11 +65,23 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(c.n_embd, c.n_embd)
         self.n_head, self.dropout = c.n_head, c.dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cache: dict | None = None) -> torch.Tensor:
+        """x (B, T, C) -> (B, T, C). ``cache`` (a dict, filled in place): the keys and values of the
+        slots before ``x``, so only new slots are computed (incremental decoding)."""
         B, T, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=2)
         q, k, v = (t.view(B, T, self.n_head, C // self.n_head).transpose(1, 2) for t in (q, k, v))  # (B, nh, T, hs)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
+        if cache is not None:
+            if "k" in cache:
+                k, v = torch.cat([cache["k"], k], dim=2), torch.cat([cache["v"], v], dim=2)  # (B, nh, L, hs)
+            cache["k"], cache["v"] = k, v
+        L = k.shape[2]
+        dropout = self.dropout if self.training else 0.0
+        if L == T:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=dropout)
+        else:  # new slots see every cached one and the new ones up to themselves
+            mask = torch.ones(T, L, dtype=torch.bool, device=x.device).tril(diagonal=L - T)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
         return self.proj(y.transpose(1, 2).contiguous().view(B, T, C))
 
 
@@ -82,8 +94,8 @@ class Block(nn.Module):
             nn.Linear(c.n_embd, 4 * c.n_embd), nn.GELU(), nn.Linear(4 * c.n_embd, c.n_embd), nn.Dropout(c.dropout)
         )
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        f = self.attn(self.ln_1(z)) + z
+    def forward(self, z: torch.Tensor, cache: dict | None = None) -> torch.Tensor:
+        f = self.attn(self.ln_1(z), cache) + z
         return self.ffn(self.ln_2(f)) + f
 
 
@@ -148,22 +160,48 @@ class MotionTransformer(nn.Module):
         if self.config.block_size < T:
             raise ValueError(f"sequence of {T} frames exceeds block_size {self.config.block_size}")
         c_text = self.psi(self.text_features(text)).unsqueeze(1)  # (B, 1, n_embd)
-        tokens = torch.cat([c_text, self.z_in(z[:, :-1])], dim=1)  # (B, T, n_embd)
-        x = tokens + self.wpe(torch.arange(T, device=z.device))
+        x = self._slot_inputs(c_text, z, 0, T, state_offset)
+        for block in self.blocks:
+            x = block(x)
+        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
+        return self._predict(x, prev)
+
+    def _slot_inputs(
+        self,
+        c_text: torch.Tensor,
+        history: torch.Tensor,
+        start: int,
+        stop: int,
+        state_offset: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The blocks' inputs (B, stop - start, n_embd) of slots ``start .. stop - 1`` of the sequence
+        ``[c_text, history[:, 0], history[:, 1], ...]`` (slot k >= 1 holds ``history[:, k - 1]``).
+
+        c_text (B, 1, n_embd); history (B, >= stop - 1, D); state_offset (B, state_dims) or None.
+        A slot's input depends only on the slots up to it, so computing new slots alone is exact.
+        """
+        first = max(start, 1)  # the first latent slot among the computed ones
+        x = self.z_in(history[:, first - 1 : stop - 1])  # (B, stop - first, n_embd)
+        if start == 0:
+            x = torch.cat([c_text, x], dim=1)
+        x = x + self.wpe(torch.arange(start, stop, device=history.device))
         if self.config.text_every:
-            x = x + torch.cat([torch.zeros_like(c_text), c_text.expand(-1, T - 1, -1)], dim=1)
+            every = c_text.expand(-1, stop - first, -1)
+            x = x + (torch.cat([torch.zeros_like(c_text), every], dim=1) if start == 0 else every)
         if self.state_in is not None:
             S = self.config.state_dims
-            state = torch.cumsum(torch.cat([torch.zeros_like(z[:, :1, :S]), z[:, :-1, :S]], dim=1), dim=1)  # (B, T, S)
+            before = torch.cat([torch.zeros_like(history[:, :1, :S]), history[:, : stop - 1, :S]], dim=1)
+            state = torch.cumsum(before, dim=1)[:, start:stop]  # (B, stop - start, S): slot k sums history[:, :k]
             if state_offset is not None:
                 state = state + state_offset.unsqueeze(1)
             x = x + self.state_in(state)
-        for block in self.blocks:
-            x = block(x)
+        return x
+
+    def _predict(self, x: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+        """The blocks' outputs (B, T, n_embd) and each slot's last token ``prev`` (B, T, D) -> (B, T, D)."""
         delta = self.head(self.ln_f(x))  # (B, T, D)
         if not self.config.residual and self.copy is None:
             return delta
-        prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
         return prev + delta if self.config.residual else self.copy * prev + delta
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
@@ -204,8 +242,24 @@ class MotionTransformer(nn.Module):
         returns (latents (B, t0 + steps, D), means (B, steps, D)); the window slides past block_size.
         """
         z, means = context, []
+        keep = self.config.block_size - 1
+        both = text if guidance == 1.0 else torch.cat([text, torch.zeros_like(text)])  # guidance: + unconditional
+        c_text = self.psi(self.text_features(both)).unsqueeze(1)  # (B or 2B, 1, n_embd)
+        caches: list[dict] = [{} for _ in self.blocks]
+        cached = 0  # slots whose keys and values the caches hold
         for _ in range(steps):
-            mu = self.next_mean(text, z, guidance)
+            if z.shape[1] <= keep:  # the history fits the window: compute only its new slots
+                history = z if guidance == 1.0 else z.repeat(2, 1, 1)
+                x = self._slot_inputs(c_text, history, cached, z.shape[1] + 1)
+                for block, cache in zip(self.blocks, caches):
+                    x = block(x, cache)
+                cached = z.shape[1] + 1
+                mu = self._predict(x[:, -1:], history[:, -1:])[:, 0]
+                if guidance != 1.0:
+                    cond, uncond = mu.chunk(2)
+                    mu = uncond + guidance * (cond - uncond)
+            else:  # the window slides: every slot's position changes, so all are recomputed
+                mu = self.next_mean(text, z, guidance)
             noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
             z = torch.cat([z, (mu + sigma * self.noise_scale * noise).unsqueeze(1)], dim=1)
             means.append(mu)

@@ -683,6 +683,32 @@ def test_the_state_reaches_past_the_sliding_window() -> None:
             assert torch.allclose(mu[0], mu[1], atol=1e-6)
 
 
+def _reference_rollout(tf: MotionTransformer, text, context, steps, sigma, seed, guidance) -> torch.Tensor:
+    """The rollout's simple twin: every step recomputes the whole window through ``next_mean``."""
+    gen, z = torch.Generator().manual_seed(seed), context
+    for _ in range(steps):
+        mu = tf.next_mean(text, z, guidance)
+        noise = torch.randn(mu.shape, generator=gen) if sigma > 0 else 0.0
+        z = torch.cat([z, (mu + sigma * tf.noise_scale * noise).unsqueeze(1)], dim=1)
+    return z
+
+
+def test_the_cached_rollout_equals_recomputing_every_window() -> None:
+    """Incremental decoding (keys and values of earlier slots kept while the history fits the window,
+    full recomputation once it slides) gives the twin's rollout: greedy and sampled, with and without
+    guidance, with the state input and the copy gate, past the window's end."""
+    torch.manual_seed(0)
+    for dims, guidance, sigma in ((6, 1.0, 0.0), (6, 3.0, 0.5), (0, 2.0, 0.0)):
+        tf = MotionTransformer(replace(TINY_TF, latent_dim=10, text_dim=16, state_dims=dims)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        text, context = torch.randn(3, 16), torch.randn(3, 2, 10)
+        steps = TINY_TF.block_size + 5  # into the sliding window
+        fast, means = tf.rollout(text, context, steps, sigma, torch.Generator().manual_seed(7), guidance)
+        twin = _reference_rollout(tf, text, context, steps, sigma, 7, guidance)
+        torch.testing.assert_close(fast, twin, atol=1e-5, rtol=1e-5)
+        assert means.shape == (3, steps, 10)
+
+
 def test_the_prompt_reaches_every_prediction() -> None:
     """With text at every position, two prompts give different predictions at every frame; without it
     (the ablation) the prompt reaches later frames only through attention to the prefix token."""
