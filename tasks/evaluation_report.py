@@ -133,6 +133,18 @@ def hold_first_pose(characters: dict[str, ShardCharacter], config: EvaluationCon
     }
 
 
+def split_means(run: dict, names: set[str]) -> dict:
+    """Mean and std over the characters in ``names`` of one :func:`anytop_metrics` run's per-character
+    values (a split's figures: its characters' values are those of the run over all characters)."""
+    per = [run["per_character"][c] for c in sorted(names) if c in run["per_character"]]
+    out: dict = {}
+    for metric in METRICS:
+        values = [v[metric] for v in per]
+        out[metric] = float(np.mean(values)) if values else None
+        out[f"{metric}_std"] = float(np.std(values)) if values else None
+    return out
+
+
 def reference_figures(
     characters: dict[str, ShardCharacter], config: EvaluationConfig, splits: dict[str, set[str]]
 ) -> dict[str, dict]:
@@ -156,11 +168,9 @@ def reference_figures(
     out: dict[str, dict] = {}
     for split, names in splits.items():
         for answer, run in runs.items():
-            per = [run["per_character"][c] for c in sorted(names) if c in run["per_character"]]
+            means = split_means(run, names)
             for metric in ("coverage", "local_diversity"):
-                out.setdefault(split, {})[f"{answer}_{metric}"] = (
-                    float(np.mean([v[metric] for v in per])) if per else None
-                )
+                out.setdefault(split, {})[f"{answer}_{metric}"] = means[metric]
     return out
 
 
@@ -236,24 +246,21 @@ def evaluation_report(
     if unseen:
         splits.update(seen=set(characters) - unseen, unseen=unseen)
     anytop: dict = {"generator": str(generator_path)}
+    metrics = anytop_metrics(
+        {c: ch.positions for c, ch in characters.items()},
+        generated,
+        {c: ch.parents for c, ch in characters.items()},
+        raw=config.raw,
+        repetitions=config.repetitions,
+        seed=config.seed,
+    )
+    for name, values in metrics["per_character"].items():
+        values["gt_motions"] = len(characters[name].ids)
+        values["generated_motions"] = len(generated[name])
+    anytop.update(metrics)  # every character: the top-level figures
     for split, names in splits.items():
-        if not names:
-            continue
-        metrics = anytop_metrics(
-            {c: characters[c].positions for c in sorted(names)},
-            {c: generated[c] for c in sorted(names)},
-            {c: characters[c].parents for c in sorted(names)},
-            raw=config.raw,
-            repetitions=config.repetitions,
-            seed=config.seed,
-        )
-        for name, values in metrics["per_character"].items():
-            values["gt_motions"] = len(characters[name].ids)
-            values["generated_motions"] = len(generated[name])
-        if split == "all":
-            anytop.update(metrics)  # every character: the top-level figures
-        else:
-            anytop[split] = {m: metrics[m] for m in METRICS} | {f"{m}_std": metrics[f"{m}_std"] for m in METRICS}
+        if split != "all" and names:
+            anytop[split] = split_means(metrics, names)
     for split, figures in reference_figures(characters, config, splits).items():
         (anytop if split == "all" else anytop[split]).update(figures)
     report["anytop"] = anytop
