@@ -174,18 +174,21 @@ def reference_figures(
     return out
 
 
-def held_out_creatures(checkpoints: str | os.PathLike[str], categories: list[str]) -> set[str]:
-    """The categories the training run held out whole (its transformer config's ``unseen_creatures``)."""
+def transformer_training_config(checkpoints: str | os.PathLike[str]) -> dict:
+    """The transformer stage's training config (``{}`` when the stage has no checkpoint)."""
     path = Path(checkpoints) / STAGE_CHECKPOINTS["transformer"]
-    count = int(load_checkpoint(path)["config"].get("unseen_creatures", 0)) if path.exists() else 0
-    return unseen_categories(categories, count)
+    return dict(load_checkpoint(path)["config"]) if path.exists() else {}
 
 
-def trained_pairs(checkpoints: str | os.PathLike[str], rows: list, unseen: set[str]) -> set[tuple[str, str]]:
+def held_out_creatures(tf_config: dict, categories: list[str]) -> set[str]:
+    """The categories the training run held out whole (its transformer config's ``unseen_creatures``)."""
+    return unseen_categories(categories, int(tf_config.get("unseen_creatures", 0)))
+
+
+def trained_pairs(tf_config: dict, rows: list, unseen: set[str]) -> set[tuple[str, str]]:
     """The (character, prompt) pairs of seen creatures with a sequence in the transformer's training
     split (its config's ``val_fraction``): text control on them asks for a motion training showed."""
-    path = Path(checkpoints) / STAGE_CHECKPOINTS["transformer"]
-    fraction = float(load_checkpoint(path)["config"].get("val_fraction", 0.0)) if path.exists() else 0.0
+    fraction = float(tf_config.get("val_fraction", 0.0))
     return {(c, prompt) for c, seq_id, prompt, *_ in rows if c not in unseen and split_of(seq_id, fraction) == "train"}
 
 
@@ -240,7 +243,8 @@ def evaluation_report(
     if not characters:
         raise InputError(data_root, "the shards hold no successful sequence to evaluate against")
     generator = MotionGenerator(generator_path, device=device)
-    unseen = held_out_creatures(checkpoints, list(characters))
+    tf_config = transformer_training_config(checkpoints)
+    unseen = held_out_creatures(tf_config, list(characters))
     generated = generate_for_characters(generator, characters, config)
     splits = {"all": set(characters)}
     if unseen:
@@ -270,7 +274,7 @@ def evaluation_report(
     truth = ground_truth_control(rows, frames)
     chance = [v["chance"] for v in control.values()]
     seen = set(characters) - unseen
-    trained = trained_pairs(checkpoints, rows, unseen)
+    trained = trained_pairs(tf_config, rows, unseen)
     held_out = {(c, prompt) for c, _, prompt, *_ in rows if c in seen} - trained
     report["text_control"] = {
         "action_accuracy": pooled_accuracy(control, seen),

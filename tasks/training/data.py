@@ -428,18 +428,13 @@ class Batch:
     def select(self, rows: list[int]) -> Batch:
         """The sub-batch of ``rows`` (in that order), trimmed."""
         index = torch.as_tensor(rows, dtype=torch.long, device=self.poses.device)
-        return Batch(
-            self.poses[index],
-            self.positions[index],
-            self.joint_mask[index],
-            self.time_mask[index],
-            self.parents[index],
-            self.depth[index],
-            [self.prompts[i] for i in rows],
-            [self.ids[i] for i in rows],
-            [self.records[i] for i in rows] if self.records else [],
-            [self.starts[i] for i in rows] if self.starts else [],
-        ).trimmed()
+        picked = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            picked[f.name] = (
+                value[index] if isinstance(value, torch.Tensor) else [value[i] for i in rows] if value else []
+            )
+        return Batch(**picked).trimmed()
 
 
 def collate(
