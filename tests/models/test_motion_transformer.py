@@ -1,0 +1,143 @@
+"""The motion transformer itself (models/motion_transformer.py): the state past the sliding window,
+the prompt at every position, guidance, incremental rollouts against their recomputing twin,
+parallel scheduled sampling and prompt whitening. Tiny random models, no data."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+
+from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig, own_history
+from skelgen4d.models.text_encoders import HashingTextEncoder, prompt_whitening
+
+TINY = MotionTransformerConfig(block_size=32, n_layer=1, n_head=2, n_embd=32, latent_dim=10, text_dim=16)
+
+
+def test_the_state_reaches_past_the_sliding_window() -> None:
+    """With the state input, two histories that share their last window but not what came before
+    it predict differently (the summed tokens differ); without it (``state_dims`` 0) identically.
+    The state sums only its first ``state_dims`` dimensions."""
+    torch.manual_seed(0)
+    text = torch.randn(1, 16)
+    window = TINY.block_size - 1
+    recent = torch.randn(1, window, 10)
+    early = torch.randn(2, 5, 10)
+    histories = torch.cat([early, recent.expand(2, -1, -1)], dim=1)  # (2, 5 + window, 10)
+    same_state = histories.clone()
+    same_state[1, :5, :6] = histories[0, :5, :6]  # the dims the state leaves out differ only
+    for dims, expect_same in ((6, False), (0, True)):
+        tf = MotionTransformer(replace(TINY, state_dims=dims)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        mu = tf.next_mean(text.expand(2, -1), histories)
+        assert torch.allclose(mu[0], mu[1]) == expect_same, dims
+        if dims:
+            mu = tf.next_mean(text.expand(2, -1), same_state)
+            assert torch.allclose(mu[0], mu[1], atol=1e-6)
+
+
+def _reference_rollout(tf: MotionTransformer, text, context, steps, sigma, seed, guidance) -> torch.Tensor:
+    """The rollout's simple twin: every step recomputes the whole window through ``next_mean``."""
+    gen, z = torch.Generator().manual_seed(seed), context
+    for _ in range(steps):
+        mu = tf.next_mean(text, z, guidance)
+        noise = torch.randn(mu.shape, generator=gen) if sigma > 0 else 0.0
+        z = torch.cat([z, (mu + sigma * tf.noise_scale * noise).unsqueeze(1)], dim=1)
+    return z
+
+
+def test_the_cached_rollout_equals_recomputing_every_window() -> None:
+    """Incremental decoding (keys and values of earlier slots kept while the history fits the window,
+    full recomputation once it slides) gives the twin's rollout: greedy and sampled, with and without
+    guidance, with the state input and the copy gate, past the window's end."""
+    torch.manual_seed(0)
+    for dims, guidance, sigma in ((6, 1.0, 0.0), (6, 3.0, 0.5), (0, 2.0, 0.0)):
+        tf = MotionTransformer(replace(TINY, state_dims=dims)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        text, context = torch.randn(3, 16), torch.randn(3, 2, 10)
+        steps = TINY.block_size + 5  # into the sliding window
+        fast, means = tf.rollout(text, context, steps, sigma, torch.Generator().manual_seed(7), guidance)
+        twin = _reference_rollout(tf, text, context, steps, sigma, 7, guidance)
+        torch.testing.assert_close(fast, twin, atol=1e-5, rtol=1e-5)
+        assert means.shape == (3, steps, 10)
+
+
+def test_the_prompt_reaches_every_prediction() -> None:
+    """With text at every position, two prompts give different predictions at every frame; without it
+    (the ablation) the prompt reaches later frames only through attention to the prefix token."""
+    torch.manual_seed(0)
+    z = torch.randn(1, 12, 10)
+    text = torch.randn(2, 16)
+    for every in (True, False):
+        tf = MotionTransformer(replace(TINY, text_every=every)).eval()
+        torch.nn.init.normal_(tf.head.weight, std=0.1)
+        out = tf(text, z.expand(2, -1, -1))
+        gap = (out[0] - out[1]).norm(dim=-1)  # (T,)
+        assert torch.all(gap > 0)
+        if every:
+            with_every = gap[1:].mean()
+        else:
+            assert with_every > 2 * gap[1:].mean()  # the prefix alone is a much weaker signal later on
+
+
+def test_classifier_free_guidance_extrapolates_from_the_unconditional_prediction() -> None:
+    torch.manual_seed(0)
+    tf = MotionTransformer(TINY).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.1)
+    history, text = torch.randn(2, 7, 10), torch.randn(2, 16)
+    cond, uncond = tf.next_mean(text, history), tf.next_mean(torch.zeros_like(text), history)
+    assert not torch.allclose(cond, uncond)
+    torch.testing.assert_close(tf.next_mean(text, history, guidance=0.0), uncond)
+    torch.testing.assert_close(tf.next_mean(text, history, guidance=3.0), uncond + 3 * (cond - uncond))
+    _, means = tf.rollout(text, history[:, :2], 4, guidance=3.0)
+    torch.testing.assert_close(means[:, 0], tf.next_mean(text, history[:, :2], guidance=3.0))
+
+
+def test_own_history_passes_compound_into_the_free_rollout() -> None:
+    """Parallel scheduled sampling: with every token after the anchor swapped, pass k makes the
+    first k tokens those of the model's greedy rollout from the anchor (T - 1 passes: the whole
+    rollout); one pass is the one-step prediction from the true history; unswapped tokens stay."""
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(TINY, state_dims=4)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    z, text = torch.randn(2, 9, 10), torch.randn(2, 16)
+    swap = torch.ones(2, 9, dtype=torch.bool)
+    swap[:, 0] = False
+    rolled, _ = tf.rollout(text, z[:, :1], 8)  # (2, 9, 10)
+    torch.testing.assert_close(own_history(tf, text, z, swap, 1)[:, 1:], tf(text, z)[:, 1:])
+    three = own_history(tf, text, z, swap, 3)
+    torch.testing.assert_close(three[:, :4], rolled[:, :4])
+    assert not torch.allclose(three[:, 5:], rolled[:, 5:])  # four steps on: not yet the rollout
+    torch.testing.assert_close(own_history(tf, text, z, swap, 8), rolled)
+    some = swap & (torch.rand(2, 9) < 0.5)
+    assert torch.equal(own_history(tf, text, z, some, 3)[~some], z[~some])
+
+
+def test_whitened_prompts_weigh_every_direction_alike_and_the_empty_prompt_stays_empty() -> None:
+    """Whitening against a twin from the SVD ``X = U S V^T`` of the centred training embeddings:
+    ``X @ whiten = U diag(S / sqrt(S^2 / N + ridge * max(S^2) / N)) V^T``. A direction the prompts do
+    not span (an unseen creature's name) is dropped; the empty prompt stays zero."""
+    prompts = [f"a {c}, action {a}." for c in ("dog", "horse", "cat") for a in ("walk", "idle", "idle to walk")]
+    emb = HashingTextEncoder(dim=64).encode(prompts)  # (9, 64)
+    mean, whiten = prompt_whitening(emb, ridge=1e-2)
+    n = len(prompts)
+    centred = emb.double() - emb.double().mean(0)
+    u, s, vt = torch.linalg.svd(centred, full_matrices=False)
+    keep = s > 1e-6 * s.max()
+    lam = s[keep] ** 2 / n
+    twin = (u[:, keep] * (s[keep] / (lam + 1e-2 * lam.max()).sqrt())) @ vt[keep]
+    w = centred @ whiten.double()  # (9, 64)
+    torch.testing.assert_close(w, twin, atol=1e-4, rtol=1e-4)
+    # dog walk vs horse walk: whitened, the shared action counts as much as the differing creature
+    cos = torch.nn.functional.cosine_similarity
+    assert cos(w[0], w[3], dim=0) > cos(centred[0], centred[3], dim=0) + 0.1
+    r = torch.randn(64, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    outside = r - vt[keep].T @ (vt[keep] @ r)  # orthogonal to every training prompt
+    assert float((outside @ whiten.double()).norm()) < 1e-4 * float(outside.norm())
+    tf = MotionTransformer(replace(TINY, text_dim=64)).eval()
+    tf.text_mean.copy_(mean)
+    tf.text_whiten.copy_(whiten)
+    assert torch.equal(tf.text_features(torch.zeros(2, 64)), torch.zeros(2, 64))
+    torch.testing.assert_close(tf.text_features(emb), (emb - mean) @ whiten)
+    single_mean, single = prompt_whitening(emb[:1])  # one prompt spans nothing: the raw embedding
+    assert torch.equal(single, torch.eye(64)) and torch.equal(single_mean, torch.zeros(64))
