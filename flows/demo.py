@@ -25,7 +25,7 @@ from .dataset import DatasetRunParams, run_dataset
 from .evaluate import EvaluateParams, evaluate_flow
 from .train import TrainParams, train_flow
 
-DEMO_STEPS = {"ae": 400, "transformer": 600, "grpo": 20}
+DEMO_STEPS = {"ae": 400, "transformer": 1200, "grpo": 20}
 
 
 class DemoParams(BaseModel):

@@ -284,7 +284,6 @@ def latent_losses(
     return z_hat, feat
 
 
-@torch.no_grad()
 def own_history(
     model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, swap: torch.Tensor, passes: int = 1
 ) -> torch.Tensor:
@@ -295,6 +294,8 @@ def own_history(
     used (position 0, the anchor, should stay False). Pass k predicts from pass k-1's mixed history,
     so a swapped token carries up to k steps of compounding error; with every later token swapped
     and ``passes >= T - 1`` the history is the model's greedy rollout from the anchor.
+    Gradients flow through the model's own tokens (a loss on predictions from this history also
+    trains the predictions it is made of) unless the caller runs it under ``torch.no_grad()``.
     returns (B, T, D)
     """
     mixed = z

@@ -2,8 +2,10 @@
 
 Loss ``l1 * L_feat + l2 * L_recon``: MSE to the frozen encoder's standardised tokens, plus the
 masked pose error of decoded predictions. Trained for its own rollouts: the history it reads is
-noised, and a share of it is replaced by the model's own (detached) predictions of those frames
-(scheduled sampling in one extra pass), so that errors made in a rollout are states it has seen.
+noised, and a share of it is replaced by the model's own predictions of those frames (scheduled
+sampling in one extra pass), so that errors made in a rollout are states it has seen. The loss
+backpropagates through those predictions too (``own_rollout_backprop``): each one is trained to be
+a history the next step can build on, not only to be close to its own target.
 """
 
 from __future__ import annotations
@@ -49,10 +51,11 @@ class TransformerTrainConfig:
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
-    own_rollout: float = 0.9  # share of history tokens replaced by the model's own predictions
+    own_rollout: float = 0.5  # share of history tokens replaced by the model's own predictions
     # Passes of that replacement (models.motion_transformer.own_history): pass k predicts from
     # pass k-1's mixed history, so its tokens carry up to k steps of the model's own compounding error.
     own_rollout_passes: int = 1
+    own_rollout_backprop: bool = True  # gradients flow through the model's own history tokens (False: detached)
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
@@ -277,7 +280,8 @@ class _TransformerTrainer:
         if c.own_rollout > 0:
             swap = (torch.rand(z.shape[:2], generator=gen) < c.own_rollout).to(dev)
             swap[:, 0] = False  # the anchor frame is always given
-            z_in = own_history(self.model, text, z, swap, c.own_rollout_passes)
+            with torch.enable_grad() if c.own_rollout_backprop else torch.no_grad():
+                z_in = own_history(self.model, text, z, swap, c.own_rollout_passes)
         if c.input_noise > 0:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
         with autocast(dev):

@@ -141,3 +141,26 @@ def test_whitened_prompts_weigh_every_direction_alike_and_the_empty_prompt_stays
     torch.testing.assert_close(tf.text_features(emb), (emb - mean) @ whiten)
     single_mean, single = prompt_whitening(emb[:1])  # one prompt spans nothing: the raw embedding
     assert torch.equal(single, torch.eye(64)) and torch.equal(single_mean, torch.zeros(64))
+
+
+def test_own_history_backpropagates_unless_detached() -> None:
+    """A loss on predictions from the model's own history also trains the tokens that history holds:
+    its gradient differs from the detached history's (``torch.no_grad``), same values otherwise."""
+    torch.manual_seed(0)
+    tf = MotionTransformer(TINY)
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    z, text = torch.randn(2, 6, 10), torch.randn(2, 16)
+    swap = torch.ones(2, 6, dtype=torch.bool)
+    swap[:, 0] = False
+
+    def head_gradient(history: torch.Tensor) -> torch.Tensor:
+        tf.zero_grad()
+        (tf(text, history) - z).pow(2).mean().backward()
+        return tf.head.weight.grad.clone()
+
+    with torch.no_grad():
+        detached = own_history(tf, text, z, swap, 2)
+    through = own_history(tf, text, z, swap, 2)
+    assert through.requires_grad and not detached.requires_grad
+    torch.testing.assert_close(through.detach(), detached)
+    assert not torch.allclose(head_gradient(through), head_gradient(detached))
