@@ -222,8 +222,7 @@ class MotionTransformer(nn.Module):
             padded.repeat(2, 1, 1),
             None if offset is None else offset.repeat(2, 1),
         )[:, -1]
-        cond, uncond = both.chunk(2)
-        return uncond + guidance * (cond - uncond)
+        return _guided(both, guidance)
 
     @torch.no_grad()
     def rollout(
@@ -256,14 +255,20 @@ class MotionTransformer(nn.Module):
                 cached = z.shape[1] + 1
                 mu = self._predict(x[:, -1:], history[:, -1:])[:, 0]
                 if guidance != 1.0:
-                    cond, uncond = mu.chunk(2)
-                    mu = uncond + guidance * (cond - uncond)
+                    mu = _guided(mu, guidance)
             else:  # the window slides: every slot's position changes, so all are recomputed
                 mu = self.next_mean(text, z, guidance)
             noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
             z = torch.cat([z, (mu + sigma * self.noise_scale * noise).unsqueeze(1)], dim=1)
             means.append(mu)
         return z, torch.stack(means, dim=1) if means else context[:, :0]
+
+
+def _guided(both: torch.Tensor, guidance: float) -> torch.Tensor:
+    """Classifier-free guidance: ``both`` (2B, D) stacks the prompted means over the unprompted ones
+    -> (B, D) ``mu_0 + w (mu_text - mu_0)``."""
+    cond, uncond = both.chunk(2)
+    return uncond + guidance * (cond - uncond)
 
 
 def latent_losses(

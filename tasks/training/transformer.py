@@ -10,6 +10,7 @@ a history the next step can build on, not only to be close to its own target.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 from dataclasses import dataclass, field
@@ -280,7 +281,7 @@ class _TransformerTrainer:
         if c.own_rollout > 0:
             swap = (torch.rand(z.shape[:2], generator=gen) < c.own_rollout).to(dev)
             swap[:, 0] = False  # the anchor frame is always given
-            with torch.enable_grad() if c.own_rollout_backprop else torch.no_grad():
+            with contextlib.nullcontext() if c.own_rollout_backprop else torch.no_grad():
                 z_in = own_history(self.model, text, z, swap, c.own_rollout_passes)
         if c.input_noise > 0:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
