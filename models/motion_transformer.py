@@ -31,6 +31,7 @@ generation beyond ``block_size`` simply slides the window (text token + the last
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -224,7 +225,6 @@ class MotionTransformer(nn.Module):
         )[:, -1]
         return _guided(both, guidance)
 
-    @torch.no_grad()
     def rollout(
         self,
         text: torch.Tensor,
@@ -233,13 +233,20 @@ class MotionTransformer(nn.Module):
         sigma: float = 0.0,
         generator: torch.Generator | None = None,
         guidance: float = 1.0,
+        grad: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``steps`` latents after ``context`` (B, t0, D): ``z ~ N(mu, diag(sigma * noise_scale)^2)``,
         sigma 0 = greedy.
 
         ``guidance``: see :meth:`next_mean` (1, the default, is the plain policy GRPO trains).
+        ``grad``: leave autograd as it is (training backpropagates through free rollouts); else no_grad.
         returns (latents (B, t0 + steps, D), means (B, steps, D)); the window slides past block_size.
         """
+        with contextlib.nullcontext() if grad else torch.no_grad():
+            return self._rollout(text, context, steps, sigma, generator, guidance)
+
+    def _rollout(self, text, context, steps, sigma, generator, guidance) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`rollout`'s steps (same arguments), under the autograd mode the caller chose."""
         z, means = context, []
         keep = self.config.block_size - 1
         both = text if guidance == 1.0 else torch.cat([text, torch.zeros_like(text)])  # guidance: + unconditional
@@ -287,6 +294,47 @@ def latent_losses(
     w = time_mask.float().unsqueeze(-1)  # (B, T, 1)
     feat = ((z_hat.float() - z.float()).pow(2) * w).sum() / (w.sum().clamp(min=1) * z.shape[-1])
     return z_hat, feat
+
+
+def amplitude_loss(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Phase-free motion-amplitude loss: squared difference of each dimension's std over time.
+
+    pred, truth : (B, T, D) latents of a free rollout and of the data; mask : (B, T) valid frames.
+    A rollout that keeps moving but drifts out of phase pays nothing here, one that settles into
+    the mean token (the fixed point MSE pulls uncertain predictions to) pays the motion it lost.
+    returns a scalar: mean over sequences with two or more valid frames and over D.
+    """
+    w = mask.float().unsqueeze(-1)  # (B, T, 1)
+    n = w.sum(1)  # (B, 1)
+
+    def std(x: torch.Tensor) -> torch.Tensor:  # (B, D)
+        mean = (x * w).sum(1) / n.clamp(min=1)
+        return (((x - mean.unsqueeze(1)) ** 2 * w).sum(1) / n.clamp(min=1) + 1e-6).sqrt()
+
+    keep = (n[:, 0] >= 2).float()  # (B,)
+    per_seq = (std(pred.float()) - std(truth.float())).pow(2).mean(-1)  # (B,)
+    return (per_seq * keep).sum() / keep.sum().clamp(min=1)
+
+
+def free_rollout_losses(
+    model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, time_mask: torch.Tensor, start: int, frames: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Roll the model out freely (greedy, with gradients) from the first ``start`` true latents for
+    ``frames`` steps and score what it generates against the data's next ``frames`` latents.
+
+    text : (B, C); z : (B, T, D) true latents, T >= start + frames; time_mask : (B, T) valid frames.
+    returns (:func:`amplitude_loss`, MSE over valid frames and D): the motion the rollout loses, and
+    how far it leaves the data's path (``start`` 1: from the anchor and the prompt alone, as generation).
+    """
+    free, _ = model.rollout(text, z[:, :start], frames, grad=True)  # (B, start + frames, D)
+    pred, truth, mask = (
+        free[:, start:].float(),
+        z[:, start : start + frames].float(),
+        time_mask[:, start : start + frames],
+    )
+    w = mask.float().unsqueeze(-1)  # (B, frames, 1)
+    track = ((pred - truth).pow(2) * w).sum() / (w.sum().clamp(min=1) * z.shape[-1])
+    return amplitude_loss(pred, truth, mask), track
 
 
 def own_history(

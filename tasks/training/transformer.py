@@ -5,7 +5,9 @@ masked pose error of decoded predictions. Trained for its own rollouts: the hist
 noised, and a share of it is replaced by the model's own predictions of those frames (scheduled
 sampling in one extra pass), so that errors made in a rollout are states it has seen. The loss
 backpropagates through those predictions too (``own_rollout_backprop``): each one is trained to be
-a history the next step can build on, not only to be close to its own target.
+a history the next step can build on, not only to be close to its own target. Optionally a step
+also rolls the model out freely and scores the motion amplitude it keeps and the path it follows
+(``free_rollout_frames``; README: "Free rollouts in training").
 """
 
 from __future__ import annotations
@@ -20,7 +22,13 @@ import torch
 
 from ...data_schemas.hashing import plain
 from ...models.device import resolve_device
-from ...models.motion_transformer import MotionTransformer, MotionTransformerConfig, latent_losses, own_history
+from ...models.motion_transformer import (
+    MotionTransformer,
+    MotionTransformerConfig,
+    free_rollout_losses,
+    latent_losses,
+    own_history,
+)
 from ...models.skeleton_ae import frame_changes, masked_pose_mse
 from ...models.text_encoders import make_text_encoder, prompt_whitening, resolve_text_encoder_name
 from .ae import build_ae
@@ -46,7 +54,10 @@ class TransformerTrainConfig:
     text_encoder: str = "auto"
     steps: int = 1000
     batch_size: int = 16
-    crop: int = 48  # training window (frames); generation slides beyond block_size
+    # Training window (frames), also the model's block_size: every position generation reads is trained
+    # (with a larger block_size, positions past the window kept their random init, and every frame
+    # generated past it was predicted from them). Generation slides the window beyond it.
+    crop: int = 48
     from_start: float = 0.5  # share of training windows that start at the clip's first frame, as generation does
     recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
@@ -57,6 +68,13 @@ class TransformerTrainConfig:
     # pass k-1's mixed history, so its tokens carry up to k steps of the model's own compounding error.
     own_rollout_passes: int = 1
     own_rollout_backprop: bool = True  # gradients flow through the model's own history tokens (False: detached)
+    # Each step also rolls the model out freely for this many frames from a random point of the
+    # window and penalises the motion amplitude it loses (models.motion_transformer.amplitude_loss).
+    free_rollout_frames: int = 0
+    lambda_amplitude: float = 1.0
+    lambda_free_track: float = 0.0  # MSE of that free rollout to the data's latents (phase tracking)
+    free_rollout_from_anchor: bool = False  # from the window's first frame alone, as generation starts
+    free_rollout_every: int = 1  # on every n-th step only (the rollout is sequential: about 0.25 s a step)
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
@@ -260,13 +278,12 @@ class _TransformerTrainer:
         self.config, self.codec, self.splits, self.text_encoder = config, codec, splits, text_encoder
         self.ae_state, self.device = ae_state, device
         self.model = MotionTransformer(config.model).to(device)
-        self.crop = min(config.crop, config.model.block_size)
         self.sigma: float | None = None
         self.window_tokens = WindowTokenCache(codec)
 
     def batches(self, start: int):
         c = self.config
-        return batch_stream(self.splits.train, c.batch_size, c.seed, start, crop=self.crop, from_start=c.from_start)
+        return batch_stream(self.splits.train, c.batch_size, c.seed, start, crop=c.crop, from_start=c.from_start)
 
     def losses(self, step: int, batch):
         c, codec, dev = self.config, self.codec, self.device
@@ -305,7 +322,14 @@ class _TransformerTrainer:
             truth = batch.poses[b_idx, t_idx]
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])
             loss = c.lambda_feat * l_feat + c.lambda_recon * l_recon
-        yield loss, {"feat": float(l_feat.detach()), "recon": float(l_recon.detach())}
+            logs = {"feat": float(l_feat.detach()), "recon": float(l_recon.detach())}
+            K = min(c.free_rollout_frames, z.shape[1] - 1)
+            if K > 0 and step % c.free_rollout_every == 0:
+                t0 = 1 if c.free_rollout_from_anchor else int(torch.randint(1, z.shape[1] - K + 1, (1,), generator=gen))
+                l_amp, l_track = free_rollout_losses(self.model, text, z, batch.time_mask, t0, K)
+                loss = loss + c.lambda_amplitude * l_amp + c.lambda_free_track * l_track
+                logs |= {"amplitude": float(l_amp.detach()), "free_track": float(l_track.detach())}
+        yield loss, logs
 
     def validate(self) -> dict:
         out = {}
@@ -370,6 +394,7 @@ def train_transformer(
     dev = resolve_device(device)
     codec = MotionCodec(ae, stats, dev)
     config.model.latent_dim, config.model.text_dim = codec.token_dim, text_encoder.dim
+    config.model.block_size = config.crop
     if config.state_input:  # the state sums the frame-change latents, not the root's steps (where it stands)
         config.model.state_dims = codec.ae.config.total_dim
     run = StageRun(

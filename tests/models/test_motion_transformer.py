@@ -1,6 +1,6 @@
 """The motion transformer itself (models/motion_transformer.py): the state past the sliding window,
 the prompt at every position, guidance, incremental rollouts against their recomputing twin,
-parallel scheduled sampling and prompt whitening. Tiny random models, no data."""
+parallel scheduled sampling, prompt whitening and the free rollout's amplitude loss. Tiny random models, no data."""
 
 from __future__ import annotations
 
@@ -8,7 +8,13 @@ from dataclasses import replace
 
 import torch
 
-from skelgen4d.models.motion_transformer import MotionTransformer, MotionTransformerConfig, own_history
+from skelgen4d.models.motion_transformer import (
+    MotionTransformer,
+    MotionTransformerConfig,
+    amplitude_loss,
+    free_rollout_losses,
+    own_history,
+)
 from skelgen4d.models.text_encoders import HashingTextEncoder, prompt_whitening
 
 TINY = MotionTransformerConfig(block_size=32, n_layer=1, n_head=2, n_embd=32, latent_dim=10, text_dim=16)
@@ -164,3 +170,54 @@ def test_own_history_backpropagates_unless_detached() -> None:
     assert through.requires_grad and not detached.requires_grad
     torch.testing.assert_close(through.detach(), detached)
     assert not torch.allclose(head_gradient(through), head_gradient(detached))
+
+
+def test_amplitude_loss_ignores_phase_and_charges_lost_motion() -> None:
+    """A sinusoid shifted in phase costs nothing, a damped copy costs its lost amplitude, and
+    masked frames are left out (a sequence that ends early is measured on its own frames)."""
+    t = torch.arange(40, dtype=torch.float32)
+    truth = torch.stack([torch.sin(t / 3), 2 * torch.cos(t / 5)], -1)[None]  # (1, 40, 2)
+    shifted = torch.stack([torch.sin(t / 3 + 1.3), 2 * torch.cos(t / 5 - 2.0)], -1)[None]
+    mask = torch.ones(1, 40, dtype=torch.bool)
+    assert float(amplitude_loss(shifted, truth, mask)) < 0.02
+    damped = truth * torch.exp(-t / 10)[None, :, None]
+    assert float(amplitude_loss(damped, truth, mask)) > 0.2
+    early = mask.clone()
+    early[:, 20:] = False
+    garbage = truth.clone()
+    garbage[:, 20:] = 100.0
+    torch.testing.assert_close(amplitude_loss(garbage, truth, early), amplitude_loss(truth, truth, early))
+
+
+def test_the_rollout_with_gradients_is_the_generation_rollout() -> None:
+    """Same latents as the generation rollout (which runs under no_grad), and a loss on them reaches
+    the weights: what free-rollout training backpropagates through is what generation computes."""
+    torch.manual_seed(0)
+    tf = MotionTransformer(TINY)
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    text, context = torch.randn(2, 16), torch.randn(2, 3, 10)
+    plain, _ = tf.rollout(text, context, 5)
+    free, _ = tf.rollout(text, context, 5, grad=True)
+    assert not plain.requires_grad and free.requires_grad
+    torch.testing.assert_close(free.detach(), plain)
+    free[:, 3:].pow(2).mean().backward()
+    assert tf.head.weight.grad is not None and float(tf.head.weight.grad.abs().sum()) > 0
+
+
+def test_free_rollout_losses_score_the_generation_rollout_against_the_data() -> None:
+    """The two free-rollout losses are the amplitude loss and the masked MSE of exactly what the
+    generation rollout produces from the given frames, and both train the model."""
+    torch.manual_seed(0)
+    tf = MotionTransformer(TINY)
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    text, z = torch.randn(2, 16), torch.randn(2, 9, 10)
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 6:] = False  # the second sequence ends after 6 frames
+    amp, track = free_rollout_losses(tf, text, z, mask, 2, 6)
+    rolled, _ = tf.rollout(text, z[:, :2], 6)
+    w = mask[:, 2:8].float().unsqueeze(-1)
+    expected = ((rolled[:, 2:] - z[:, 2:8]).pow(2) * w).sum() / (w.sum() * 10)
+    torch.testing.assert_close(track.detach(), expected)
+    torch.testing.assert_close(amp.detach(), amplitude_loss(rolled[:, 2:], z[:, 2:8], mask[:, 2:8]))
+    (amp + track).backward()
+    assert float(tf.head.weight.grad.abs().sum()) > 0

@@ -397,6 +397,19 @@ def test_losses_go_down_on_a_tiny_overfit_set(tmp_path: Path) -> None:
     assert Path(tf["files"]["png"]).stat().st_size > 1000 and Path(tf["files"]["csv"]).read_text().startswith("step")
 
 
+def test_free_rollout_training_logs_its_losses(small_shards: Path, tmp_path: Path) -> None:
+    """With ``free_rollout_frames`` the trainer also rolls out from each window's anchor on every
+    ``free_rollout_every``-th step, and logs both free-rollout losses on those steps only."""
+    files = training.shard_files(small_shards)
+    ae = training.train_ae(files, tmp_path, tiny_ae_config(4), device="cpu", log=quiet)
+    config = tiny_tf_config(4, free_rollout_frames=5, free_rollout_from_anchor=True, free_rollout_every=2)
+    tf = training.train_transformer(files, ae["checkpoint"], tmp_path, config, device="cpu", log=quiet)
+    history = [r for r in json.loads(Path(tf["files"]["json"]).read_text())["history"] if "loss" in r]
+    logged = {r["step"]: r for r in history}
+    assert all(("free_track" in logged[s]) == (s % 2 == 0) for s in logged) and len(logged) >= 4
+    assert all(np.isfinite(r["amplitude"]) and r["free_track"] > 0 for r in history if "free_track" in r)
+
+
 def test_an_empty_validation_split_is_a_clear_error(small_shards: Path, tmp_path: Path) -> None:
     from skelgen4d.data_schemas.errors import InputError
 
@@ -436,6 +449,8 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path
 
     # The same for the transformer and GRPO (whose sampling noise must replay too), on the same AE.
     tf_a = training.train_transformer(files, a["checkpoint"], whole, tiny_tf_config(6), device="cpu", log=quiet)
+    # The model's positions are the training window's: none is left at its random init for generation.
+    assert training.load_checkpoint(tf_a["checkpoint"])["config"]["model"]["block_size"] == tiny_tf_config().crop
     training.train_transformer(
         files, a["checkpoint"], crashed, tiny_tf_config(6), device="cpu", stop_after=4, log=quiet
     )
