@@ -278,6 +278,12 @@ def _guided(both: torch.Tensor, guidance: float) -> torch.Tensor:
     return uncond + guidance * (cond - uncond)
 
 
+def masked_latent_mse(pred: torch.Tensor, truth: torch.Tensor, time_mask: torch.Tensor) -> torch.Tensor:
+    """pred, truth (B, T, D); time_mask (B, T) valid frames -> scalar MSE over valid frames, mean over D."""
+    w = time_mask.float().unsqueeze(-1)  # (B, T, 1)
+    return ((pred.float() - truth.float()).pow(2) * w).sum() / (w.sum().clamp(min=1) * truth.shape[-1])
+
+
 def latent_losses(
     model: MotionTransformer,
     text: torch.Tensor,
@@ -291,9 +297,7 @@ def latent_losses(
     clean next latent from a perturbed past teaches the rollout to pull back instead of drifting.
     """
     z_hat = model(text, z if z_in is None else z_in)
-    w = time_mask.float().unsqueeze(-1)  # (B, T, 1)
-    feat = ((z_hat.float() - z.float()).pow(2) * w).sum() / (w.sum().clamp(min=1) * z.shape[-1])
-    return z_hat, feat
+    return z_hat, masked_latent_mse(z_hat, z, time_mask)
 
 
 def amplitude_loss(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -327,14 +331,8 @@ def free_rollout_losses(
     how far it leaves the data's path (``start`` 1: from the anchor and the prompt alone, as generation).
     """
     free, _ = model.rollout(text, z[:, :start], frames, grad=True)  # (B, start + frames, D)
-    pred, truth, mask = (
-        free[:, start:].float(),
-        z[:, start : start + frames].float(),
-        time_mask[:, start : start + frames],
-    )
-    w = mask.float().unsqueeze(-1)  # (B, frames, 1)
-    track = ((pred - truth).pow(2) * w).sum() / (w.sum().clamp(min=1) * z.shape[-1])
-    return amplitude_loss(pred, truth, mask), track
+    pred, truth, mask = free[:, start:], z[:, start : start + frames], time_mask[:, start : start + frames]
+    return amplitude_loss(pred, truth, mask), masked_latent_mse(pred, truth, mask)
 
 
 def own_history(

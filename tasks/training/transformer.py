@@ -48,7 +48,8 @@ from .loop import STAGE_CHECKPOINTS, Log, StageRun, autocast, finished_state, lo
 
 @dataclass
 class TransformerTrainConfig:
-    """Transformer training: model (token/text sizes filled in), text encoder, losses, schedule, split."""
+    """Transformer training: model (token/text sizes and block_size = crop filled in), text encoder, losses,
+    schedule, split."""
 
     model: MotionTransformerConfig = field(default_factory=MotionTransformerConfig)
     text_encoder: str = "auto"
@@ -68,13 +69,15 @@ class TransformerTrainConfig:
     # pass k-1's mixed history, so its tokens carry up to k steps of the model's own compounding error.
     own_rollout_passes: int = 1
     own_rollout_backprop: bool = True  # gradients flow through the model's own history tokens (False: detached)
-    # Each step also rolls the model out freely for this many frames from a random point of the
-    # window and penalises the motion amplitude it loses (models.motion_transformer.amplitude_loss).
+    # A step also rolls the model out freely (greedy, with gradients) for this many frames and scores
+    # it (models.motion_transformer.free_rollout_losses): the motion amplitude it loses, its MSE.
     free_rollout_frames: int = 0
     lambda_amplitude: float = 1.0
     lambda_free_track: float = 0.0  # MSE of that free rollout to the data's latents (phase tracking)
-    free_rollout_from_anchor: bool = False  # from the window's first frame alone, as generation starts
-    free_rollout_every: int = 1  # on every n-th step only (the rollout is sequential: about 0.25 s a step)
+    free_rollout_from_anchor: bool = (
+        False  # from the window's first frame alone, as generation starts (else a random frame)
+    )
+    free_rollout_every: int = 1  # on every n-th step only (the rollout is sequential: about 0.4 s on 2 cores)
     text_dropout: float = 0.1  # share of sequences trained with a zero text embedding (classifier-free guidance)
     text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
