@@ -25,6 +25,9 @@ dimension's own one-step residual) keeps the noise off dimensions the model pred
 std for all, the root's step dimensions (residual 0.06 and 0.17 on the demo's data against a shared
 0.46) were sampled with 3 to 8 times their own error, and the creature drifted at random.
 
+Optional training-only heads (``future_offsets``) also predict ``z_{t+k}`` from slot t's output
+(multi-step targets, :func:`latent_losses`); generation reads only the one-step head.
+
 Positions are learned and relative to the window's first frame; training uses random windows, so
 generation beyond ``block_size`` simply slides the window (text token + the last frames).
 """
@@ -56,6 +59,10 @@ class MotionTransformerConfig:
     state_dims: int = 0
     text_every: bool = True  # add c_text to every position's input too, not only as the prefix token
     guidance: float = 3.0  # classifier-free guidance weight of generation (1: none; needs text dropout in training)
+    # Training-only heads: slot t also predicts z_{t+k-1} for each k here (multi-step targets make the
+    # hidden state carry where the motion is going, not only its next frame); generation never reads
+    # them. Off by default: measured (2, 4, 8, 16) helps the 60-creature zoo, hurts the demo (README).
+    future_offsets: tuple[int, ...] = ()
 
 
 class CausalSelfAttention(nn.Module):
@@ -110,6 +117,7 @@ class MotionTransformer(nn.Module):
         self.blocks = nn.ModuleList([Block(c) for _ in range(c.n_layer)])
         self.ln_f = nn.LayerNorm(c.n_embd)
         self.head = nn.Linear(c.n_embd, c.latent_dim)
+        self.future_heads = nn.ModuleList([nn.Linear(c.n_embd, c.latent_dim) for _ in c.future_offsets])
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
             if name.endswith("attn.proj.weight") or name.endswith("ffn.2.weight"):
@@ -146,7 +154,9 @@ class MotionTransformer(nn.Module):
         given = text.abs().sum(-1, keepdim=True) > 0
         return torch.where(given, (text - self.text_mean) @ self.text_whiten, torch.zeros_like(text))
 
-    def forward(self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None, futures: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
         """Teacher-forced predictions.
 
         text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T;
@@ -165,7 +175,11 @@ class MotionTransformer(nn.Module):
         for block in self.blocks:
             x = block(x)
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
-        return self._predict(x, prev)
+        z_hat = self._predict(x, prev)
+        if not futures:
+            return z_hat
+        h = self.ln_f(x) if len(self.future_heads) else x
+        return z_hat, [head(h) for head in self.future_heads]
 
     def _slot_inputs(
         self,
@@ -290,14 +304,22 @@ def latent_losses(
     z: torch.Tensor,
     time_mask: torch.Tensor,
     z_in: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """-> (z_hat (B, T, D), L_feat): MSE to the frozen encoder's latents over valid frames (mean over D).
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-> (z_hat (B, T, D), L_feat, L_future): MSE to the frozen encoder's latents over valid frames (mean
+    over D), and the mean over ``future_offsets`` of head k's MSE (slot t -> z_{t+k-1}; 0 without heads).
 
     ``z_in`` (default ``z``) is what the model reads as history, e.g. a noised copy: predicting the
     clean next latent from a perturbed past teaches the rollout to pull back instead of drifting.
     """
-    z_hat = model(text, z if z_in is None else z_in)
-    return z_hat, masked_latent_mse(z_hat, z, time_mask)
+    z_hat, futures = model(text, z if z_in is None else z_in, futures=True)
+    T = z.shape[1]
+    future = [
+        masked_latent_mse(pred[:, : T - k + 1], z[:, k - 1 :], time_mask[:, k - 1 :])
+        for k, pred in zip(model.config.future_offsets, futures)
+        if k <= T
+    ]
+    l_future = torch.stack(future).mean() if future else z_hat.new_zeros(())
+    return z_hat, masked_latent_mse(z_hat, z, time_mask), l_future
 
 
 def amplitude_loss(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

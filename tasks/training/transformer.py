@@ -63,6 +63,7 @@ class TransformerTrainConfig:
     recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
+    lambda_future: float = 0.5  # weight of the multi-step heads' loss (model.future_offsets; none by default)
     input_noise: float = 0.1  # std of Gaussian noise on the history tokens (standardised units)
     own_rollout: float = 0.5  # share of history tokens replaced by the model's own predictions
     # Passes of that replacement (models.motion_transformer.own_history): pass k predicts from
@@ -306,7 +307,7 @@ class _TransformerTrainer:
         if c.input_noise > 0:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
         with autocast(dev):
-            z_hat, l_feat = latent_losses(self.model, text, z, batch.time_mask, z_in)
+            z_hat, l_feat, l_future = latent_losses(self.model, text, z, batch.time_mask, z_in)
             later = batch.time_mask.clone()
             later[:, 0] = False  # frame 1 is the anchor: given, never decoded
             b_idx, t_idx = torch.nonzero(later, as_tuple=True)
@@ -326,6 +327,9 @@ class _TransformerTrainer:
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])
             loss = c.lambda_feat * l_feat + c.lambda_recon * l_recon
             logs = {"feat": float(l_feat.detach()), "recon": float(l_recon.detach())}
+            if c.model.future_offsets:
+                loss = loss + c.lambda_future * l_future
+                logs["future"] = float(l_future.detach())
             K = min(c.free_rollout_frames, z.shape[1] - 1)
             if K > 0 and step % c.free_rollout_every == 0:
                 t0 = 1 if c.free_rollout_from_anchor else int(torch.randint(1, z.shape[1] - K + 1, (1,), generator=gen))

@@ -1,6 +1,7 @@
 """The motion transformer itself (models/motion_transformer.py): the state past the sliding window,
 the prompt at every position, guidance, incremental rollouts against their recomputing twin,
-parallel scheduled sampling, prompt whitening and the free rollout's amplitude loss. Tiny random models, no data."""
+parallel scheduled sampling, prompt whitening, the free rollout's amplitude loss and the multi-step
+heads. Tiny random models, no data."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from skelgen4d.models.motion_transformer import (
     MotionTransformerConfig,
     amplitude_loss,
     free_rollout_losses,
+    latent_losses,
     own_history,
 )
 from skelgen4d.models.text_encoders import HashingTextEncoder, prompt_whitening
@@ -221,3 +223,36 @@ def test_free_rollout_losses_score_the_generation_rollout_against_the_data() -> 
     torch.testing.assert_close(amp.detach(), amplitude_loss(rolled[:, 2:], z[:, 2:8], mask[:, 2:8]))
     (amp + track).backward()
     assert float(tf.head.weight.grad.abs().sum()) > 0
+
+
+def test_future_heads_score_each_offset_and_leave_generation_alone() -> None:
+    """Head k at slot t is scored against z_{t+k-1} on valid frames only (a per-slot loop twin), its
+    gradient reaches the shared blocks, and generation ignores the heads: same next-frame means and
+    rollouts as the same weights without them."""
+    torch.manual_seed(0)
+    config = replace(TINY, future_offsets=(2, 4))
+    tf = MotionTransformer(config)
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    text, z = torch.randn(2, 16), torch.randn(2, 9, 10)
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 6:] = False
+    z_hat, _, l_future = latent_losses(tf, text, z, mask)
+    _, futures = tf(text, z, futures=True)
+    per_offset = []
+    for k, pred in zip((2, 4), futures):
+        terms = [
+            (pred[b, t] - z[b, t + k - 1]).pow(2).mean()
+            for b in range(2)
+            for t in range(9 - k + 1)
+            if mask[b, t + k - 1]
+        ]
+        per_offset.append(torch.stack(terms).mean())
+    torch.testing.assert_close(l_future, torch.stack(per_offset).mean())
+    l_future.backward()
+    assert float(tf.blocks[0].attn.qkv.weight.grad.abs().sum()) > 0
+    assert tf.head.weight.grad is None or float(tf.head.weight.grad.abs().sum()) == 0
+    plain = MotionTransformer(replace(TINY, future_offsets=()))
+    plain.load_state_dict({k: v for k, v in tf.state_dict().items() if not k.startswith("future_heads")})
+    torch.testing.assert_close(plain(text, z), z_hat.detach())
+    torch.testing.assert_close(plain.rollout(text, z[:, :2], 5)[0], tf.rollout(text, z[:, :2], 5)[0])
+    assert float(latent_losses(plain, text, z, mask)[2]) == 0.0

@@ -410,6 +410,33 @@ def test_free_rollout_training_logs_its_losses(small_shards: Path, tmp_path: Pat
     assert all(np.isfinite(r["amplitude"]) and r["free_track"] > 0 for r in history if "free_track" in r)
 
 
+def test_the_multi_step_heads_train_and_generation_loads_without_them(small_shards: Path, tmp_path: Path) -> None:
+    """With ``future_offsets`` the trainer logs the future heads' loss, the checkpoint keeps the heads
+    and generates; without them (the default) it logs none."""
+    files = training.shard_files(small_shards)
+    ae = training.train_ae(files, tmp_path, tiny_ae_config(4), device="cpu", log=quiet)
+    runs = {}
+    for name, offsets in (("heads", (2, 4)), ("none", ())):
+        config = replace(tiny_tf_config(3), model=replace(TINY_TF, future_offsets=offsets))
+        runs[name] = training.train_transformer(
+            files, ae["checkpoint"], tmp_path / name, config, device="cpu", log=quiet
+        )
+    history = {
+        k: [r for r in json.loads(Path(v["files"]["json"]).read_text())["history"] if "loss" in r]
+        for k, v in runs.items()
+    }
+    assert all(r["future"] > 0 for r in history["heads"]) and not any("future" in r for r in history["none"])
+    state = training.load_checkpoint(runs["heads"]["checkpoint"])
+    assert any(k.startswith("future_heads.") for k in state["model"]) and list(
+        state["config"]["model"]["future_offsets"]
+    ) == [2, 4]
+    rec = next(iter(training.ShardStream(files).sequences()))
+    poses = training.MotionGenerator(runs["heads"]["checkpoint"], "cpu").generate(
+        rec.poses[0], rec.parents, rec.prompt, 5
+    )
+    assert poses.shape[1] == 5 and np.isfinite(poses).all()
+
+
 def test_an_empty_validation_split_is_a_clear_error(small_shards: Path, tmp_path: Path) -> None:
     from skelgen4d.data_schemas.errors import InputError
 
