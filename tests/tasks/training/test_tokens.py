@@ -1,0 +1,175 @@
+"""The token codec and the transformer at initialisation: generation starts at P_1, a copied token
+is constant velocity, the leak's innovations, the residual head, the copy gate, the policy noise."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from skelgen4d.models.motion_transformer import MotionTransformer
+from skelgen4d.models.skeleton_ae import SkeletonAE, frame_changes
+from skelgen4d.models.text_encoders import (
+    HashingTextEncoder,
+    make_text_encoder,
+)
+from skelgen4d.tasks import training
+from skelgen4d.tasks.training.transformer import NOISE_SCALE_FLOOR
+
+quiet = lambda _msg: None  # noqa: E731
+
+
+def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(shards: Path, tiny) -> None:
+    """The change representation: frame 1 is P_1 exactly; true tokens decoded under teacher forcing
+    give back the frames up to the AE's error; the root's steps are carried exactly."""
+    from skelgen4d.tasks.training.ae import identity_codec
+
+    files = training.shard_files(shards)
+    stream = training.ShardStream(files, "train")
+    ae = SkeletonAE(tiny.ae).eval()
+    codec = identity_codec(ae, training.compute_pose_stats(stream), torch.device("cpu"))
+    batch = training.collate(list(stream.sequences())[:2]).trimmed()
+    tokens, code, _, anchor = codec.batch_tokens(batch)
+    rolled = codec.decode(tokens, code, batch.joint_mask, anchor)
+    assert torch.allclose(rolled[:, 0], anchor, atol=1e-5)  # the anchor frame is the anchor
+    root = batch.poses[:, :, 0][..., [3, 5]]
+    valid = batch.time_mask
+    torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
+
+
+def _leak_twin(leak: float, joints: int) -> torch.Tensor:
+    """(J, 6) per-channel leak: ``leak`` on the non-root joints' rotations, 1 elsewhere."""
+    lam = torch.ones(joints, 6, dtype=torch.float64)
+    lam[1:, :3] = leak
+    return lam
+
+
+def test_a_copied_token_decodes_to_constant_velocity_exactly(random_codec) -> None:
+    """Relative decoding: predicting the previous token is constant velocity, teacher-forced and in a
+    rollout; only a difference of tokens passes through the decoder."""
+    codec, batch = random_codec()
+    tokens, code, _, _ = codec.batch_tokens(batch)
+    P = batch.poses.double()
+    copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)  # z^_t = z_{t-1}
+    nxt = codec.decode_next(copied, tokens, batch.poses, code, batch.joint_mask).double()
+    valid = batch.joint_mask[:, None, :, None].expand_as(P)
+    const_velocity = 2 * P[:, 1:-1] - P[:, :-2]
+    torch.testing.assert_close(nxt[:, 2:][valid[:, 2:]], const_velocity[valid[:, 2:]], atol=1e-5, rtol=0)
+    torch.testing.assert_close(nxt[:, 1][valid[:, 1]], P[:, 0][valid[:, 1]], atol=1e-5, rtol=0)  # D_1 = 0
+
+    # A rollout that repeats the last context token goes on at that token's decoded velocity.
+    c = 3
+    repeated = torch.cat([tokens[:, :c], tokens[:, c - 1 : c].expand(-1, 10, -1)], dim=1)
+    rolled = codec.decode_rollout(repeated, code, batch.joint_mask, batch.poses[:, :c]).double()
+    torch.testing.assert_close(rolled[:, :c], P[:, :c])
+    velocity = codec.decode(tokens[:, c - 1 : c], code, batch.joint_mask, batch.poses[:, c - 1]).double()
+    velocity = velocity[:, 0] - P[:, c - 1]  # dec(z_c) - dec(enc(0)), the root's step exact
+    k = torch.arange(1, 11, dtype=torch.float64).view(1, -1, 1, 1)
+    v = valid[:, :10]
+    expected = P[:, c - 1 : c] + k * velocity[:, None]
+    torch.testing.assert_close(rolled[:, c:][v], expected[v], atol=1e-4, rtol=0)
+
+    # Any other token moves the frame away from constant velocity.
+    other = codec.decode_next(copied + torch.randn_like(copied), tokens, batch.poses, code, batch.joint_mask)
+    assert (other[:, 2:].double() - nxt[:, 2:])[valid[:, 2:]].abs().max() > 1e-2
+
+
+def test_with_a_leak_a_copied_token_repeats_the_innovation_and_a_rollout_fades_toward_the_anchor(random_codec) -> None:
+    """Leak 0.9: predicting the previous token is the leaked prediction plus the previous innovation,
+    teacher-forced; a rollout repeating a token follows the twin's recursion from the last context
+    frame, so the joints' rotations stay bounded instead of growing linearly."""
+    leak = 0.9
+    codec, batch = random_codec(leak)
+    tokens, code, _, _ = codec.batch_tokens(batch)
+    P = batch.poses.double()
+    J = P.shape[2]
+    lam = _leak_twin(leak, J)
+    valid = batch.joint_mask[:, None, :, None].expand_as(P)
+    D = frame_changes(P, leak)
+    copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)
+    nxt = codec.decode_next(copied, tokens, batch.poses, code, batch.joint_mask).double()
+    expected = P[:, :1] + lam * (P[:, 1:-1] - P[:, :1]) + D[:, 1:-1]
+    expected[:, :, 0, [3, 5]] = (2 * P[:, 1:-1] - P[:, :-2])[:, :, 0][..., [3, 5]]  # steps: constant velocity
+    torch.testing.assert_close(nxt[:, 2:][valid[:, 2:]], expected[valid[:, 2:]], atol=1e-5, rtol=0)
+
+    c, steps = 3, 40
+    repeated = torch.cat([tokens[:, :c], tokens[:, c - 1 : c].expand(-1, steps, -1)], dim=1)
+    rolled = codec.decode_rollout(repeated, code, batch.joint_mask, batch.poses[:, :c]).double()
+    velocity = codec.decode(tokens[:, c - 1 : c], code, batch.joint_mask, batch.poses[:, c - 1]).double()
+    change = velocity[:, 0] - P[:, c - 1]  # dec(z_c) - dec(enc(0)): no leak on the anchor itself
+    pose, twin = P[:, c - 1], []
+    for _ in range(steps):
+        pose = P[:, 0] + lam * (pose - P[:, 0]) + change
+        twin.append(pose)
+    v = batch.joint_mask[:, None, :, None].expand(-1, steps, -1, 6)
+    torch.testing.assert_close(rolled[:, c:][v], torch.stack(twin, 1)[v], atol=1e-4, rtol=0)
+    rotations = (rolled[:, -1, 1:, :3] - P[:, 0, 1:, :3]).abs().max()
+    assert rotations <= (P[:, c - 1, 1:, :3] - P[:, 0, 1:, :3]).abs().max() + change[:, 1:, :3].abs().max() / (1 - leak)
+
+
+def test_an_untrained_residual_transformer_is_constant_velocity(shards: Path, tiny, random_codec) -> None:
+    """The residual head (the ablation) starts at zero: next-frame errors equal constant velocity's."""
+    codec, _ = random_codec()
+    tf = MotionTransformer(replace(tiny.tf, latent_dim=codec.token_dim, text_dim=64, residual=True)).eval()
+    stream = training.ShardStream(training.shard_files(shards), "val")
+    ev = training.evaluate_transformer(tf, codec, stream, HashingTextEncoder(dim=64), rollout_frames=24)
+    assert ev["sequences"] > 0
+    assert ev["next_frame_pose_error"] == pytest.approx(ev["next_frame_const_velocity_pose_error"], rel=1e-4)
+
+
+def test_the_copy_gate_starts_at_each_token_dimensions_autocorrelation(shards: Path, tiny, random_codec) -> None:
+    """The gate starts at the least-squares AR(1) coefficient of each token dimension: an untrained
+    model then predicts ``a_d z_t-1,d``, whose token error is the AR(1) residual, below both the
+    mean token's (gate closed) and the last token's (gate fully open)."""
+    codec, _ = random_codec()
+    train = training.ShardStream(training.shard_files(shards), "train")
+    a = training.token_autocorrelation(codec, train)
+    assert a.shape == (codec.token_dim,) and torch.all(a.abs() <= 1)
+    errors = {}
+    for name, gate in (("ar1", a), ("closed", torch.zeros_like(a)), ("open", torch.ones_like(a))):
+        se = n = 0.0
+        for recs in train.batches(8):
+            batch = training.collate(recs, train.max_joints).trimmed()
+            z = codec.batch_tokens(batch)[0]
+            both = (batch.time_mask[:, 1:] & batch.time_mask[:, :-1]).unsqueeze(-1)
+            se += float(((z[:, 1:] - gate * z[:, :-1]).pow(2) * both).sum())
+            n += float(both.sum())
+        errors[name] = se / n
+    assert errors["ar1"] < errors["closed"] and errors["ar1"] < errors["open"], errors
+    tf = MotionTransformer(replace(tiny.tf, latent_dim=codec.token_dim, text_dim=64))
+    assert tf.copy is not None and torch.all(tf.copy == 0)
+
+
+def test_the_policy_noise_is_each_token_dimensions_own_residual(shards: Path, tiny, random_codec) -> None:
+    """``policy_noise``: sigma is the shared std's MLE (the RMS residual over all dimensions) and
+    ``noise_scale`` each dimension's RMS residual over it (a reference twin: the residuals summed
+    frame by frame); a rollout's samples then spread by ``sigma * noise_scale`` per dimension."""
+    codec, _ = random_codec()
+    train = training.ShardStream(training.shard_files(shards), "train")
+    encoder = make_text_encoder("hash")
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(tiny.tf, latent_dim=codec.token_dim, text_dim=encoder.dim)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    sigma, scale = training.policy_noise(tf, codec, train, encoder)
+    se, n = torch.zeros(codec.token_dim, dtype=torch.float64), 0
+    for rec in train.sequences():
+        batch = training.collate([rec.head(tf.config.block_size)]).trimmed()
+        z = codec.batch_tokens(batch)[0][0]  # (T, K)
+        z_hat = tf(encoder.encode([rec.prompt]), z[None])[0].detach()
+        for t in range(1, int(batch.time_mask.sum())):
+            se += (z_hat[t] - z[t]).double().pow(2)
+            n += 1
+    per_dim = (se / n).sqrt()
+    assert sigma == pytest.approx(float(per_dim.pow(2).mean().sqrt()), rel=1e-5)
+    expected = (per_dim / sigma).clamp(min=NOISE_SCALE_FLOOR).float()
+    torch.testing.assert_close(scale, expected, rtol=1e-4, atol=1e-6)
+    assert float(scale.max() / scale.min()) > 1.5  # the dimensions do differ: one std would not fit them
+    tf.noise_scale.copy_(scale)
+    text = encoder.encode(["a dog walks"]).expand(4000, -1)
+    z, means = tf.rollout(
+        text, torch.zeros(4000, 1, codec.token_dim), 1, sigma=0.5, generator=torch.Generator().manual_seed(0)
+    )
+    spread = (z[:, 1] - means[:, 0]).std(0)
+    torch.testing.assert_close(spread, 0.5 * scale, rtol=0.08, atol=1e-4)
