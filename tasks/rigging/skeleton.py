@@ -52,7 +52,7 @@ def reeb_tree(grid: VoxelGrid, band: float = 2.0, root_hint: np.ndarray | None =
     """
     index, graph = voxel_graph(grid)
     centres = grid.centres(index)
-    from .voxel_kernels import distance_transform  # numba: loaded where the geometric rigger runs
+    from .voxel_kernels import distance_transform, same_label_components  # numba: where the geometric rigger runs
 
     depth_grid = distance_transform(grid.solid) * grid.size
     depth = depth_grid[index[:, 0], index[:, 1], index[:, 2]]
@@ -66,10 +66,7 @@ def reeb_tree(grid: VoxelGrid, band: float = 2.0, root_hint: np.ndarray | None =
     dist = np.where(reach, dist, dist[reach].max())
     band_of = np.floor(dist / (band * grid.size)).astype(np.int64)
     # Pieces: connected components of the edges inside one band.
-    coo = graph.tocoo()
-    same = band_of[coo.row] == band_of[coo.col]
-    intra = scipy.sparse.coo_matrix((coo.data[same], (coo.row[same], coo.col[same])), shape=graph.shape)
-    n_nodes, piece = scipy.sparse.csgraph.connected_components(intra, directed=False)
+    n_nodes, piece = same_label_components(graph.indptr, graph.indices, band_of)
     counts = np.bincount(piece, minlength=n_nodes).astype(np.float64)
     positions = (
         np.stack([np.bincount(piece, weights=centres[:, a], minlength=n_nodes) for a in range(3)], -1) / counts[:, None]
@@ -95,7 +92,9 @@ def reeb_tree(grid: VoxelGrid, band: float = 2.0, root_hint: np.ndarray | None =
 
 def _bridge_components(graph: scipy.sparse.csr_matrix, centres: np.ndarray) -> scipy.sparse.csr_matrix:
     """Join every voxel component to the largest one by its closest voxel pair (separate parts)."""
-    n, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    from .voxel_kernels import same_label_components
+
+    n, label = same_label_components(graph.indptr, graph.indices, np.zeros(graph.shape[0], dtype=np.int64))
     if n == 1:
         return graph
     main = int(np.argmax(np.bincount(label)))

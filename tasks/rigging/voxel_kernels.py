@@ -1,5 +1,5 @@
-"""Compiled (numba) kernels of the geometric rigger's voxel work: winding votes, surface voxels and
-the Euclidean distance transform.
+"""Compiled (numba) kernels of the geometric rigger's voxel work: winding votes, surface voxels, the
+Euclidean distance transform, the voxel graph's rows and the level-set tree's band pieces.
 
 The rigger's grid has 128 voxels along the longest side whatever the vertex count, so on a
 500-vertex bird numpy's whole-array passes over the candidate columns, the surface samples and
@@ -225,3 +225,47 @@ def neighbour_rows(lookup, index, offsets, lengths):
                     n += 1
         indptr[i + 1] = n
     return indptr, indices[:n].copy(), data[:n].copy()
+
+
+@numba.njit(**_JIT)
+def _root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@numba.njit(**_JIT)
+def same_label_components(indptr, indices, label):
+    """Connected components of the edges that join two nodes of the same ``label``.
+
+    Parameters
+    ----------
+    indptr (K + 1,), indices : a CSR graph (each edge once or twice; weights ignored)
+    label : (K,) int64 label of each node (the level-set tree's band)
+
+    Returns
+    -------
+    (count, component (K,)): components numbered in the order of their lowest node, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them, by one union-find pass over the
+    edges instead of a filtered copy of the graph.
+    """
+    k = label.shape[0]
+    parent = np.arange(k)
+    for i in range(k):
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if label[i] == label[j]:
+                a, b = _root(parent, i), _root(parent, j)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)  # the root stays each set's lowest node
+    component = np.empty(k, dtype=np.int64)
+    count = 0
+    for i in range(k):
+        r = _root(parent, i)
+        if r == i:
+            component[i] = count
+            count += 1
+        else:
+            component[i] = component[r]
+    return count, component

@@ -1,14 +1,16 @@
 """The geometric rigger's compiled voxel kernels against independent answers: scipy's distance
-transform, and the inside of shapes known in closed form."""
+transform and connected components, and the inside of shapes known in closed form."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from skelgen4d.tasks.rigging.mesh import voxelize
-from skelgen4d.tasks.rigging.voxel_kernels import distance_transform
+from skelgen4d.tasks.rigging.voxel_kernels import distance_transform, same_label_components
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -19,6 +21,25 @@ def test_distance_transform_is_scipys(seed):
     solid[0] = solid[-1] = False  # background on every line through the grid is not required
     solid[:, :, 3] = True  # a solid plane: lines along it hold no background voxel
     np.testing.assert_array_equal(distance_transform(solid), scipy.ndimage.distance_transform_edt(solid))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_same_label_components_are_scipys_on_the_edges_inside_a_label(seed):
+    """Against scipy on the filtered graph: the same components, numbered the same way (by their
+    lowest node), on a random sparse graph with edges given once, twice or as self-loops."""
+    rng = np.random.default_rng(seed)
+    n, edges = 400, 700
+    rows, cols = rng.integers(0, n, edges), rng.integers(0, n, edges)
+    graph = scipy.sparse.csr_matrix((np.ones(edges), (rows, cols)), shape=(n, n))
+    graph = (graph + scipy.sparse.csr_matrix((np.ones(50), (cols[:50], rows[:50])), shape=(n, n))).tocsr()
+    label = rng.integers(0, 4, n)
+    coo = graph.tocoo()
+    same = label[coo.row] == label[coo.col]
+    inside = scipy.sparse.coo_matrix((coo.data[same], (coo.row[same], coo.col[same])), shape=(n, n))
+    want_count, want = scipy.sparse.csgraph.connected_components(inside, directed=False)
+    count, got = same_label_components(graph.indptr, graph.indices, label)
+    assert count == want_count and 1 < count < n
+    np.testing.assert_array_equal(got, want)
 
 
 def uv_sphere(radius: float, rings: int = 24, segments: int = 48) -> tuple[np.ndarray, np.ndarray]:
