@@ -94,7 +94,8 @@ def _bridge_components(graph: scipy.sparse.csr_matrix, centres: np.ndarray) -> s
     """Join every voxel component to the largest one by its closest voxel pair (separate parts)."""
     from .voxel_kernels import same_label_components
 
-    n, label = same_label_components(graph.indptr, graph.indices, np.zeros(graph.shape[0], dtype=np.int64))
+    one_label = np.zeros(graph.shape[0], dtype=np.int64)  # every edge counts: plain connected components
+    n, label = same_label_components(graph.indptr, graph.indices, one_label)
     if n == 1:
         return graph
     main = int(np.argmax(np.bincount(label)))

@@ -14,8 +14,6 @@ from skelgen4d.models.text_encoders import (
     make_text_encoder,
 )
 
-quiet = lambda _msg: None  # noqa: E731
-
 
 def test_text_encoders(tmp_path: Path) -> None:
     enc = HashingTextEncoder(dim=32, seed=1)

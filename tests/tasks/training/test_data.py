@@ -16,8 +16,6 @@ from skelgen4d.models.motion_transformer import MotionTransformer
 from skelgen4d.models.skeleton_ae import SkeletonAE, masked_pose_mse
 from skelgen4d.tasks import training
 
-quiet = lambda _msg: None  # noqa: E731
-
 
 def test_loader_filters_splits_and_pads(shards: Path) -> None:
     files = training.shard_files(shards)

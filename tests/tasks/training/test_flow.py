@@ -8,8 +8,6 @@ from pathlib import Path
 
 import pytest
 
-quiet = lambda _msg: None  # noqa: E731
-
 
 @pytest.mark.slow  # a Prefect server (the test harness)
 def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path: Path) -> None:

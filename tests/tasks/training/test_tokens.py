@@ -18,8 +18,6 @@ from skelgen4d.models.text_encoders import (
 from skelgen4d.tasks import training
 from skelgen4d.tasks.training.transformer import NOISE_SCALE_FLOOR
 
-quiet = lambda _msg: None  # noqa: E731
-
 
 def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(shards: Path, tiny) -> None:
     """The change representation: frame 1 is P_1 exactly; true tokens decoded under teacher forcing
