@@ -35,6 +35,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .rotations import axis_angle_to_matrix
+
 MAX_JOINTS = 96
 POSE_DIM = 6
 CODE_PARTS = 5  # index, depth, parent, child count, joint count
@@ -56,6 +58,10 @@ class SkeletonAEConfig:
     # < 1: a frame's change is its innovation against a prediction that pulls every non-root joint's
     # rotation toward the anchor, P_t - A - leak (P_{t-1} - A) (1: the plain change P_t - P_{t-1}).
     leak: float = 1.0
+    # True: the root's horizontal steps are taken in its heading frame (turned back by how far the root
+    # has turned about +Y since the anchor, :func:`root_displacements`), so the path follows the body's
+    # turns by construction. False (the default, and checkpoints from before): world-frame steps.
+    heading_steps: bool = False
 
     @property
     def total_dim(self) -> int:
@@ -199,13 +205,61 @@ class SkeletonAE(nn.Module):
         return recon, masked_pose_mse(recon, poses, mask)
 
 
-def root_displacements(poses: torch.Tensor) -> torch.Tensor:
+def heading_change(root_rotation: torch.Tensor, anchor_rotation: torch.Tensor) -> torch.Tensor:
+    """How far the root has turned about +Y since the anchor (the twist of ``R_t R_A^T``, radians).
+
+    root_rotation (..., T, 3) axis-angles; anchor_rotation (..., 3). Returns (..., T); 0 where the twist
+    is undefined (the root upside down about a horizontal axis).
+    """
+    return matrix_to_yaw(
+        axis_angle_to_matrix(root_rotation) @ axis_angle_to_matrix(anchor_rotation).transpose(-1, -2).unsqueeze(-3)
+    )
+
+
+def matrix_to_yaw(matrix: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (...) their twist about +Y (swing-twist), radians; 0 where undefined."""
+    q = matrix
+    y, x = q[..., 0, 2] - q[..., 2, 0], q[..., 0, 0] + q[..., 2, 2]  # 4 w q_y, 2 (w^2 - q_y^2): twist = 2 atan2(q_y, w)
+    undefined = x * x + y * y < 1e-12
+    return torch.atan2(torch.where(undefined, torch.zeros_like(y), y), torch.where(undefined, torch.ones_like(x), x))
+
+
+def turn_planar(xz: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """(..., 2) horizontal (x, z) vectors turned by (...) ``angle`` about +Y, as a root rotated by it
+    turns them: ``x' = cos x + sin z``, ``z' = -sin x + cos z``."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    x, z = xz[..., 0], xz[..., 1]
+    return torch.stack([c * x + s * z, c * z - s * x], dim=-1)
+
+
+def root_displacements(poses: torch.Tensor, heading: bool = False) -> torch.Tensor:
     """(..., T, J, 6) raw poses -> (..., T, 2) the root's horizontal step into each frame (frame 1: 0).
 
-    The root is joint 0 (joints are listed parents first, so joint 0 is always a root).
+    The root is joint 0 (joints are listed parents first, so joint 0 is always a root). ``heading``:
+    each step is turned back by the root's heading change since frame 1 at the frame it starts from
+    (:func:`heading_change`), so a walk is the same steps whichever way it has turned.
     """
     planar = poses[..., 0, list(ROOT_PLANAR)]  # (..., T, 2)
-    return torch.cat([torch.zeros_like(planar[..., :1, :]), planar[..., 1:, :] - planar[..., :-1, :]], dim=-2)
+    steps = torch.cat([torch.zeros_like(planar[..., :1, :]), planar[..., 1:, :] - planar[..., :-1, :]], dim=-2)
+    if not heading:
+        return steps
+    turned = heading_change(poses[..., :-1, 0, :3], poses[..., 0, 0, :3])  # (..., T - 1): heading of each step's start
+    return torch.cat([steps[..., :1, :], turn_planar(steps[..., 1:, :], -turned)], dim=-2)
+
+
+def place_root(poses: torch.Tensor, steps: torch.Tensor, anchor: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    """Integrate heading-frame root steps along a motion whose rotations are already final.
+
+    poses (..., T, J, 6) raw, every channel but the root's x/z final; steps (..., T, 2) as
+    :func:`root_displacements` with ``heading``; anchor (..., J, 6) the frame headings are measured
+    from; before (..., J, 6) the frame before the first. Returns the poses with the root's x/z at
+    ``before``'s plus the running sum of the steps, each turned by the heading of the frame it starts from.
+    """
+    start = torch.cat([before[..., None, 0, :3], poses[..., :-1, 0, :3]], dim=-2)  # (..., T, 3)
+    world = turn_planar(steps, heading_change(start, anchor[..., 0, :3]))
+    out = poses.clone()
+    out[..., 0, list(ROOT_PLANAR)] = before[..., None, 0, list(ROOT_PLANAR)] + torch.cumsum(world, dim=-2)
+    return out
 
 
 def leaked(previous: torch.Tensor, anchor: torch.Tensor, leak: float) -> torch.Tensor:
@@ -265,6 +319,7 @@ def assemble_poses(
     steps: torch.Tensor,
     previous: torch.Tensor | None = None,
     leak: float = 1.0,
+    heading: bool = False,
 ) -> torch.Tensor:
     """Inverse of the change representation: raw poses from the anchor, per-frame changes and root steps.
 
@@ -272,11 +327,15 @@ def assemble_poses(
     channels ignored); steps (..., T, 2) root displacements. ``previous`` (..., T, J, 6) gives each
     frame's previous pose (teacher forcing: the true previous frame); without it the changes are
     integrated from the anchor (a rollout; frame 1 is the anchor when its change is 0). ``leak``:
-    see :func:`frame_changes`. Returns (..., T, J, 6).
+    see :func:`frame_changes`; ``heading``: the steps are in the root's heading frame
+    (:func:`root_displacements`). Returns (..., T, J, 6).
     """
     change = change.clone()
+    if heading and previous is not None:
+        steps = turn_planar(steps, heading_change(previous[..., 0, :3], anchor[..., 0, :3]))
     change[..., 0, ROOT_PLANAR[0]] = steps[..., 0]
     change[..., 0, ROOT_PLANAR[1]] = steps[..., 1]
     if previous is not None:
         return leaked(previous, anchor.unsqueeze(-3), leak) + change
-    return anchor.unsqueeze(-3) + leaky_cumsum(change, leak)
+    poses = anchor.unsqueeze(-3) + leaky_cumsum(change, leak)
+    return place_root(poses, steps, anchor, anchor) if heading else poses

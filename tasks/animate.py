@@ -12,9 +12,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..data_schemas.errors import InputError
 from ..models.fitting import FitProblem, world_to_poses
+from ..models.skeleton_ae import matrix_to_yaw
 from ..models.transforms import skin_rig
 from .export.bvh_writer import write_bvh
 from .export.gltf_writer import write_skinned_glb
@@ -40,15 +42,18 @@ def find_generator(checkpoints: str | os.PathLike[str]) -> Path:
     )
 
 
-def animation_quality(vertices: np.ndarray, root: np.ndarray, fps: float) -> dict:
+def animation_quality(
+    vertices: np.ndarray, root: np.ndarray, fps: float, root_rotation: np.ndarray | None = None
+) -> dict:
     """What a person sees first in an animation, as numbers.
 
-    vertices (T, N, 3) the animated mesh (Y up); root (T, 3) the root joint's path. Returns
-    ``max_jump_over_median`` (the largest frame-to-frame mean vertex motion over the median one: a
-    teleport shows as a large ratio), ``ground_drift`` (largest change of the mesh's lowest point
-    from frame 1, in body heights), ``travel_body_lengths`` (the root's horizontal distance from
-    frame 1 to the last frame, in body lengths, the frame-1 mesh's longest horizontal extent) and
-    ``travel_per_4s`` (the same scaled to 4 seconds).
+    vertices (T, N, 3) the animated mesh (Y up); root (T, 3) the root joint's path; root_rotation
+    (T, 3, 3) its world rotations. Returns ``max_jump_over_median`` (the largest frame-to-frame mean
+    vertex motion over the median one: a teleport shows as a large ratio), ``ground_drift`` (largest
+    change of the mesh's lowest point from frame 1, in body heights), ``travel_body_lengths`` (the
+    root's horizontal distance from frame 1 to the last frame, in body lengths, the frame-1 mesh's
+    longest horizontal extent), ``travel_per_4s`` (the same scaled to 4 seconds) and, with the
+    rotations, ``heading_slip_degrees`` (:func:`heading_slip`).
     """
     step = np.linalg.norm(np.diff(vertices, axis=0), axis=-1).mean(-1) if len(vertices) > 1 else np.zeros(1)
     lowest = vertices[..., 1].min(-1)
@@ -56,12 +61,43 @@ def animation_quality(vertices: np.ndarray, root: np.ndarray, fps: float) -> dic
     length = max(float(np.ptp(vertices[0][:, [0, 2]], axis=0).max()), 1e-9)
     travel = float(np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]]))
     seconds = max((len(vertices) - 1) / fps, 1e-9)
-    return {
+    out = {
         "max_jump_over_median": float(step.max() / max(np.median(step), 1e-12)),
         "ground_drift": float(np.abs(lowest - lowest[0]).max() / height),
         "travel_body_lengths": travel / length,
         "travel_per_4s": travel / length * 4.0 / seconds,
     }
+    if root_rotation is not None:
+        out["heading_slip_degrees"] = heading_slip(root, root_rotation, fps, min_travel=0.01 * length)
+    return out
+
+
+def heading_slip(
+    root: np.ndarray, root_rotation: np.ndarray, fps: float = 30.0, min_travel: float = 0.0
+) -> float | None:
+    """How far a travelling creature's path strays from where its body faces, in degrees.
+
+    root (T, 3) positions and root_rotation (T, 3, 3) world rotations of the root (Y up). At each frame
+    the travel direction over the next sixth of a second (evening out a gait's sway) is compared with
+    the root's turn about +Y since frame 1; the offset between them when the creature sets off (its
+    first second of travel) is its forward direction, and the result is the median over the
+    travelling frames of how far the offset moves from that: 0 for a creature that walks where it
+    faces, however it turns, 90 for one that ends up walking sideways. A frame travels when the root
+    covers more than ``min_travel`` and a quarter of the median in that sixth of a second; None when
+    fewer than two do (a creature standing still). The zoo's walks, runs and gallops measure 1-6 degrees.
+    """
+    window = max(1, round(fps / 6))
+    if len(root) <= window:
+        return None
+    travel = root[window:, [0, 2]] - root[:-window, [0, 2]]  # (T - w, 2)
+    speed = np.linalg.norm(travel, axis=-1)
+    moving = np.flatnonzero((speed > 0.25 * np.median(speed)) & (speed > min_travel))
+    if len(moving) < 2:
+        return None
+    facing = matrix_to_yaw(torch.from_numpy(root_rotation @ root_rotation[0].T)).numpy()[: len(travel)]
+    offset = np.exp(1j * (np.arctan2(travel[:, 0], travel[:, 1]) - facing))  # (T - w,) unit phasors
+    setting_off = offset[moving[: max(2, round(fps))]].mean()
+    return float(np.degrees(np.median(np.abs(np.angle(offset[moving] / setting_off)))))
 
 
 def animate_mesh(
@@ -142,7 +178,7 @@ def animate_mesh(
     timings["export"] = time.perf_counter() - start
     return {
         "outputs": outputs,
-        "quality": animation_quality(skinned, world[:, 0, :3, 3], fps),
+        "quality": animation_quality(skinned, world[:, 0, :3, 3], fps, world[:, 0, :3, :3]),
         "joints": rest_rig.num_joints,
         "frames": motion.frames,
         "rig": rig,

@@ -39,6 +39,7 @@ class AETrainConfig:
 
     # Changes are innovations against a leak of 0.9 toward the anchor: a rollout's errors in the
     # joints' rotations then fade as 0.9^k instead of adding up (0.95 and 0.9 measured in the README).
+    # World-frame root steps: heading-frame ones (``heading_steps``) were measured and not kept (README).
     model: SkeletonAEConfig = field(default_factory=lambda: SkeletonAEConfig(leak=0.9))
     steps: int = 800
     batch_size: int = 32  # sequences per step (diverse skeletons per step matter more than frames)
@@ -247,7 +248,11 @@ def train_ae(
     dev = resolve_device(device)
     seed_all(config.seed)
     splits = split_streams(files, config.val_fraction, config.unseen_creatures)
-    stats = PoseStats.from_state(prior["stats"]) if prior else compute_pose_stats(splits.train, config.model.leak)
+    stats = (
+        PoseStats.from_state(prior["stats"])
+        if prior
+        else compute_pose_stats(splits.train, config.model.leak, heading=config.model.heading_steps)
+    )
     trainer = _AETrainer(config, splits.train, splits.evaluation(), stats, dev)
     result = run_stage(run, trainer, prior, dev, log, stop_after)
     if "metrics" in result:

@@ -33,9 +33,12 @@ from ...models.skeleton_ae import (
     anchor_code_input,
     assemble_poses,
     frame_changes,
+    heading_change,
     leaked,
     leaky_cumsum,
+    place_root,
     root_displacements,
+    turn_planar,
 )
 from .data import Batch, PoseStats
 
@@ -83,6 +86,12 @@ class MotionCodec:
         return float(self.ae.config.leak)
 
     @property
+    def heading(self) -> bool:
+        """Whether the root's steps are in its heading frame (:func:`~skelgen4d.models.skeleton_ae.root_displacements`;
+        off by default)."""
+        return bool(self.ae.config.heading_steps)
+
+    @property
     def token_dim(self) -> int:
         """D + 2 (anchored: latent and root step) or D."""
         return self.ae.config.total_dim + (2 if self.anchored else 0)
@@ -127,7 +136,7 @@ class MotionCodec:
         z = self.ae.encode(self.frames_in(poses, anchor), code.unsqueeze(1), mask)
         if not self.anchored:
             return z
-        return torch.cat([z, root_displacements(poses) / self.step_std], dim=-1)
+        return torch.cat([z, root_displacements(poses, self.heading) / self.step_std], dim=-1)
 
     def standardise(self, tokens: torch.Tensor) -> torch.Tensor:
         """Raw tokens -> standardised ones (the transformer's space)."""
@@ -165,7 +174,7 @@ class MotionCodec:
         if not self.anchored:
             return self.frames_out(out)
         change = self.frames_out(out, self.zero_change_output(code, mask) if zero_out is None else zero_out)
-        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous, self.leak)
+        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous, self.leak, self.heading)
 
     def decoded_changes(self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Standardised tokens (B, T, K) -> the decoder's raw changes (B, T, J, 6), the root's steps in place.
@@ -223,6 +232,9 @@ class MotionCodec:
         < 1 the changes, and so ``P_{t-1}``'s share of the prediction, are relative to it). Returns (N, T, J, 6).
         """
         dec_hat = self.decoded_changes(predicted, code, mask)
+        if self.heading:
+            turned = heading_change(previous[..., 0, :3], anchor[:, 0, 0, :3])  # (N, T)
+            dec_hat[..., 0, list(ROOT_PLANAR)] = turn_planar(dec_hat[..., 0, list(ROOT_PLANAR)], turned)
         dec_prev = self.decoded_changes(previous_tokens, code, mask)
         dec_prev[..., 0, list(ROOT_PLANAR)] = 0.0
         return leaked(previous, anchor, self.leak) + previous_change + dec_hat - dec_prev
@@ -249,7 +261,10 @@ class MotionCodec:
         change = change - zero.unsqueeze(1)
         change[:, :, 0, list(ROOT_PLANAR)] = planar  # the tokens' steps are exact
         anchor = context[:, :1]  # (B, 1, J, 6): the changes are relative to the window's first frame
-        return torch.cat([context, anchor + leaky_cumsum(change, self.leak, context[:, -1] - context[:, 0])], dim=1)
+        rolled = anchor + leaky_cumsum(change, self.leak, context[:, -1] - context[:, 0])
+        if self.heading:
+            rolled = place_root(rolled, planar, context[:, 0], context[:, -1])
+        return torch.cat([context, rolled], dim=1)
 
     def zero_change_output(self, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The decoder's output (B, J, 6) for a zero change, given codes (B, J, E) and mask (B, J)."""

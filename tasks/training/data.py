@@ -29,7 +29,7 @@ from ...data_schemas.hashing import digest
 from ...data_schemas.shards import SHARD_SCHEMA_VERSION, row_arrays, rows_to_table
 from ...data_schemas.shards import shard_files as current_shard_files
 from ...models.rotations import unwrap_axis_angle
-from ...models.skeleton_ae import MAX_JOINTS, joint_depths, leaked
+from ...models.skeleton_ae import MAX_JOINTS, joint_depths, leaked, root_displacements
 
 SPLITS = ("train", "val", "unseen", "all")
 
@@ -549,7 +549,9 @@ class PoseStats:
         return PoseStats(*(state[k].numpy() for k in PoseStats._arrays), int(state["frames"]))
 
 
-def compute_pose_stats(stream: ShardStream, leak: float = 1.0, min_std: float = 1e-3) -> PoseStats:
+def compute_pose_stats(
+    stream: ShardStream, leak: float = 1.0, min_std: float = 1e-3, heading: bool = False
+) -> PoseStats:
     """One streaming pass over the stream's sequences (float64 sums).
 
     Changes are frame-to-frame (``P_t - P_{t-1}``; with ``leak`` < 1 the innovations of
@@ -571,7 +573,7 @@ def compute_pose_stats(stream: ShardStream, leak: float = 1.0, min_std: float = 
         cn[0] += change.shape[0]
         c2[1] += (change[:, 1:] ** 2).sum((0, 1))
         cn[1] += change.shape[0] * (change.shape[1] - 1)
-        step = change[:, 0, [3, 5]]
+        step = root_displacements(torch.from_numpy(p), heading)[1:].numpy()  # (T-1, 2)
         d2 += (step * step).sum(0)
         dn += step.shape[0]
         slot_sum[: rec.joints] += p.sum(0)

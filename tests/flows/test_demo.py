@@ -87,8 +87,11 @@ def test_demo_writes_every_output_and_reruns_from_cache(demo):
         assert Path(first["outputs"][key]).is_file(), key
     assert first["dataset"]["total"] >= first["dataset"]["succeeded"] > 0
     quality = first["held_out"]["quality"]
-    assert set(quality) == {"max_jump_over_median", "ground_drift", "travel_body_lengths", "travel_per_4s"}
-    assert all(np.isfinite(v) for v in quality.values())
+    assert set(quality) == {
+        "max_jump_over_median", "ground_drift", "travel_body_lengths", "travel_per_4s", "heading_slip_degrees"
+    }  # fmt: skip
+    slip = quality.pop("heading_slip_degrees")  # None when the creature does not travel
+    assert all(np.isfinite(v) for v in quality.values()) and (slip is None or 0 <= slip <= 180)
     assert {"evaluation-report", "success-rate-report", "training-report"} <= demo["artifacts"]
     # The animated creature was held out: no training sequence shows it.
     name = first["held_out"]["name"]

@@ -107,6 +107,43 @@ def test_with_a_leak_a_copied_token_repeats_the_innovation_and_a_rollout_fades_t
     assert rotations <= (P[:, c - 1, 1:, :3] - P[:, 0, 1:, :3]).abs().max() + change[:, 1:, :3].abs().max() / (1 - leak)
 
 
+def test_heading_frame_steps_turn_with_the_decoded_root(random_codec) -> None:
+    """Root steps in the heading frame: teacher-forced, a copied token repeats the last step turned by
+    how far the true root has turned since; a rollout integrates each step turned by the heading of
+    the decoded frame it starts from; the rotations are those of world-frame steps."""
+    from skelgen4d.models.skeleton_ae import heading_change, root_displacements, turn_planar
+
+    codec, batch = random_codec(0.9, heading=True)
+    plain, _ = random_codec(0.9)
+    T = batch.poses.shape[1]
+    batch.poses[:, :, 0, 1] += 0.05 * torch.arange(T, dtype=batch.poses.dtype)  # the root turns about +Y
+    batch.poses[:, :, 0, 3] += 0.02 * torch.arange(T, dtype=batch.poses.dtype)  # while it travels along x
+    tokens, code, _, _ = codec.batch_tokens(batch)
+    P = batch.poses.double()
+    copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)
+    nxt = codec.decode_next(copied, tokens, batch.poses, code, batch.joint_mask).double()
+    turned = heading_change(P[:, :, 0, :3], P[:, 0, 0, :3])  # (B, T)
+    step = root_displacements(P, heading=True)  # (B, T, 2)
+    expected = P[:, 1:-1, 0][..., [3, 5]] + turn_planar(step[:, 1:-1], turned[:, 1:-1])
+    torch.testing.assert_close(nxt[:, 2:, 0][..., [3, 5]], expected, atol=1e-5, rtol=0)
+    assert (step[:, 2:] - (P[:, 2:, 0] - P[:, 1:-1, 0])[..., [3, 5]]).abs().max() > 1e-4  # the root does turn
+    plain_tokens, plain_code, _, _ = plain.batch_tokens(batch)
+    plain_nxt = plain.decode_next(torch.cat([plain_tokens[:, :1], plain_tokens[:, :-1]], 1), plain_tokens, batch.poses,
+                                  plain_code, batch.joint_mask).double()  # fmt: skip
+    valid = batch.joint_mask[:, None, :, None].expand_as(P)[:, 2:]
+    rotations = torch.zeros_like(valid)
+    rotations[..., :3] = True
+    torch.testing.assert_close(nxt[:, 2:][valid & rotations], plain_nxt[:, 2:][valid & rotations], atol=1e-5, rtol=0)
+
+    c = 3
+    rolled = codec.decode_rollout(tokens, code, batch.joint_mask, batch.poses[:, :c]).double()
+    steps = (tokens[:, c:] * codec.token_std + codec.token_mean)[..., -2:].double() * codec.step_std.double()
+    start = torch.cat([P[:, c - 1 : c, 0, :3], rolled[:, c:-1, 0, :3]], dim=1)
+    world = turn_planar(steps, heading_change(start, P[:, 0, 0, :3]))
+    expected = P[:, c - 1 : c, 0][..., [3, 5]] + torch.cumsum(world, dim=1)
+    torch.testing.assert_close(rolled[:, c:, 0][..., [3, 5]], expected, atol=1e-5, rtol=0)
+
+
 def test_an_untrained_residual_transformer_is_constant_velocity(shards: Path, tiny, random_codec) -> None:
     """The residual head (the ablation) starts at zero: next-frame errors equal constant velocity's."""
     codec, _ = random_codec()
