@@ -34,6 +34,14 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye + a * k + b * (k @ k)
 
 
+def matrix_to_yaw(matrix: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (...) their twist about +Y (swing-twist), radians; 0 where undefined."""
+    q = matrix
+    y, x = q[..., 0, 2] - q[..., 2, 0], q[..., 0, 0] + q[..., 2, 2]  # 4 w q_y, 2 (w^2 - q_y^2): twist = 2 atan2(q_y, w)
+    undefined = x * x + y * y < 1e-12
+    return torch.atan2(torch.where(undefined, torch.zeros_like(y), y), torch.where(undefined, torch.ones_like(x), x))
+
+
 def matrix_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotations -> (..., 4) xyzw unit quaternions with w >= 0 (Shepperd's method)."""
     m = matrix

@@ -35,7 +35,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .rotations import axis_angle_to_matrix
+from .rotations import axis_angle_to_matrix, matrix_to_yaw
 
 MAX_JOINTS = 96
 POSE_DIM = 6
@@ -214,14 +214,6 @@ def heading_change(root_rotation: torch.Tensor, anchor_rotation: torch.Tensor) -
     return matrix_to_yaw(
         axis_angle_to_matrix(root_rotation) @ axis_angle_to_matrix(anchor_rotation).transpose(-1, -2).unsqueeze(-3)
     )
-
-
-def matrix_to_yaw(matrix: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (...) their twist about +Y (swing-twist), radians; 0 where undefined."""
-    q = matrix
-    y, x = q[..., 0, 2] - q[..., 2, 0], q[..., 0, 0] + q[..., 2, 2]  # 4 w q_y, 2 (w^2 - q_y^2): twist = 2 atan2(q_y, w)
-    undefined = x * x + y * y < 1e-12
-    return torch.atan2(torch.where(undefined, torch.zeros_like(y), y), torch.where(undefined, torch.ones_like(x), x))
 
 
 def turn_planar(xz: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,7 @@ import torch
 
 from ..data_schemas.errors import InputError
 from ..models.fitting import FitProblem, world_to_poses
-from ..models.skeleton_ae import matrix_to_yaw
+from ..models.rotations import matrix_to_yaw
 from ..models.transforms import skin_rig
 from .export.bvh_writer import write_bvh
 from .export.gltf_writer import write_skinned_glb

@@ -128,3 +128,12 @@ def test_padded_forward_kinematics_equals_the_per_skeleton_one() -> None:
     for b, p in enumerate(skeletons):
         torch.testing.assert_close(world[b, : len(p)], forward_kinematics(local[b, : len(p)], p))
         torch.testing.assert_close(world[b, len(p) :], local[b, len(p) :])
+
+
+def test_matrix_to_yaw_is_scipy_twist_about_y():
+    """The twist about +Y of a swing-twist split, against scipy's quaternion: 2 atan2(q_y, q_w), wrapped."""
+    rots = Rotation.random(200, random_state=3)
+    q = rots.as_quat()  # (N, 4) xyzw
+    expected = np.angle(np.exp(2j * np.arctan2(q[:, 1], q[:, 3])))
+    got = rotations.matrix_to_yaw(torch.from_numpy(rots.as_matrix())).numpy()
+    np.testing.assert_allclose(got, expected, atol=1e-9)
