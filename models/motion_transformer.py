@@ -54,6 +54,12 @@ class MotionTransformerConfig:
     dropout: float = 0.0
     residual: bool = False  # True: predict z_{t+1} - z_t (zero-initialised: an untrained model repeats the last token)
     copy_gate: bool = True  # predict a_d z_t,d + head(h_t): a learned per-dimension share of the last token
+    # The copy gate acts fully on the first ``copy_dims`` dimensions (None: all) and at most
+    # ``copy_rest_max`` on the rest. The trainer uses this for the root's steps: their gate learns
+    # ~0.95-1, so a rollout amplifies any bias of their head by 1 / (1 - a_d) and a creature told to
+    # stand still accelerates (TransformerTrainConfig.step_copy_max).
+    copy_dims: int | None = None
+    copy_rest_max: float = 0.0
     # Each position also reads the state: the sum of all history tokens' first ``state_dims``
     # dimensions (0: no state; the trainer leaves out the root's steps, i.e. where it stands).
     state_dims: int = 0
@@ -217,7 +223,13 @@ class MotionTransformer(nn.Module):
         delta = self.head(self.ln_f(x))  # (B, T, D)
         if not self.config.residual and self.copy is None:
             return delta
-        return prev + delta if self.config.residual else self.copy * prev + delta
+        if self.config.residual:
+            return prev + delta
+        gate = self.copy
+        if self.config.copy_dims is not None:
+            rest = gate.clamp(max=self.config.copy_rest_max)
+            gate = torch.where(torch.arange(gate.shape[0], device=gate.device) < self.config.copy_dims, gate, rest)
+        return gate * prev + delta
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
         """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D).

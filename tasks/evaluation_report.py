@@ -26,7 +26,14 @@ from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
 from .animate import find_generator
 from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards, successful_rows
-from .evaluation.text_control import FEATURE, ground_truth_control, pair_accuracy, pooled_accuracy, text_control
+from .evaluation.text_control import (
+    FEATURE,
+    action_accuracy,
+    ground_truth_control,
+    pair_accuracy,
+    pooled_accuracy,
+    text_control,
+)
 from .training import (
     STAGE_CHECKPOINTS,
     MotionGenerator,
@@ -285,6 +292,8 @@ def evaluation_report(
         "gt_unseen_action_accuracy": pooled_accuracy(truth, unseen),
         "chance": float(np.mean(chance)) if chance else None,
         "unseen_creatures": sorted(unseen),
+        "per_action": action_accuracy(control, rows, seen),
+        "ground_truth_per_action": action_accuracy(truth, rows, seen),
         "per_character": control,
         "ground_truth_per_character": truth,
         "feature": FEATURE,
@@ -446,6 +455,21 @@ def report_markdown(report: dict) -> str:
             f"| {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} | {_fmt(truth.get(name, {}).get('accuracy'))} |"
             for name, v in tc["per_character"].items()
         ]
+        if tc.get("per_action"):
+            truth = tc.get("ground_truth_per_action", {})
+            lines += [
+                "",
+                "Per action, seen creatures. Ground truth: each sequence's last frames, classified the same way; "
+                "a transition such as 'idle to walk' ends like its target action, so there it is no ceiling.",
+                "",
+                "| action | correct / total | accuracy | ground truth |",
+                "|---|---:|---:|---:|",
+            ]
+            lines += [
+                f"| {action} | {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} "
+                f"| {_fmt(truth.get(action, {}).get('accuracy'))} |"
+                for action, v in tc["per_action"].items()
+            ]
     return "\n".join(lines) + "\n"
 
 

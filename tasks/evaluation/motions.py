@@ -85,13 +85,14 @@ class ShardCharacter:
 
 def successful_rows(
     shards_dir: str | os.PathLike[str],
-) -> list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]]:
-    """Every successful shard row as (category, id, prompt, positions (T, J, 3), first pose (J, 6), parents).
+) -> list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...], str]]:
+    """Every successful shard row as (category, id, prompt, positions (T, J, 3), first pose (J, 6), parents,
+    action).
 
     Rows come through the checked shard reader (:func:`~skelgen4d.data_schemas.shards.read_shard`), so a
     damaged shard is an InputError naming it; a row whose ``success`` is not true (null included) is left out.
     """
-    rows: list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]] = []
+    rows: list[tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...], str]] = []
     for file in shard_files(shards_dir):
         for rec in read_shard(file):
             if rec["success"] is not True:
@@ -105,6 +106,7 @@ def successful_rows(
                     arrays["global_positions"],
                     arrays["poses"][0],
                     tuple(int(p) for p in arrays["parents"]),
+                    rec["action"] or "",
                 )
             )
     return rows

@@ -12,6 +12,8 @@ classified against every reference of its character.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import torch
 
@@ -23,7 +25,7 @@ FEATURE = (
     "first frames of the generated length"
 )
 
-Row = tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...]]  # successful_rows' entries
+Row = tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...], str]  # successful_rows' entries
 
 
 def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -81,13 +83,20 @@ def ground_truth_control(rows: list[Row], frames: int) -> dict[str, dict]:
 
     rows : :func:`~skelgen4d.tasks.evaluation.successful_rows`; frames : the generated length. Each
     sequence's last ``frames`` frames are classified against the first ``frames`` frames of every
-    sequence of its character. Returns character -> {actions, correct, total, accuracy, chance}.
+    sequence of its character. Returns character -> {actions, correct, total, accuracy, chance,
+    correct_per_prompt, total_per_prompt}.
     """
     out: dict[str, dict] = {}
     for name, mine in _characters(rows).items():
         refs = _references(mine, frames)
         hits = [_nearest_action(refs, mine, motion_features(r[3][-frames:], np.asarray(r[5]))) == r[2] for r in mine]
-        out[name] = _entry(len({r[2] for r in mine}), int(sum(hits)), len(hits))
+        per_prompt, counts = Counter(), Counter(r[2] for r in mine)
+        for r, hit in zip(mine, hits):
+            per_prompt[r[2]] += int(hit)
+        out[name] = _entry(len(counts), int(sum(hits)), len(hits)) | {
+            "correct_per_prompt": {p: per_prompt[p] for p in sorted(counts)},
+            "total_per_prompt": dict(sorted(counts.items())),
+        }
     return out
 
 
@@ -117,7 +126,10 @@ def text_control(generator, rows: list[Row], frames: int, samples: int, temperat
                 _nearest_action(refs, mine, motion_features(m, parents)) == prompt for m in motions
             )
         correct = int(sum(per_prompt.values()))
-        out[name] = _entry(len(actions), correct, samples * len(actions)) | {"correct_per_prompt": per_prompt}
+        out[name] = _entry(len(actions), correct, samples * len(actions)) | {
+            "correct_per_prompt": per_prompt,
+            "total_per_prompt": dict.fromkeys(actions, samples),
+        }
     return out
 
 
@@ -131,6 +143,26 @@ def pair_accuracy(per_character: dict[str, dict], pairs: set[tuple[str, str]]) -
             if (name, prompt) in pairs:
                 correct, total = correct + hits, total + samples
     return correct / total if total else None
+
+
+def action_accuracy(per_character: dict[str, dict], rows: list[Row], names: set[str]) -> dict[str, dict]:
+    """Correct over total per action (the rows' ``action``; the prompt itself where a row names none),
+    pooled over the characters in ``names``: which actions the prompt chooses and which it does not.
+
+    per_character : :func:`text_control`'s or :func:`ground_truth_control`'s result. Returns action ->
+    {correct, total, accuracy}, actions sorted.
+    """
+    action_of = {(r[0], r[2]): r[6] or r[2] for r in rows}
+    correct: Counter = Counter()
+    total: Counter = Counter()
+    for name, entry in per_character.items():
+        if name not in names:
+            continue
+        for prompt, n in entry.get("total_per_prompt", {}).items():
+            action = action_of.get((name, prompt), prompt)
+            correct[action] += entry["correct_per_prompt"].get(prompt, 0)
+            total[action] += n
+    return {a: {"correct": correct[a], "total": total[a], "accuracy": correct[a] / total[a]} for a in sorted(total)}
 
 
 def pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:

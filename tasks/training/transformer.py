@@ -83,6 +83,9 @@ class TransformerTrainConfig:
     text_whiten: bool = True  # the model reads prompt embeddings whitened over the training prompts
     # The model also reads the running sum of the history's latents (MotionTransformerConfig.state_dims).
     state_input: bool = True
+    # The most of the last token the root's steps copy (MotionTransformerConfig.copy_rest_max; 1: as the
+    # latent's dimensions, 0: their head alone predicts them).
+    step_copy_max: float = 0.9
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05
@@ -404,6 +407,8 @@ def train_transformer(
     config.model.block_size = config.crop
     if config.state_input:  # the state sums the frame-change latents, not the root's steps (where it stands)
         config.model.state_dims = codec.ae.config.total_dim
+    if config.step_copy_max < 1.0:
+        config.model.copy_dims, config.model.copy_rest_max = codec.ae.config.total_dim, config.step_copy_max
     run = StageRun(
         "transformer",
         Path(out_dir) / STAGE_CHECKPOINTS["transformer"],

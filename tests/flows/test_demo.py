@@ -163,6 +163,14 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
     # The classifier's ceiling: the data's own sequences, classified the same way.
     assert set(control["ground_truth_per_character"]) == set(control["per_character"])
     assert control["gt_action_accuracy"] is None or 0 <= control["gt_action_accuracy"] <= 1
+    # Per action, pooled over the seen creatures: the same motions as the seen accuracy.
+    if control["action_accuracy"] is not None:
+        per_action = control["per_action"].values()
+        assert sum(v["correct"] for v in per_action) / sum(v["total"] for v in per_action) == pytest.approx(
+            control["action_accuracy"]
+        )
+        assert set(control["ground_truth_per_action"]) == set(control["per_action"])
+        assert "| action | correct / total |" in markdown
     assert {"gt_action_accuracy", "gt_unseen_action_accuracy"} <= set(first["evaluation"]["text_control"])
     assert "unseen" in anytop and "seen" in anytop
     # AnyTop's sanity ceiling (the ground truth against itself) and the trivial answer (hold the first pose).

@@ -256,3 +256,20 @@ def test_future_heads_score_each_offset_and_leave_generation_alone() -> None:
     torch.testing.assert_close(plain(text, z), z_hat.detach())
     torch.testing.assert_close(plain.rollout(text, z[:, :2], 5)[0], tf.rollout(text, z[:, :2], 5)[0])
     assert float(latent_losses(plain, text, z, mask)[2]) == 0.0
+
+
+def test_the_copy_gate_caps_the_dimensions_past_copy_dims() -> None:
+    """With ``copy_dims`` k the prediction is ``a_d z_t-1,d + head`` on the first k dimensions and
+    ``min(a_d, copy_rest_max) z_t-1,d + head`` on the rest (the root's steps); None: the full gate on all."""
+    torch.manual_seed(0)
+    text, z = torch.randn(2, 16), torch.randn(2, 7, 10)
+    prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)
+    for dims, cap in ((None, 0.0), (6, 0.0), (6, 0.7)):
+        tf = MotionTransformer(replace(TINY, copy_dims=dims, copy_rest_max=cap)).eval()
+        torch.nn.init.uniform_(tf.copy, 0.5, 1.0)  # the head starts at zero: the prediction is the gate's part
+        with torch.no_grad():
+            pred = tf(text, z)
+        gate = tf.copy.detach().clone()
+        if dims is not None:
+            gate[dims:] = gate[dims:].clamp(max=cap)
+        assert torch.allclose(pred, gate * prev, atol=1e-6), (dims, cap)

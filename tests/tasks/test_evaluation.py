@@ -450,7 +450,8 @@ def test_motions_from_shards(tmp_path):
 
 
 def _control_row(category: str, ident: str, action: str, positions: np.ndarray) -> tuple:
-    return (category, ident, f"... the action {action}.", positions, np.zeros((len(PARENTS), 6)), tuple(PARENTS))
+    prompt = f"... the action {action}."
+    return (category, ident, prompt, positions, np.zeros((len(PARENTS), 6)), tuple(PARENTS), action)
 
 
 def test_ground_truth_control_tells_distinct_actions_apart_and_not_identical_ones():
@@ -467,10 +468,40 @@ def test_ground_truth_control_tells_distinct_actions_apart_and_not_identical_one
     ]
     truth = ground_truth_control(rows, 60)
     assert set(truth) == {"Cat", "Dog"}
-    assert truth["Dog"] == {"actions": 3, "correct": 3, "total": 3, "accuracy": 1.0, "chance": pytest.approx(1 / 3)}
+    assert truth["Dog"] == {
+        "actions": 3,
+        "correct": 3,
+        "total": 3,
+        "accuracy": 1.0,
+        "chance": pytest.approx(1 / 3),
+        "correct_per_prompt": {"... the action idle.": 1, "... the action run.": 1, "... the action walk.": 1},
+        "total_per_prompt": {"... the action idle.": 1, "... the action run.": 1, "... the action walk.": 1},
+    }
     assert truth["Cat"]["correct"] == 1 and truth["Cat"]["accuracy"] == 0.5  # the tie goes to the first id
     assert pooled_accuracy(truth, {"Cat", "Dog"}) == pytest.approx(4 / 5)
     assert pooled_accuracy(truth, {"Eel"}) is None
+
+
+def test_action_accuracy_pools_each_action_over_the_named_characters():
+    """Per action: the hits of that action's prompts over their motions, pooled over the named characters
+    (each character's prompt names the action through its rows); unnamed characters count nothing."""
+    from skelgen4d.tasks.evaluation.text_control import action_accuracy
+
+    still = creature(speed=0.0, amp=0.05)
+    rows = [_control_row(c, i, a, still) for c in ("Dog", "Cat", "Eel") for i, a in (("a", "walk"), ("b", "idle"))]
+    control = {  # text_control's shape: 2 samples per prompt
+        "Dog": {"correct_per_prompt": {"... the action walk.": 2, "... the action idle.": 0}},
+        "Cat": {"correct_per_prompt": {"... the action walk.": 1, "... the action idle.": 1}},
+        "Eel": {"correct_per_prompt": {"... the action walk.": 2, "... the action idle.": 2}},
+    }
+    for entry in control.values():
+        entry["total_per_prompt"] = dict.fromkeys(entry["correct_per_prompt"], 2)
+    per_action = action_accuracy(control, rows, {"Dog", "Cat"})
+    assert per_action == {
+        "idle": {"correct": 1, "total": 4, "accuracy": 0.25},
+        "walk": {"correct": 3, "total": 4, "accuracy": 0.75},
+    }
+    assert action_accuracy(control, rows, set()) == {}
 
 
 def test_pair_accuracy_pools_the_named_character_prompt_pairs_only():

@@ -79,6 +79,10 @@ def test_free_rollout_training_logs_its_losses(small_shards: Path, tmp_path: Pat
     logged = {r["step"]: r for r in history}
     assert all(("free_track" in logged[s]) == (s % 2 == 0) for s in logged) and len(logged) >= 4
     assert all(np.isfinite(r["amplitude"]) and r["free_track"] > 0 for r in history if "free_track" in r)
+    # The root's steps (the tokens past the AE latent) copy at most step_copy_max of their last value.
+    model = training.load_checkpoint(tf["checkpoint"])["config"]["model"]
+    assert model["copy_rest_max"] == pytest.approx(config.step_copy_max) and config.step_copy_max < 1.0
+    assert model["copy_dims"] == model["latent_dim"] - 2  # a token: the AE latent, then the two steps
 
 
 def test_the_multi_step_heads_train_and_generation_loads_without_them(small_shards: Path, tmp_path: Path, tiny) -> None:
