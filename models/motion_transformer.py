@@ -225,10 +225,9 @@ class MotionTransformer(nn.Module):
             return delta
         if self.config.residual:
             return prev + delta
-        gate = self.copy
-        if self.config.copy_dims is not None:
-            rest = gate.clamp(max=self.config.copy_rest_max)
-            gate = torch.where(torch.arange(gate.shape[0], device=gate.device) < self.config.copy_dims, gate, rest)
+        gate, k = self.copy, self.config.copy_dims
+        if k is not None:
+            gate = torch.cat([gate[:k], gate[k:].clamp(max=self.config.copy_rest_max)])
         return gate * prev + delta
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:

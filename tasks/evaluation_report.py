@@ -456,7 +456,7 @@ def report_markdown(report: dict) -> str:
             for name, v in tc["per_character"].items()
         ]
         if tc.get("per_action"):
-            truth = tc.get("ground_truth_per_action", {})
+            truth_per_action = tc.get("ground_truth_per_action", {})
             lines += [
                 "",
                 "Per action, seen creatures. Ground truth: each sequence's last frames, classified the same way; "
@@ -467,7 +467,7 @@ def report_markdown(report: dict) -> str:
             ]
             lines += [
                 f"| {action} | {v['correct']} / {v['total']} | {_fmt(v['accuracy'])} "
-                f"| {_fmt(truth.get(action, {}).get('accuracy'))} |"
+                f"| {_fmt(truth_per_action.get(action, {}).get('accuracy'))} |"
                 for action, v in tc["per_action"].items()
             ]
     return "\n".join(lines) + "\n"

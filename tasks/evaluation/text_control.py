@@ -90,9 +90,8 @@ def ground_truth_control(rows: list[Row], frames: int) -> dict[str, dict]:
     for name, mine in _characters(rows).items():
         refs = _references(mine, frames)
         hits = [_nearest_action(refs, mine, motion_features(r[3][-frames:], np.asarray(r[5]))) == r[2] for r in mine]
-        per_prompt, counts = Counter(), Counter(r[2] for r in mine)
-        for r, hit in zip(mine, hits):
-            per_prompt[r[2]] += int(hit)
+        counts = Counter(r[2] for r in mine)
+        per_prompt = Counter(r[2] for r, hit in zip(mine, hits) if hit)
         out[name] = _entry(len(counts), int(sum(hits)), len(hits)) | {
             "correct_per_prompt": {p: per_prompt[p] for p in sorted(counts)},
             "total_per_prompt": dict(sorted(counts.items())),
