@@ -76,6 +76,8 @@ STAGE2_ROWS = {
         "rollout_over_best_baseline",
         "next_frame_position_error",
         "rollout_position_error",
+        "prompt_reliance_early",
+        "prompt_reliance",
     ),
 }
 

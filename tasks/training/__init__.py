@@ -45,6 +45,7 @@ from .transformer import (
     TransformerTrainConfig,
     evaluate_transformer,
     policy_noise,
+    prompt_reliance,
     token_autocorrelation,
     train_transformer,
 )
@@ -74,6 +75,7 @@ __all__ = [
     "load_checkpoint",
     "policy_noise",
     "positions_from_poses",
+    "prompt_reliance",
     "save_checkpoint",
     "shard_files",
     "shards_fingerprint",

@@ -247,6 +247,45 @@ def evaluate_transformer(
     return out
 
 
+@torch.no_grad()
+def prompt_reliance(
+    tf: MotionTransformer,
+    codec: MotionCodec,
+    stream: ShardStream,
+    text_encoder,
+    prompts: dict[str, list[str]],
+    frames: int | None = None,
+    early: int = 8,
+) -> dict[str, float]:
+    """How much the teacher-forced predictions need their prompt: the latent MSE when each sequence is
+    read with another prompt of its creature, over the MSE with its own, minus 1.
+
+    prompts : creature (``SeqRecord.category``) -> its distinct prompts; the other prompt is the one
+    after the sequence's own in that sorted list. frames : the first frames scored (default the
+    model's block size). Positions 1 .. ``early`` - 1 (``prompt_reliance_early``; the frames
+    generation decides the action in) and all positions from 1 (``prompt_reliance``); position 0
+    predicts the anchor, which no prompt changes. 0: the prediction ignores the prompt. Returns {}
+    when no sequence's creature has a second prompt.
+    """
+    tf.eval()
+    frames = frames or tf.config.block_size
+    sums = torch.zeros(2, 2, dtype=torch.float64)  # (own / other prompt, all / early positions)
+    for rec in stream.sequences():
+        names = sorted(prompts.get(rec.category, []))
+        if rec.prompt not in names or len(names) < 2 or rec.frames < 3:
+            continue
+        wrong = names[(names.index(rec.prompt) + 1) % len(names)]
+        cond = SequenceCondition(rec, codec, text_encoder.encode([rec.prompt])[0], min(rec.frames, frames))
+        z = cond.tokens  # (1, T, K)
+        texts = torch.stack([cond.text, text_encoder.encode([wrong])[0].to(codec.device)])  # (2, C)
+        err = (tf(texts, z.expand(2, -1, -1)) - z).pow(2).mean(-1)[:, 1:].double()  # (2, T - 1)
+        sums += torch.stack([err.sum(1), err[:, : early - 1].sum(1)], dim=1).cpu()
+    if sums[0, 0] == 0:
+        return {}
+    ratio = (sums[1] / sums[0].clamp(min=1e-12) - 1.0).tolist()
+    return {"prompt_reliance": ratio[0], "prompt_reliance_early": ratio[1]}
+
+
 NOISE_SCALE_FLOOR = 0.05  # of sigma: a dimension predicted exactly still gets some std (finite log-probs)
 
 
@@ -354,6 +393,16 @@ class _TransformerTrainer:
         for name, stream in self.splits.evaluation().items():
             ev = evaluate_transformer(self.model, self.codec, stream, self.text_encoder, self.config.rollout_frames)
             figures.update({f"{name}_{k}": v for k, v in ev.items()})
+        streams = {"train": self.splits.train, **self.splits.evaluation()}
+        prompts: dict[str, set[str]] = {}
+        for stream in streams.values():
+            for rec in stream.sequences():
+                prompts.setdefault(rec.category, set()).add(rec.prompt)
+        for name, stream in streams.items():
+            reliance = prompt_reliance(
+                self.model, self.codec, stream, self.text_encoder, {k: sorted(v) for k, v in prompts.items()}
+            )
+            figures.update({f"{name}_{k}": v for k, v in reliance.items()})
         self.sigma, scale = policy_noise(self.model, self.codec, self.splits.train, self.text_encoder)
         self.model.noise_scale.copy_(scale.to(self.device))
         figures.update(

@@ -1,5 +1,6 @@
 """The token codec and the transformer at initialisation: generation starts at P_1, a copied token
-is constant velocity, the leak's innovations, the residual head, the copy gate, the policy noise."""
+is constant velocity, the leak's innovations, the residual head, the copy gate, the policy noise,
+the prompt's share of the teacher-forced predictions."""
 
 from __future__ import annotations
 
@@ -208,3 +209,27 @@ def test_the_policy_noise_is_each_token_dimensions_own_residual(shards: Path, ti
     )
     spread = (z[:, 1] - means[:, 0]).std(0)
     torch.testing.assert_close(spread, 0.5 * scale, rtol=0.08, atol=1e-4)
+
+
+def test_prompt_reliance_is_zero_for_a_model_that_ignores_the_prompt(shards: Path, tiny, random_codec) -> None:
+    """``prompt_reliance``: reading each sequence with another prompt of its creature changes nothing
+    for a model whose prompt path is zero (0 exactly), and raises the error of one that reads it;
+    creatures with one prompt are skipped, and so is a stream where no creature has two."""
+    codec, _ = random_codec()
+    train = training.ShardStream(training.shard_files(shards), "train")
+    encoder = make_text_encoder("hash")
+    prompts: dict[str, set[str]] = {}
+    for rec in train.sequences():
+        prompts.setdefault(rec.category, set()).add(rec.prompt)
+    both = {k: sorted(v) for k, v in prompts.items()}
+    assert any(len(v) >= 2 for v in both.values())
+    torch.manual_seed(0)
+    tf = MotionTransformer(replace(tiny.tf, latent_dim=codec.token_dim, text_dim=encoder.dim)).eval()
+    torch.nn.init.normal_(tf.head.weight, std=0.3)
+    torch.nn.init.zeros_(tf.psi.weight)
+    deaf = training.prompt_reliance(tf, codec, train, encoder, both)
+    assert deaf == {"prompt_reliance": 0.0, "prompt_reliance_early": 0.0}
+    torch.nn.init.normal_(tf.psi.weight, std=2.0)
+    heard = training.prompt_reliance(tf, codec, train, encoder, both)
+    assert heard["prompt_reliance"] != 0.0 and heard["prompt_reliance_early"] != 0.0
+    assert training.prompt_reliance(tf, codec, train, encoder, {k: v[:1] for k, v in both.items()}) == {}
