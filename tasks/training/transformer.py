@@ -253,15 +253,15 @@ def prompt_reliance(
     codec: MotionCodec,
     stream: ShardStream,
     text_encoder,
-    prompts: dict[str, list[str]],
+    prompts: dict[str, set[str]],
     frames: int | None = None,
     early: int = 8,
 ) -> dict[str, float]:
     """How much the teacher-forced predictions need their prompt: the latent MSE when each sequence is
     read with another prompt of its creature, over the MSE with its own, minus 1.
 
-    prompts : creature (``SeqRecord.category``) -> its distinct prompts; the other prompt is the one
-    after the sequence's own in that sorted list. frames : the first frames scored (default the
+    prompts : creature (``SeqRecord.category``) -> its distinct prompts (over every split); the other
+    prompt is the one after the sequence's own in their sorted order. frames : the first frames scored (default the
     model's block size). Positions 1 .. ``early`` - 1 (``prompt_reliance_early``; the frames
     generation decides the action in) and all positions from 1 (``prompt_reliance``); position 0
     predicts the anchor, which no prompt changes. 0: the prediction ignores the prompt. Returns {}
@@ -399,9 +399,7 @@ class _TransformerTrainer:
             for rec in stream.sequences():
                 prompts.setdefault(rec.category, set()).add(rec.prompt)
         for name, stream in streams.items():
-            reliance = prompt_reliance(
-                self.model, self.codec, stream, self.text_encoder, {k: sorted(v) for k, v in prompts.items()}
-            )
+            reliance = prompt_reliance(self.model, self.codec, stream, self.text_encoder, prompts)
             figures.update({f"{name}_{k}": v for k, v in reliance.items()})
         self.sigma, scale = policy_noise(self.model, self.codec, self.splits.train, self.text_encoder)
         self.model.noise_scale.copy_(scale.to(self.device))

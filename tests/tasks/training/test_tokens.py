@@ -221,15 +221,16 @@ def test_prompt_reliance_is_zero_for_a_model_that_ignores_the_prompt(shards: Pat
     prompts: dict[str, set[str]] = {}
     for rec in train.sequences():
         prompts.setdefault(rec.category, set()).add(rec.prompt)
-    both = {k: sorted(v) for k, v in prompts.items()}
-    assert any(len(v) >= 2 for v in both.values())
+    assert any(len(v) >= 2 for v in prompts.values())
     torch.manual_seed(0)
     tf = MotionTransformer(replace(tiny.tf, latent_dim=codec.token_dim, text_dim=encoder.dim)).eval()
     torch.nn.init.normal_(tf.head.weight, std=0.3)
     torch.nn.init.zeros_(tf.psi.weight)
-    deaf = training.prompt_reliance(tf, codec, train, encoder, both)
+    deaf = training.prompt_reliance(tf, codec, train, encoder, prompts)
     assert deaf == {"prompt_reliance": 0.0, "prompt_reliance_early": 0.0}
     torch.nn.init.normal_(tf.psi.weight, std=2.0)
-    heard = training.prompt_reliance(tf, codec, train, encoder, both)
+    heard = training.prompt_reliance(tf, codec, train, encoder, prompts)
     assert heard["prompt_reliance"] != 0.0 and heard["prompt_reliance_early"] != 0.0
-    assert training.prompt_reliance(tf, codec, train, encoder, {k: v[:1] for k, v in both.items()}) == {}
+    assert (
+        training.prompt_reliance(tf, codec, train, encoder, {k: set(sorted(v)[:1]) for k, v in prompts.items()}) == {}
+    )
