@@ -24,6 +24,8 @@ from pydantic import BaseModel
 
 from ..data_schemas.atomic import write_text_atomic
 from ..data_schemas.errors import InputError
+from ..data_schemas.hashing import digest
+from ..models.device import resolve_device
 from .animate import find_generator
 from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards, successful_rows
 from .evaluation.text_control import (
@@ -35,11 +37,14 @@ from .evaluation.text_control import (
     text_control,
 )
 from .training import (
+    CODE_VERSION,
     STAGE_CHECKPOINTS,
     MotionGenerator,
     finished_result,
     load_checkpoint,
     positions_from_poses,
+    shard_files,
+    shards_fingerprint,
     split_of,
     unseen_categories,
 )
@@ -236,17 +241,42 @@ def stage2_figures(checkpoints: str | os.PathLike[str]) -> dict:
     return figures
 
 
-def evaluation_report(
+def model_figures_key(
+    data_root: str | os.PathLike[str],
+    checkpoints: str | os.PathLike[str],
+    config: EvaluationConfig = EvaluationConfig(),
+    device: str = "auto",
+) -> str:
+    """Identity of :func:`model_figures`' result: the shards' and the stage checkpoints' names, sizes
+    and mtimes, the settings, the device it runs on and the code version (any retraining, refit or
+    code change gives a new key; a dataset re-run served from its cache does not)."""
+    root = Path(checkpoints)
+    stages = sorted(
+        (rel, (root / rel).stat().st_size, (root / rel).stat().st_mtime_ns)
+        for rel in STAGE_CHECKPOINTS.values()
+        if (root / rel).exists()
+    )
+    blob = {
+        "shards": shards_fingerprint(shard_files(data_root)),
+        "checkpoints": stages,
+        "config": config.model_dump(),
+        "device": str(resolve_device(device)),
+        "code": CODE_VERSION,
+    }
+    return digest(blob, length=None)
+
+
+def model_figures(
     data_root: str | os.PathLike[str],
     checkpoints: str | os.PathLike[str],
     config: EvaluationConfig = EvaluationConfig(),
     device: str = "auto",
 ) -> dict:
-    """Stage-1 figures, stage-2 figures and AnyTop's metrics in one JSON-ready dict."""
+    """The report's figures of the trained models: the stage-2 validation figures, AnyTop's metrics
+    and text control (everything that generates motions: the report's cost). JSON-ready dict with
+    keys stage2, anytop, text_control, seconds."""
     start = time.perf_counter()
-    report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": config.model_dump()}
-    report["stage1"] = stage1_figures(data_root)
-    report["stage2"] = stage2_figures(checkpoints)
+    report: dict = {"stage2": stage2_figures(checkpoints)}
     generator_path = find_generator(checkpoints)
     characters = characters_from_shards(data_root)
     if not characters:
@@ -302,6 +332,23 @@ def evaluation_report(
     }
     report["seconds"] = time.perf_counter() - start
     return report
+
+
+def evaluation_report(
+    data_root: str | os.PathLike[str],
+    checkpoints: str | os.PathLike[str],
+    config: EvaluationConfig = EvaluationConfig(),
+    device: str = "auto",
+    figures: dict | None = None,
+) -> dict:
+    """Stage-1 figures, stage-2 figures and AnyTop's metrics in one JSON-ready dict.
+
+    ``figures``: :func:`model_figures` of the same inputs when already computed (a cached run), else
+    they are computed here. Stage 1 is always read afresh: it names the last dataset run.
+    """
+    report: dict = {"data_root": str(data_root), "checkpoints": str(checkpoints), "config": config.model_dump()}
+    report["stage1"] = stage1_figures(data_root)
+    return report | (figures if figures is not None else model_figures(data_root, checkpoints, config, device))
 
 
 def summary(report: dict) -> dict:

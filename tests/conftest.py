@@ -11,10 +11,13 @@ also in a subprocess) fails the test with a message saying to mark it slow.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -108,3 +111,42 @@ def validate_glb():
         return json.loads(out.stdout)
 
     return run
+
+
+@pytest.fixture(scope="session")
+def prefect_home_template(tmp_path_factory) -> Path:
+    """A ``PREFECT_HOME`` whose SQLite database holds every migration, made once per session.
+
+    A server started on a new home migrates its database first: about 8 of the 16 s a first
+    ``dataset run`` waits on 2 cores. Homes copied from this one start as a user's second run does.
+    """
+    home = tmp_path_factory.mktemp("prefect-home-template")
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"} | {"PREFECT_HOME": str(home)}
+    command = [sys.executable, "-m", "prefect", "server", "database", "upgrade", "--yes"]
+    subprocess.run(command, env=env, check=True, capture_output=True, timeout=300)
+    return home
+
+
+@pytest.fixture
+def prefect_home(tmp_path, prefect_home_template) -> Path:
+    """A new, migrated ``PREFECT_HOME`` for this test alone (a copy of the session's template)."""
+    return Path(shutil.copytree(prefect_home_template, tmp_path / "prefect-home"))
+
+
+@pytest.fixture(scope="session")
+def prefect_api(prefect_home_template, tmp_path_factory, request):
+    """A function starting a real Prefect server for a ``with`` block, on a copy of the migrated
+    template, with this process's flow runs sent to it: what ``prefect_test_harness`` gives, less
+    the 8 s of migrating a new database."""
+    from skelgen4d.flows.server import running_server, use_server
+
+    @contextlib.contextmanager
+    def start() -> Iterator[str]:
+        if request.config.getoption("--fast"):
+            raise RuntimeError("this test starts a Prefect server: mark it @pytest.mark.slow (scripts/test --fast)")
+        folder = tmp_path_factory.mktemp("prefect-api")
+        home = shutil.copytree(prefect_home_template, folder / "prefect-home")
+        with running_server(home=home) as url, use_server(url):
+            yield url
+
+    return start

@@ -25,10 +25,8 @@ from skelgen4d.tasks.zoo import write_zoo
 
 
 @pytest.fixture(scope="module")
-def prefect_server():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
+def prefect_server(prefect_api):
+    with prefect_api():
         yield
 
 
@@ -242,12 +240,12 @@ def test_second_run_on_a_locked_root_refuses(tmp_path):
         pass
 
 
-def _cli_env(tmp_path: Path) -> dict:
+def _cli_env(prefect_home: Path) -> dict:
     env = dict(os.environ)
     env.pop("PREFECT_API_URL", None)
     env.update(
         {
-            "PREFECT_HOME": str(tmp_path / "prefect-home"),
+            "PREFECT_HOME": str(prefect_home),
             "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
             "DO_NOT_TRACK": "1",
             "PYTHONUNBUFFERED": "1",
@@ -256,47 +254,32 @@ def _cli_env(tmp_path: Path) -> dict:
     return env
 
 
-@pytest.mark.parametrize("kill_at", ["mid-sequences", "shards"])
-def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
+def test_sigkill_twice_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, prefect_home):
+    """A run killed while sequences are being written, the next one killed once shard files start to
+    appear, then a third: after each kill the listed shards are complete and nothing partial is
+    visible, and the third run finishes the dataset."""
     data = tmp_path / "data"
-    cmd = [
-        sys.executable,
-        "-m",
-        "skelgen4d",
-        "dataset",
-        "run",
-        "--source",
-        str(zoo_dir),
-        "--data-root",
-        str(data),
-        "--frames",
-        "12",
-        "--rig",
-        "source",
-        "--windows",
-        "first",
-        "--json",
-    ]
-    proc = subprocess.Popen(
-        cmd, env=_cli_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True
-    )
-    # Kill while sequences are being written, or once shard files start to appear.
-    deadline = time.time() + 300
-    while proc.poll() is None and time.time() < deadline:
-        if kill_at == "mid-sequences" and len(list((data / "records").glob("*.json"))) >= 3:
-            break
-        if kill_at == "shards" and any((data / "shards").glob("*")):
-            break
-        time.sleep(0.02)
-    killed = proc.poll() is None
-    if killed:
-        os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert killed, "the run finished before the kill point"
-    # Whatever was on disk at the kill: listed shards are complete, and nothing partial is visible.
-    for shard in dataset.current_shards(data):
-        pq.read_table(shard)
-    rerun = subprocess.run(cmd, env=_cli_env(tmp_path), capture_output=True, text=True, timeout=600)
+    cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(zoo_dir), "--data-root", str(data)]
+    cmd += ["--frames", "12", "--rig", "source", "--windows", "first", "--json"]
+    for kill_at in ("mid-sequences", "shards"):
+        proc = subprocess.Popen(
+            cmd, env=_cli_env(prefect_home), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True
+        )
+        deadline = time.time() + 300
+        while proc.poll() is None and time.time() < deadline:
+            if kill_at == "mid-sequences" and len(list((data / "records").glob("*.json"))) >= 3:
+                break
+            if kill_at == "shards" and any((data / "shards").glob("*")):
+                break
+            time.sleep(0.02)
+        killed = proc.poll() is None
+        if killed:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert killed, f"the run finished before the kill point ({kill_at})"
+        for shard in dataset.current_shards(data):  # what a reader lists is complete
+            pq.read_table(shard)
+    rerun = subprocess.run(cmd, env=_cli_env(prefect_home), capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     summary = json.loads(rerun.stdout)
     ids = _shard_ids(data)
@@ -307,10 +290,10 @@ def test_sigkill_then_rerun_leaves_complete_shards(zoo_dir, tmp_path, kill_at):
     _no_partial_files(data)
 
 
-def _cli_run(tmp_path: Path, source: Path, data: Path, *options: str) -> dict:
+def _cli_run(prefect_home: Path, source: Path, data: Path, *options: str) -> dict:
     cmd = [sys.executable, "-m", "skelgen4d", "dataset", "run", "--source", str(source), "--data-root", str(data)]
     result = subprocess.run(
-        cmd + list(options) + ["--json"], env=_cli_env(tmp_path), capture_output=True, text=True, timeout=600
+        cmd + list(options) + ["--json"], env=_cli_env(prefect_home), capture_output=True, text=True, timeout=600
     )
     assert result.returncode == 0, result.stderr[-3000:]
     return json.loads(result.stdout)
@@ -346,7 +329,7 @@ def _glb_clips_fitted(data: Path) -> None:
                 assert row["success"] == outcome.success and row["mse"] == pytest.approx(outcome.mse)
 
 
-def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_path):
+def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_path, prefect_home):
     """GLBs and a BVH side by side, with the default geometric rig: exit 0, every GLB clip fitted,
     the BVH a skeleton-only row, the README skipped with its reason; a row equals what fit prints."""
     folder = tmp_path / "downloads"
@@ -356,7 +339,7 @@ def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_p
     (folder / "01_01.bvh").symlink_to(shared_data / "bvh" / "cmu" / "01_01.bvh")
     (folder / "README.md").write_text("downloaded from the web")
     data = tmp_path / "data"
-    summary = _cli_run(tmp_path, folder, data, "--kind", "generic", "--frames", "4", "--windows", "first")
+    summary = _cli_run(prefect_home, folder, data, "--kind", "generic", "--frames", "4", "--windows", "first")
     assert summary["skeleton_motion"] == 1 and summary["skipped"] == [
         {"path": str(folder / "README.md"), "reason": "not an animation format (.md)"}
     ]
@@ -367,7 +350,7 @@ def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_p
     fitted = subprocess.run(
         [sys.executable, "-m", "skelgen4d", "fit", str(folder / "Fox.glb"), "--rig", "geometric"]
         + ["--clip", "Run", "--frames", "4", "--json"],
-        env=_cli_env(tmp_path),
+        env=_cli_env(prefect_home),
         capture_output=True,
         text=True,
         timeout=300,
@@ -380,12 +363,12 @@ def test_flat_mixed_folder_of_real_files_with_the_default_rig(shared_data, tmp_p
     assert printed["mse"] == pytest.approx(row["mse"], rel=1e-5, abs=1e-12)
 
 
-def test_nested_shared_data_folder(shared_data, tmp_path):
+def test_nested_shared_data_folder(shared_data, tmp_path, prefect_home):
     """The whole nested ``shared/data`` (glTF, FBX, BVH, PC2, uid lists, licences): exit 0, every GLB
     clip fitted or flagged static, every other entry listed with its reason."""
     data = tmp_path / "data"
     summary = _cli_run(
-        tmp_path, shared_data, data, "--kind", "generic", "--rig", "motion", "--frames", "4", "--windows", "first"
+        prefect_home, shared_data, data, "--kind", "generic", "--rig", "motion", "--frames", "4", "--windows", "first"
     )
     assert summary["total"] > 50 and summary["skeleton_motion"] >= 1
     _every_entry_accounted_for(shared_data, summary, data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -36,16 +37,14 @@ def _artifact_keys(flow_run_id) -> set[str]:
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    from prefect.testing.utilities import prefect_test_harness
-
+def demo(tmp_path_factory, prefect_api):
     from skelgen4d.flows.demo import DemoParams, demo_flow
 
     out = tmp_path_factory.mktemp("demo")
     params = DemoParams(
         out=str(out), creatures=6, vertices=400, seconds=2.0, steps=TINY_STEPS, frames=FRAMES, samples=2
     )
-    with prefect_test_harness(server_startup_timeout=120):
+    with prefect_api():
         state = demo_flow(params, return_state=True)
         first = state.result()
         keys = _artifact_keys(state.state_details.flow_run_id)
@@ -102,6 +101,10 @@ def test_demo_writes_every_output_and_reruns_from_cache(demo):
     assert second["dataset"]["served_from_cache"] == second["dataset"]["total"]
     assert all(second["training_cached"].values()) and not any(first["training_cached"].values())
     assert second["checkpoints"] == first["checkpoints"]
+    # The evaluation's generated figures too; stage 1 is read afresh (it names the new dataset run).
+    assert second["evaluation"]["cached"] and not first["evaluation"]["cached"]
+    assert second["evaluation"]["anytop"] == first["evaluation"]["anytop"]
+    assert second["evaluation"]["text_control"] == first["evaluation"]["text_control"]
 
 
 def test_animation_exports_validate_round_trip_and_keep_bones(demo, validate_glb):
@@ -192,6 +195,7 @@ def test_eval_report_cli_prints_json_and_writes_files(demo):
     payload = json.loads(result.output.strip().splitlines()[-1])
     assert Path(payload["json"]).parent == demo["out"] / "cli-report" and Path(payload["markdown"]).is_file()
     assert json.loads(Path(payload["json"]).read_text())["config"]["repetitions"] == 2
+    assert payload["cached"] is False  # other settings than the demo's: computed, not served
     assert set(payload["anytop"]) >= {
         "coverage",
         "local_diversity",
@@ -240,3 +244,21 @@ def test_animating_a_textured_gltf_keeps_its_uvs_materials_and_texture(demo, sha
 
     assert image_bytes(out, image) == image_bytes(source, src_image) and image["mimeType"] == "image/png"
     assert struct.unpack(">I", image_bytes(out, image)[16:20])[0] > 0  # a real PNG (its IHDR width)
+
+
+def test_model_figures_key_follows_checkpoints_settings_and_shards(demo):
+    from skelgen4d.tasks.evaluation_report import EvaluationConfig, model_figures_key
+
+    data, checkpoints = demo["out"] / "data", demo["out"] / "checkpoints"
+    config = EvaluationConfig(samples=2)
+    key = model_figures_key(data, checkpoints, config, "cpu")
+    assert key == model_figures_key(data, checkpoints, EvaluationConfig(samples=2), "cpu")
+    assert key != model_figures_key(data, checkpoints, EvaluationConfig(samples=3), "cpu")
+    for path in (checkpoints / "transformer" / "transformer.pt", next((data / "shards").glob("*.parquet"))):
+        stat = path.stat()
+        os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1))  # a rewrite, as far as the key can tell
+        try:
+            assert model_figures_key(data, checkpoints, config, "cpu") != key, path
+        finally:
+            os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert model_figures_key(data, checkpoints, config, "cpu") == key

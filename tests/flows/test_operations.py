@@ -191,10 +191,11 @@ def test_prefect_yaml_declares_the_same_deployments(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def server(tmp_path_factory, prefect_home_template):
     from skelgen4d.flows.server import running_server
 
-    with running_server(home=tmp_path_factory.mktemp("prefect-home")) as url:
+    home = shutil.copytree(prefect_home_template, tmp_path_factory.mktemp("server") / "prefect-home")
+    with running_server(home=home) as url:
         yield url
 
 

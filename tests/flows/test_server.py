@@ -46,9 +46,9 @@ def alive(pid: int) -> bool:
 
 
 @pytest.fixture
-def prefect_env(tmp_path):
+def prefect_env(prefect_home):
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
-    env["PREFECT_HOME"] = str(tmp_path / "prefect-home")
+    env["PREFECT_HOME"] = str(prefect_home)
     return env
 
 
@@ -76,9 +76,9 @@ def test_server_stops_after_sigkill_of_its_run(prefect_env):
         assert not Path(folder).exists(), f"the SIGKILLed run left its server folder {folder}"
 
 
-def test_server_stops_with_its_block_and_a_configured_url_starts_none(monkeypatch, tmp_path):
+def test_server_stops_with_its_block_and_a_configured_url_starts_none(monkeypatch, prefect_home):
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect-home"))
+    monkeypatch.setenv("PREFECT_HOME", str(prefect_home))
     with ephemeral_server() as server:
         assert server is not None and health(server.url)
         assert os.environ["PREFECT_API_URL"] == server.url

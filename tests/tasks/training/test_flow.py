@@ -1,4 +1,4 @@
-"""The training flow on a real Prefect (the test harness): it trains, then serves every stage from
+"""The training flow on a real Prefect server: it trains, then serves every stage from
 its cache, and recomputes only what was deleted."""
 
 from __future__ import annotations
@@ -9,14 +9,12 @@ from pathlib import Path
 import pytest
 
 
-@pytest.mark.slow  # a Prefect server (the test harness)
-def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path: Path) -> None:
-    from prefect.testing.utilities import prefect_test_harness
-
+@pytest.mark.slow  # a Prefect server (a real server)
+def test_prefect_flow_trains_then_serves_from_cache(small_shards: Path, tmp_path: Path, prefect_api) -> None:
     from skelgen4d.flows.train import run_training
 
     steps = {"ae": 6, "transformer": 4, "grpo": 2}
-    with prefect_test_harness(server_startup_timeout=120):
+    with prefect_api():
         first = run_training(small_shards, steps=steps, device="cpu", text_encoder="hash", out_dir=tmp_path)
         assert set(first) == {"checkpoints", "ae", "transformer", "grpo"}
         assert {"val_ae_floor_pose_error", "val_repeat_last_pose_error", "val_floor_over_repeat_last"} <= set(
