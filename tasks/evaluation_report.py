@@ -111,24 +111,17 @@ def generate_for_characters(
     """
     out: dict[str, list[np.ndarray]] = {}
     for name, character in characters.items():
-        n = len(character.ids)
-        per_condition = [len(range(i, config.samples, n)) for i in range(n)]
-        motions: list[np.ndarray] = []
-        for i, count in enumerate(per_condition):
-            if count == 0:
-                continue
-            poses = generator.generate(
-                character.first_poses[i],
-                character.parents,
-                character.prompts[i],
-                config.frames,
-                temperature=config.temperature,
-                seed=config.seed + i,
-                samples=count,
-            )  # (count, frames, J, 6)
-            positions = positions_from_poses(torch.as_tensor(poses), character.parents).numpy()  # (count, frames, J, 3)
-            motions.extend(np.asarray(p, dtype=np.float32) for p in positions)
-        out[name] = motions
+        conditions = sorted(i % len(character.ids) for i in range(config.samples))  # its sequences in turn
+        poses = generator.generate_batch(
+            np.stack([character.first_poses[i] for i in conditions]),
+            character.parents,
+            [character.prompts[i] for i in conditions],
+            config.frames,
+            temperature=config.temperature,
+            seed=config.seed,
+        )  # (samples, frames, J, 6), one batch per character
+        positions = positions_from_poses(torch.as_tensor(poses), character.parents).numpy()  # (samples, frames, J, 3)
+        out[name] = [np.asarray(p, dtype=np.float32) for p in positions]
     return out
 
 

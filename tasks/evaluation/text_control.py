@@ -102,7 +102,8 @@ def ground_truth_control(rows: list[Row], frames: int) -> dict[str, dict]:
 def text_control(generator, rows: list[Row], frames: int, samples: int, temperature: float, seed: int) -> dict:
     """For each character and each of its actions (distinct prompts), generate ``samples`` motions of
     ``frames`` frames from one common first pose and skeleton (the character's first sequence's, so
-    only the prompt differs) and classify each by the nearest reference of that character.
+    only the prompt differs; one batch per character) and classify each by the nearest reference of
+    that character.
 
     generator : a :class:`~skelgen4d.tasks.training.MotionGenerator`; rows :
     :func:`~skelgen4d.tasks.evaluation.successful_rows`. Returns character -> {actions, correct,
@@ -115,15 +116,14 @@ def text_control(generator, rows: list[Row], frames: int, samples: int, temperat
         actions = sorted({r[2] for r in mine})
         refs = _references(mine, frames)
         parents, first = np.asarray(mine[0][5]), mine[0][4]
-        per_prompt: dict[str, int] = {}
-        for k, prompt in enumerate(actions):
-            poses = generator.generate(
-                first, parents, prompt, frames, temperature=temperature, seed=seed + 1000 + k, samples=samples
-            )
-            motions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
-            per_prompt[prompt] = sum(
-                _nearest_action(refs, mine, motion_features(m, parents)) == prompt for m in motions
-            )
+        asked = [prompt for prompt in actions for _ in range(samples)]  # every action's samples in one batch
+        poses = generator.generate_batch(
+            np.repeat(np.asarray(first)[None], len(asked), axis=0), parents, asked, frames, temperature, seed + 1000
+        )
+        motions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
+        per_prompt = dict.fromkeys(actions, 0)
+        for prompt, motion in zip(asked, motions):
+            per_prompt[prompt] += int(_nearest_action(refs, mine, motion_features(motion, parents)) == prompt)
         correct = int(sum(per_prompt.values()))
         out[name] = _entry(len(actions), correct, samples * len(actions)) | {
             "correct_per_prompt": per_prompt,

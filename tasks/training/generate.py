@@ -26,7 +26,6 @@ class MotionGenerator:
         self.sigma = float(state["sigma"])
         self.text_encoder = make_text_encoder(state["config"]["text_encoder"])
 
-    @torch.no_grad()
     def generate(
         self,
         first_pose: np.ndarray,
@@ -44,24 +43,38 @@ class MotionGenerator:
         ``block_size``. Every frame is decoded relative to ``P_1`` and the root's steps are
         integrated from ``P_1``'s root, so the motion starts where the skeleton stands.
         """
+        first = np.repeat(np.asarray(first_pose)[None], samples, axis=0)
+        return self.generate_batch(first, parents, [prompt] * samples, frames, temperature, seed)
+
+    @torch.no_grad()
+    def generate_batch(
+        self,
+        first_poses: np.ndarray,
+        parents: np.ndarray,
+        prompts: list[str],
+        frames: int,
+        temperature: float = 0.0,
+        seed: int = 0,
+    ) -> np.ndarray:
+        """N conditions of one skeleton in one rollout: (N, J, 6) raw first poses + N prompts ->
+        (N, frames, J, 6) raw poses, as :meth:`generate` makes each (one seeded noise stream for the
+        batch: N copies of one condition are exactly ``generate(..., samples=N)``)."""
         dev, codec = self.device, self.codec
+        if len(prompts) != len(first_poses):
+            raise ValueError(f"{len(prompts)} prompts for {len(first_poses)} first poses")
         parents = np.asarray(parents, dtype=np.int64)
-        anchor = torch.as_tensor(first_pose, dtype=torch.float32, device=dev)[None]  # (1, J, 6)
-        mask = torch.ones(1, anchor.shape[1], dtype=torch.bool, device=dev)
-        par = torch.as_tensor(parents, device=dev)[None]
-        depth = torch.as_tensor(joint_depths(parents), device=dev)[None]
-        code = codec.code(par, depth, mask, anchor)  # (1, J, E)
-        z1 = codec.standardise(codec.raw_tokens(anchor[:, None], code, mask[:, None], anchor))  # (1, 1, K)
-        text = self.text_encoder.encode([prompt]).to(dev).expand(samples, -1)
+        anchor = torch.as_tensor(np.asarray(first_poses), dtype=torch.float32, device=dev)  # (N, J, 6)
+        N, J = anchor.shape[:2]
+        mask = torch.ones(N, J, dtype=torch.bool, device=dev)
+        par = torch.as_tensor(parents, device=dev)[None].expand(N, -1)
+        depth = torch.as_tensor(joint_depths(parents), device=dev)[None].expand(N, -1)
+        code = codec.code(par, depth, mask, anchor)  # (N, J, E)
+        z1 = codec.standardise(codec.raw_tokens(anchor[:, None], code, mask[:, None], anchor))  # (N, 1, K)
+        text = self.text_encoder.encode(list(prompts)).to(dev)  # (N, C)
         gen = torch.Generator(device=dev).manual_seed(int(seed))
         z, _ = self.model.rollout(
-            text,
-            z1.expand(samples, -1, -1),
-            frames - 1,
-            sigma=temperature * self.sigma,
-            generator=gen,
-            guidance=self.model.config.guidance,
+            text, z1, frames - 1, sigma=temperature * self.sigma, generator=gen, guidance=self.model.config.guidance
         )
-        poses = codec.decode(z, code.expand(samples, -1, -1), mask.expand(samples, -1), anchor.expand(samples, -1, -1))
-        poses[:, 0] = anchor[0]
+        poses = codec.decode(z, code, mask, anchor)  # (N, frames, J, 6)
+        poses[:, 0] = anchor
         return poses.cpu().numpy()

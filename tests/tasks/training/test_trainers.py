@@ -194,6 +194,16 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(shards: Path, tmp_path
     )
     greedy = gen.generate(rec.poses[0], rec.parents, rec.prompt, frames=10, samples=2)
     np.testing.assert_allclose(greedy[0], greedy[1], atol=1e-5)  # equal up to batched float summation order
+    # A batch of different conditions (first pose, prompt) gives each row what it gives alone (greedy).
+    other = next(
+        r for r in training.ShardStream(files, "train").sequences() if r.parents.tolist() == rec.parents.tolist()
+    )
+    first = np.stack([rec.poses[0], other.poses[3]])
+    both = gen.generate_batch(first, rec.parents, [rec.prompt, other.prompt], frames=tiny.tf.block_size + 4)
+    for row, prompt in enumerate([rec.prompt, other.prompt]):
+        alone = gen.generate(first[row], rec.parents, prompt, frames=tiny.tf.block_size + 4)[0]
+        np.testing.assert_allclose(both[row], alone, atol=1e-4)
+    assert not np.allclose(both[0], both[1], atol=1e-3)
 
 
 def test_damaged_shards_and_checkpoints_are_clear_errors(tmp_path: Path, tiny) -> None:
