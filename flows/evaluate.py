@@ -22,6 +22,7 @@ from ..tasks.evaluation_report import (
     model_figures,
     model_figures_key,
     report_markdown,
+    stage1_figures,
     summary,
     write_evaluation_report,
 )
@@ -83,6 +84,7 @@ def evaluate_flow(params: EvaluateParams) -> dict:
     """One evaluation report of a dataset run and the models trained on it. The models' figures come
     from the cache when the shards, checkpoints, settings and code are those of an earlier report
     into the same folder; ``cached`` in the result says so."""
+    stage1_figures(params.data_root)  # no dataset report: one clear error before any motion is generated
     out = params.output_dir().resolve()
     storage = out / ".prefect-results"  # a Path: a string would name a storage block
     storage.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,9 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -262,3 +265,16 @@ def test_model_figures_key_follows_checkpoints_settings_and_shards(demo):
         finally:
             os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
     assert model_figures_key(data, checkpoints, config, "cpu") == key
+
+
+def test_eval_report_without_a_dataset_report_fails_before_generating(demo, tmp_path):
+    """Shards and checkpoints but no reports/report.json: one error naming it, and nothing generated."""
+    data = tmp_path / "data"
+    shutil.copytree(demo["out"] / "data" / "shards", data / "shards")
+    command = [sys.executable, "-m", "skelgen4d", "eval", "report", "--data-root", str(data)]
+    command += ["--checkpoints", str(demo["out"] / "checkpoints"), "--samples", "2", "--device", "cpu", "--json"]
+    out = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "no dataset report (reports/report.json)" in json.loads(out.stdout)["error"]
+    assert "Traceback" not in out.stderr, out.stderr[-3000:]
+    assert not (data / "reports" / ".model-figures").exists()
