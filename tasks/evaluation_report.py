@@ -27,7 +27,13 @@ from ..data_schemas.errors import InputError
 from ..data_schemas.hashing import digest
 from ..models.device import resolve_device
 from .animate import find_generator
-from .evaluation import METRICS, ShardCharacter, anytop_metrics, characters_from_shards, successful_rows
+from .evaluation import (
+    METRICS,
+    ShardCharacter,
+    anytop_metrics,
+    characters_from_rows,
+    successful_rows,
+)
 from .evaluation.text_control import (
     FEATURE,
     action_accuracy,
@@ -271,7 +277,8 @@ def model_figures(
     start = time.perf_counter()
     report: dict = {"stage2": stage2_figures(checkpoints)}
     generator_path = find_generator(checkpoints)
-    characters = characters_from_shards(data_root)
+    rows = successful_rows(data_root)
+    characters = characters_from_rows(rows)
     if not characters:
         raise InputError(data_root, "the shards hold no successful sequence to evaluate against")
     generator = MotionGenerator(generator_path, device=device)
@@ -300,7 +307,6 @@ def model_figures(
     for split, figures in reference_figures(characters, config, splits).items():
         (anytop if split == "all" else anytop[split]).update(figures)
     report["anytop"] = anytop
-    rows = successful_rows(data_root)
     frames = config.control_frames
     control = text_control(generator, rows, frames, config.control_samples, config.temperature, config.seed)
     truth = ground_truth_control(rows, frames)

@@ -106,6 +106,7 @@ from .costs import (
 from .motions import (
     ShardCharacter,
     character_of,
+    characters_from_rows,
     characters_from_shards,
     load_motion_dir,
     motions_from_shards,
@@ -141,6 +142,7 @@ __all__ = [
     "bone_lengths",
     "character_metrics",
     "character_of",
+    "characters_from_rows",
     "characters_from_shards",
     "covered_windows",
     "facing_yaw",

@@ -125,8 +125,13 @@ def characters_from_shards(shards_dir: str | os.PathLike[str]) -> dict[str, Shar
     -------
     category -> :class:`ShardCharacter`, categories in sorted order.
     """
-    rows = successful_rows(shards_dir)
-    rows.sort(key=lambda r: (r[0], r[1]))
+    return characters_from_rows(successful_rows(shards_dir))
+
+
+def characters_from_rows(rows: list[tuple]) -> dict[str, ShardCharacter]:
+    """:func:`characters_from_shards` of rows already read by :func:`successful_rows` (one read of the
+    shards serves both); ``rows`` is not modified."""
+    rows = sorted(rows, key=lambda r: (r[0], r[1]))
     characters: dict[str, ShardCharacter] = {}
     for category in sorted({r[0] for r in rows}):
         mine = [r for r in rows if r[0] == category]
