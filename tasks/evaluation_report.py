@@ -249,12 +249,8 @@ def model_figures_key(
     """Identity of :func:`model_figures`' result: the shards' and the stage checkpoints' names, sizes
     and mtimes, the settings, the device it runs on and the code version (any retraining, refit or
     code change gives a new key; a dataset re-run served from its cache does not)."""
-    root = Path(checkpoints)
-    stages = sorted(
-        (rel, (root / rel).stat().st_size, (root / rel).stat().st_mtime_ns)
-        for rel in STAGE_CHECKPOINTS.values()
-        if (root / rel).exists()
-    )
+    found = [(rel, Path(checkpoints) / rel) for rel in STAGE_CHECKPOINTS.values()]
+    stages = sorted((rel, path.stat().st_size, path.stat().st_mtime_ns) for rel, path in found if path.exists())
     blob = {
         "shards": shards_fingerprint(shard_files(data_root)),
         "checkpoints": stages,

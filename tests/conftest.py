@@ -27,6 +27,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 SLOW_FOLDERS = (REPO / "tests" / "flows",)
+SERVER_IN_FAST_TIER = "this test starts a Prefect server: mark it @pytest.mark.slow (scripts/test --fast)"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -45,7 +46,7 @@ def pytest_configure(config: pytest.Config) -> None:
     import prefect.testing.utilities
 
     def refuse_server(*args, **kwargs):
-        raise RuntimeError("this test starts a Prefect server: mark it @pytest.mark.slow (scripts/test --fast)")
+        raise RuntimeError(SERVER_IN_FAST_TIER)
 
     prefect.testing.utilities.prefect_test_harness = refuse_server
 
@@ -143,7 +144,7 @@ def prefect_api(prefect_home_template, tmp_path_factory, request):
     @contextlib.contextmanager
     def start() -> Iterator[str]:
         if request.config.getoption("--fast"):
-            raise RuntimeError("this test starts a Prefect server: mark it @pytest.mark.slow (scripts/test --fast)")
+            raise RuntimeError(SERVER_IN_FAST_TIER)
         folder = tmp_path_factory.mktemp("prefect-api")
         home = shutil.copytree(prefect_home_template, folder / "prefect-home")
         with running_server(home=home) as url, use_server(url):
