@@ -69,6 +69,11 @@ class MotionTransformerConfig:
     # hidden state carry where the motion is going, not only its next frame); generation never reads
     # them. Off by default: measured (2, 4, 8, 16) helps the 60-creature zoo, hurts the demo (README).
     future_offsets: tuple[int, ...] = ()
+    # Past ``block_size`` a rollout's window drops this many of its oldest frames at once, then
+    # grows again with cached keys and values: one full recompute every ``slide`` steps instead of
+    # every step (1: the window slides frame by frame). Training sees every window length, so a
+    # window of ``block_size - slide`` to ``block_size - 1`` frames is as familiar as a full one.
+    slide: int = 8
 
 
 class CausalSelfAttention(nn.Module):
@@ -230,15 +235,23 @@ class MotionTransformer(nn.Module):
             gate = torch.cat([gate[:k], gate[k:].clamp(max=self.config.copy_rest_max)])
         return gate * prev + delta
 
+    def window_start(self, frames: int) -> int:
+        """The first of ``frames`` history frames that a rollout's window holds: 0 while they fit in
+        ``block_size - 1``, then it moves ``config.slide`` frames at a time so the window holds
+        ``block_size - slide`` to ``block_size - 1`` frames."""
+        over, slide = frames - (self.config.block_size - 1), self.config.slide
+        return 0 if over <= 0 else slide * math.ceil(over / slide)
+
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
-        """Mean of the next latent given the last ``block_size - 1`` of ``history`` (B, t, D) -> (B, D).
+        """Mean of the next latent given ``history`` (B, t, D) -> (B, D), read through the window a
+        rollout holds (:meth:`window_start`); the frames before it enter as the summed state.
 
         ``guidance`` w != 1: classifier-free guidance ``mu_0 + w (mu_text - mu_0)``, ``mu_0`` the
         prediction for a zero text embedding (what training with text dropout sees).
         """
-        keep = self.config.block_size - 1
-        window = history[:, -keep:]
-        offset = history[:, :-keep, : self.config.state_dims].sum(1) if history.shape[1] > keep else None
+        start = self.window_start(history.shape[1])
+        window = history[:, start:]
+        offset = history[:, :start, : self.config.state_dims].sum(1) if start else None
         # Append a dummy slot: forward() predicts frame k from frames < k, so the last output is the next frame.
         padded = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)
         if guidance == 1.0:
@@ -273,23 +286,28 @@ class MotionTransformer(nn.Module):
     def _rollout(self, text, context, steps, sigma, generator, guidance) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`rollout`'s steps (same arguments), under the autograd mode the caller chose."""
         z, means = context, []
-        keep = self.config.block_size - 1
+        S = self.config.state_dims
         both = text if guidance == 1.0 else torch.cat([text, torch.zeros_like(text)])  # guidance: + unconditional
         c_text = self.psi(self.text_features(both)).unsqueeze(1)  # (B or 2B, 1, n_embd)
+        start, offset = 0, None  # the window's first frame in z; the state of the frames before it
         caches: list[dict] = [{} for _ in self.blocks]
-        cached = 0  # slots whose keys and values the caches hold
+        cached = 0  # slots of the window whose keys and values the caches hold
         for _ in range(steps):
-            if z.shape[1] <= keep:  # the history fits the window: compute only its new slots
-                history = z if guidance == 1.0 else z.repeat(2, 1, 1)
-                x = self._slot_inputs(c_text, history, cached, z.shape[1] + 1)
-                for block, cache in zip(self.blocks, caches):
-                    x = block(x, cache)
-                cached = z.shape[1] + 1
-                mu = self._predict(x[:, -1:], history[:, -1:])[:, 0]
-                if guidance != 1.0:
-                    mu = _guided(mu, guidance)
-            else:  # the window slides: every slot's position changes, so all are recomputed
-                mu = self.next_mean(text, z, guidance)
+            if self.window_start(z.shape[1]) != start:  # the window slides: its slots' positions change
+                start, cached = self.window_start(z.shape[1]), 0
+                caches = [{} for _ in self.blocks]
+                offset = z[:, :start, :S].sum(1) if S else None
+                if offset is not None and guidance != 1.0:
+                    offset = offset.repeat(2, 1)
+            window = z[:, start:]
+            history = window if guidance == 1.0 else window.repeat(2, 1, 1)
+            x = self._slot_inputs(c_text, history, cached, window.shape[1] + 1, offset)
+            for block, cache in zip(self.blocks, caches):
+                x = block(x, cache)
+            cached = window.shape[1] + 1
+            mu = self._predict(x[:, -1:], history[:, -1:])[:, 0]
+            if guidance != 1.0:
+                mu = _guided(mu, guidance)
             noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
             z = torch.cat([z, (mu + sigma * self.noise_scale * noise).unsqueeze(1)], dim=1)
             means.append(mu)

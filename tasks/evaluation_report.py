@@ -55,6 +55,10 @@ from .training import (
     unseen_categories,
 )
 
+# What generation and scoring compute, beyond the training code's version: a change here refreshes the
+# cached model figures of unchanged checkpoints (eval-2: rollout windows slide 8 frames at a time).
+EVALUATION_VERSION = "eval-2"
+
 # Motion-GRPO reward terms (DESIGN.md: smoothness, dynamics, bone-length consistency, their sum) and
 # the KL to the reference policy, each before and after fine-tuning where the stage records both.
 GRPO_TERMS = ("reward", "greedy_reward", "smooth", "dyn", "bone")
@@ -256,7 +260,7 @@ def model_figures_key(
         "checkpoints": stages,
         "config": config.model_dump(),
         "device": str(resolve_device(device)),
-        "code": CODE_VERSION,
+        "code": [CODE_VERSION, EVALUATION_VERSION],
     }
     return digest(blob, length=None)
 

@@ -6,6 +6,7 @@ heads. Tiny random models, no data."""
 from __future__ import annotations
 
 from dataclasses import replace
+from itertools import pairwise
 
 import torch
 
@@ -54,16 +55,29 @@ def _reference_rollout(tf: MotionTransformer, text, context, steps, sigma, seed,
     return z
 
 
+def test_the_window_slides_by_whole_chunks_and_never_overflows() -> None:
+    """The window holds every frame while they fit, then ``block_size - slide`` to ``block_size - 1``
+    of the latest ones; ``slide`` 1 keeps exactly the last ``block_size - 1``."""
+    keep = TINY.block_size - 1
+    for slide in (1, 8):
+        tf = MotionTransformer(replace(TINY, slide=slide))
+        held = [n - tf.window_start(n) for n in range(1, 4 * TINY.block_size)]
+        assert held[:keep] == list(range(1, keep + 1))
+        assert min(held[keep:]) == keep - slide + 1 and max(held[keep:]) == keep
+        starts = [tf.window_start(n) for n in range(1, 4 * TINY.block_size)]
+        assert all(b - a in (0, slide) for a, b in pairwise(starts))
+
+
 def test_the_cached_rollout_equals_recomputing_every_window() -> None:
-    """Incremental decoding (keys and values of earlier slots kept while the history fits the window,
-    full recomputation once it slides) gives the twin's rollout: greedy and sampled, with and without
-    guidance, with the state input and the copy gate, past the window's end."""
+    """Incremental decoding (keys and values of the window's slots kept until it slides, then
+    recomputed once) gives the twin's rollout: greedy and sampled, with and without guidance, with
+    the state input and the copy gate, across several slides and frame by frame."""
     torch.manual_seed(0)
-    for dims, guidance, sigma in ((6, 1.0, 0.0), (6, 3.0, 0.5), (0, 2.0, 0.0)):
-        tf = MotionTransformer(replace(TINY, state_dims=dims)).eval()
+    for dims, guidance, sigma, slide in ((6, 1.0, 0.0, 8), (6, 3.0, 0.5, 8), (0, 2.0, 0.0, 8), (6, 1.0, 0.0, 1)):
+        tf = MotionTransformer(replace(TINY, state_dims=dims, slide=slide)).eval()
         torch.nn.init.normal_(tf.head.weight, std=0.1)
         text, context = torch.randn(3, 16), torch.randn(3, 2, 10)
-        steps = TINY.block_size + 5  # into the sliding window
+        steps = TINY.block_size + 2 * slide + 5  # through two slides of the window
         fast, means = tf.rollout(text, context, steps, sigma, torch.Generator().manual_seed(7), guidance)
         twin = _reference_rollout(tf, text, context, steps, sigma, 7, guidance)
         torch.testing.assert_close(fast, twin, atol=1e-5, rtol=1e-5)
