@@ -8,6 +8,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 WINDOW = 15  # AnyTop's tmin for local diversity, coverage and intra diversity
 SEGMENT_MIN = 30  # patched_nn_main's default tmin, used for global diversity
@@ -24,17 +25,20 @@ def frame_costs(src: np.ndarray, tgt: np.ndarray, chunk_elements: int = 1 << 23)
 
     Returns
     -------
-    (Fa, Fb) float64 costs. Rows are computed in chunks to bound memory (Fa x Fb x K x 3).
+    (Fa, Fb) float64 costs. Rows are computed in chunks to bound memory (K x rows x Fb).
     """
     src = np.asarray(src, dtype=np.float64)
     tgt = np.asarray(tgt, dtype=np.float64)
     if src.shape[1:] != tgt.shape[1:]:
         raise ValueError(f"feature shapes differ: {src.shape[1:]} vs {tgt.shape[1:]}")
+    a = torch.from_numpy(np.ascontiguousarray(src.transpose(1, 0, 2)))  # (K, Fa, 3)
+    b = torch.from_numpy(np.ascontiguousarray(tgt.transpose(1, 0, 2)))  # (K, Fb, 3)
     out = np.empty((src.shape[0], tgt.shape[0]))
-    rows = max(1, chunk_elements // max(1, tgt.shape[0] * src.shape[1] * 3))
+    rows = max(1, chunk_elements // max(1, tgt.shape[0] * src.shape[1]))
     for s in range(0, src.shape[0], rows):
-        diff = tgt[None] - src[s : s + rows, None]  # (r, Fb, K, 3), tgt - src as in AnyTop
-        out[s : s + rows] = np.sqrt(np.einsum("abkc,abkc->abk", diff, diff)).mean(-1)
+        # Differences, not |a|^2 + |b|^2 - 2ab: that expansion rounds, and coverage's threshold is strict.
+        dist = torch.cdist(a[:, s : s + rows], b, compute_mode="donot_use_mm_for_euclid_dist")  # (K, r, Fb)
+        out[s : s + rows] = dist.mean(0).numpy()
     return out
 
 
