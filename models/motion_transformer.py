@@ -246,6 +246,9 @@ class MotionTransformer(nn.Module):
         """Mean of the next latent given ``history`` (B, t, D) -> (B, D), read through the window a
         rollout holds (:meth:`window_start`); the frames before it enter as the summed state.
 
+        One full forward pass per call: the simple twin of :meth:`rollout`'s cached steps (tests
+        compare them), and the one-off query for a given history.
+
         ``guidance`` w != 1: classifier-free guidance ``mu_0 + w (mu_text - mu_0)``, ``mu_0`` the
         prediction for a zero text embedding (what training with text dropout sees).
         """
