@@ -62,6 +62,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             items[:] = [item for item in items if not item.get_closest_marker("slow")]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def stop_prefect_temporary_servers():
+    """Stop the temporary server Prefect starts for a flow run outside ``prefect_api`` while pytest's
+    streams are open: its own ``atexit`` hook logs to a stream pytest has closed by then."""
+    yield
+    server_module = sys.modules.get("prefect.server.api.server")
+    if server_module is not None:
+        for server in list(server_module.SubprocessASGIServer._instances.values()):
+            server.stop()
+
+
 def _shared_data_root() -> Path:
     return Path(os.environ.get("SKELGEN4D_SHARED_DATA", REPO.parent / "shared" / "data")).resolve()
 
