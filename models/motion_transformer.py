@@ -122,6 +122,8 @@ class MotionTransformer(nn.Module):
     def __init__(self, config: MotionTransformerConfig):
         super().__init__()
         self.config = c = config
+        if c.slide < 1:
+            raise ValueError(f"slide must be at least 1 frame, got {c.slide}")
         self.psi = nn.Linear(c.text_dim, c.n_embd)  # c_text = psi(CLIP(c))
         self.z_in = nn.Linear(c.latent_dim, c.n_embd)
         self.wpe = nn.Embedding(c.block_size, c.n_embd)
@@ -239,7 +241,8 @@ class MotionTransformer(nn.Module):
         """The first of ``frames`` history frames that a rollout's window holds: 0 while they fit in
         ``block_size - 1``, then it moves ``config.slide`` frames at a time so the window holds
         ``block_size - slide`` to ``block_size - 1`` frames."""
-        over, slide = frames - (self.config.block_size - 1), self.config.slide
+        keep = self.config.block_size - 1
+        over, slide = frames - keep, min(self.config.slide, keep)  # a window keeps at least its newest frame
         return 0 if over <= 0 else slide * math.ceil(over / slide)
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
@@ -296,8 +299,9 @@ class MotionTransformer(nn.Module):
         caches: list[dict] = [{} for _ in self.blocks]
         cached = 0  # slots of the window whose keys and values the caches hold
         for _ in range(steps):
-            if self.window_start(z.shape[1]) != start:  # the window slides: its slots' positions change
-                start, cached = self.window_start(z.shape[1]), 0
+            first = self.window_start(z.shape[1])
+            if first != start:  # the window slides: its slots' positions change
+                start, cached = first, 0
                 caches = [{} for _ in self.blocks]
                 offset = z[:, :start, :S].sum(1) if S else None
                 if offset is not None and guidance != 1.0:

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import replace
 from itertools import pairwise
 
+import pytest
 import torch
 
 from skelgen4d.models.motion_transformer import (
@@ -66,6 +67,10 @@ def test_the_window_slides_by_whole_chunks_and_never_overflows() -> None:
         assert min(held[keep:]) == keep - slide + 1 and max(held[keep:]) == keep
         starts = [tf.window_start(n) for n in range(1, 4 * TINY.block_size)]
         assert all(b - a in (0, slide) for a, b in pairwise(starts))
+    wide = MotionTransformer(replace(TINY, slide=2 * TINY.block_size))  # wider than the window: newest frame kept
+    assert [n - wide.window_start(n) for n in range(keep, keep + 4)] == [keep, 1, 2, 3]
+    with pytest.raises(ValueError, match="slide"):
+        MotionTransformer(replace(TINY, slide=0))
 
 
 def test_the_cached_rollout_equals_recomputing_every_window() -> None:
