@@ -106,8 +106,12 @@ class EvaluationConfig(BaseModel, frozen=True):
     repetitions: int = 10
     seed: int = 0
     raw: bool = False
-    control_samples: int = 2  # generated motions per (character, action) for text control
-    control_frames: int = 60
+    # Text control: motions per (character, action), and their length. 4 s, as the rollouts and the
+    # held-out animation: in 60 frames half the zoo's 'idle to walk' clips have not left the idle yet,
+    # so their reference equals the idle's and the data itself scored 0 of 7 there. 8 samples: at 2
+    # the seen accuracy's standard error is about 0.06, the size of most differences measured.
+    control_samples: int = 8
+    control_frames: int = 120
 
 
 def generate_for_characters(
@@ -507,8 +511,8 @@ def report_markdown(report: dict) -> str:
             truth_per_action = tc.get("ground_truth_per_action", {})
             lines += [
                 "",
-                "Per action, seen creatures. Ground truth: each sequence's last frames, classified the same way; "
-                "a transition such as 'idle to walk' ends like its target action, so there it is no ceiling.",
+                "Per action, seen creatures. Ground truth: each sequence's last frames, classified the same way "
+                "(they overlap the sequence's own reference where the clip is shorter than twice the window).",
                 "",
                 "| action | correct / total | accuracy | ground truth |",
                 "|---|---:|---:|---:|",

@@ -4,10 +4,13 @@ ground-truth sequence of the same character, by a skeleton-independent motion-fe
 References are each ground-truth sequence's first ``frames`` frames: the window a generated motion
 of ``frames`` frames from a first pose covers (the features depend on the window's length: with
 whole sequences as references, 60-frame windows of the data itself were classified right only 17
-times out of 22 on the demo's data, against 22 with equal windows). The ceiling a generator can
-reach is the accuracy of the data itself (:func:`ground_truth_control`): each sequence's last
-``frames`` frames (disjoint from its first window when the clip is at least twice as long) are
-classified against every reference of its character.
+times out of 22 on the demo's data, against 22 with equal windows). The window must be long enough
+for a clip's action to show: a transition such as 'idle to walk' that has not left the idle by the
+window's end has the idle's reference. The ceiling a generator can reach is the accuracy of the data
+itself (:func:`ground_truth_control`): each sequence's last ``frames`` frames are classified against
+every reference of its character. Those frames are disjoint from the sequence's own reference only
+when the clip is at least twice the window; for shorter clips they overlap it (wholly when the clip
+is no longer than the window), and the ceiling then says that the references tell the actions apart.
 """
 
 from __future__ import annotations

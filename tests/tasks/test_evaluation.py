@@ -549,3 +549,25 @@ def test_anytop_reference_answers_ground_truth_is_the_ceiling_and_holding_still_
     assert figures["all"]["hold_first_pose_coverage"] == pytest.approx(
         (figures["seen"]["hold_first_pose_coverage"] + figures["unseen"]["hold_first_pose_coverage"]) / 2
     )
+
+
+def test_text_control_window_covers_the_zoos_walk_off():
+    """Every demo-zoo 'idle to walk' clip has left its idle inside text control's default window (with a
+    second to spare), so its reference differs from the idle's: at 60 frames some had not, and the data
+    itself was then classified right 0 times out of 7 on that action."""
+    from skelgen4d.tasks.evaluation_report import EvaluationConfig
+    from skelgen4d.tasks.zoo import make_zoo
+
+    window = EvaluationConfig().control_frames
+    walk_offs = []
+    for seed in range(3):
+        for creature in make_zoo(seed=seed, count=10, vertices=200, seconds=4.0):
+            clip = creature.motions.get("idle_to_walk")
+            if clip is None:
+                continue
+            root = clip.local_translations[:, 0, [0, 2]]
+            moving = np.linalg.norm(root - root[0], axis=-1) > 1e-3 * np.ptp(creature.rig.rest_vertices, axis=0).max()
+            walk_offs.append(int(np.argmax(moving)) if moving.any() else len(root))
+    assert len(walk_offs) >= 9
+    assert max(walk_offs) + 30 <= window, walk_offs
+    assert max(walk_offs) > 60  # the old 60-frame window ended before some walk-offs
