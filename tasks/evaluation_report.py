@@ -56,8 +56,9 @@ from .training import (
 )
 
 # What generation and scoring compute, beyond the training code's version: a change here refreshes the
-# cached model figures of unchanged checkpoints (eval-2: rollout windows slide 8 frames at a time).
-EVALUATION_VERSION = "eval-2"
+# cached model figures of unchanged checkpoints (eval-2: rollout windows slide 8 frames at a time;
+# eval-3: text control records its window, samples and temperature).
+EVALUATION_VERSION = "eval-3"
 
 # Motion-GRPO reward terms (DESIGN.md: smoothness, dynamics, bone-length consistency, their sum) and
 # the KL to the reference policy, each before and after fine-tuning where the stage records both.
@@ -332,6 +333,9 @@ def model_figures(
         "per_character": control,
         "ground_truth_per_character": truth,
         "feature": FEATURE,
+        "frames": frames,
+        "samples": config.control_samples,
+        "temperature": config.temperature,
     }
     report["seconds"] = time.perf_counter() - start
     return report
@@ -373,6 +377,8 @@ def summary(report: dict) -> dict:
                 "gt_action_accuracy",
                 "gt_unseen_action_accuracy",
                 "chance",
+                "frames",
+                "samples",
             )
         },
     }
@@ -489,8 +495,9 @@ def report_markdown(report: dict) -> str:
             "",
             "## Text control",
             "",
-            f"Each character's actions generated from one common first pose and classified by the nearest ground-truth "
-            f"sequence of that character ({tc['feature']}): "
+            f"Each character's actions generated from one common first pose ({tc['samples']} motions of "
+            f"{tc['frames']} frames per action, temperature {tc['temperature']:g}) and classified by "
+            f"the nearest ground-truth sequence of that character ({tc['feature']}): "
             f"action accuracy {_fmt(tc['action_accuracy'])} on seen creatures, "
             f"{_fmt(tc['unseen_action_accuracy'])} on unseen ones (chance {_fmt(tc['chance'])}). "
             f"Seen creatures' (character, action) pairs that training showed: {_fmt(tc.get('trained_pair_accuracy'))}; "

@@ -177,7 +177,12 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
         )
         assert set(control["ground_truth_per_action"]) == set(control["per_action"])
         assert "| action | correct / total |" in markdown
-    assert {"gt_action_accuracy", "gt_unseen_action_accuracy"} <= set(first["evaluation"]["text_control"])
+    assert {"gt_action_accuracy", "gt_unseen_action_accuracy", "frames", "samples"} <= set(
+        first["evaluation"]["text_control"]
+    )
+    # Every action gets the configured number of motions, and the report says how many and how long.
+    assert all(v["total"] == control["samples"] * v["actions"] for v in control["per_character"].values())
+    assert f"{control['samples']} motions of {control['frames']} frames per action" in markdown
     assert "unseen" in anytop and "seen" in anytop
     # AnyTop's sanity ceiling (the ground truth against itself) and the trivial answer (hold the first pose).
     # Coverage draws n_gt_frames // 120 + 1 motions a repetition: with more, shorter clips than that
