@@ -115,26 +115,26 @@ def group_advantages(rewards: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 def gaussian_log_prob(z: torch.Tensor, mu: torch.Tensor, sigma: float | torch.Tensor) -> torch.Tensor:
     """(N, T, D) samples and means -> (N, T) per-step ``log N(z; mu, diag(sigma)^2)``; ``sigma`` a float,
-    a 0-d tensor or a (D,) tensor of per-dimension stds (a learned std gets its gradient)."""
+    a 0-d tensor, a (D,) tensor of per-dimension stds or one std per step and dimension (N, T, D)
+    (a learned std gets its gradient)."""
     D = z.shape[-1]
-    sigma = torch.as_tensor(sigma, dtype=z.dtype, device=z.device).expand(D)  # (D,)
-    return -((z - mu) / sigma).pow(2).sum(-1) / 2 - (torch.log(sigma).sum() + D * 0.5 * math.log(2 * math.pi))
+    sigma = torch.as_tensor(sigma, dtype=z.dtype, device=z.device).expand(z.shape)  # (N, T, D)
+    return -((z - mu) / sigma).pow(2).sum(-1) / 2 - (torch.log(sigma).sum(-1) + D * 0.5 * math.log(2 * math.pi))
 
 
 def gaussian_kl(
-    mu: torch.Tensor, mu_ref: torch.Tensor, sigma: float | torch.Tensor, sigma_ref: float | None = None
+    mu: torch.Tensor, mu_ref: torch.Tensor, sigma: float | torch.Tensor, sigma_ref: float | torch.Tensor | None = None
 ) -> torch.Tensor:
     """(N, T, D) -> (N,) ``KL(N(mu, diag(sigma)^2) || N(mu_ref, diag(sigma_ref)^2))`` summed over steps.
 
-    ``sigma``, ``sigma_ref``: floats, 0-d or (D,) tensors. ``sigma_ref`` defaults to ``sigma``: then
-    ``sum_t sum_d (mu - mu_ref)^2 / (2 sigma_d^2)``.
+    ``sigma``, ``sigma_ref``: floats, 0-d, (D,) or per-step (N, T, D) tensors. ``sigma_ref`` defaults
+    to ``sigma``: then ``sum_t sum_d (mu - mu_ref)^2 / (2 sigma_d^2)``.
     """
     sigma_ref = sigma if sigma_ref is None else sigma_ref
-    T, D = mu.shape[-2], mu.shape[-1]
-    sigma = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device).expand(D)
-    sigma_ref = torch.as_tensor(sigma_ref, dtype=mu.dtype, device=mu.device).expand(D)
+    sigma = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device).expand(mu.shape)
+    sigma_ref = torch.as_tensor(sigma_ref, dtype=mu.dtype, device=mu.device).expand(mu.shape)
     ratio = sigma / sigma_ref
-    spread = T * (ratio.pow(2) / 2 - torch.log(ratio) - 0.5).sum()  # 0 when sigma = sigma_ref
+    spread = (ratio.pow(2) / 2 - torch.log(ratio) - 0.5).sum((-1, -2))  # 0 when sigma = sigma_ref
     return ((mu - mu_ref) / sigma_ref).pow(2).sum((-1, -2)) / 2 + spread
 
 

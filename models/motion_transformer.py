@@ -24,6 +24,8 @@ Motion-GRPO and the sampling temperature both act in this space. Its std per dim
 dimension's own one-step residual) keeps the noise off dimensions the model predicts well. With one
 std for all, the root's step dimensions (residual 0.06 and 0.17 on the demo's data against a shared
 0.46) were sampled with 3 to 8 times their own error, and the creature drifted at random.
+With ``learned_spread`` a second head also scales each step's std by its own predicted ratio
+(:func:`spread_nll`), so a standing creature is sampled with a standing creature's noise.
 
 Optional training-only heads (``future_offsets``) also predict ``z_{t+k}`` from slot t's output
 (multi-step targets, :func:`latent_losses`); generation reads only the one-step head.
@@ -37,6 +39,7 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -74,6 +77,22 @@ class MotionTransformerConfig:
     # every step (1: the window slides frame by frame). Training sees every window length, so a
     # window of ``block_size - slide`` to ``block_size - 1`` frames is as familiar as a full one.
     slide: int = 8
+    # A second head predicts each step's std per dimension, as a log-ratio to sigma * noise_scale
+    # (trained by the Gaussian likelihood of the residuals, on detached features: the means train as
+    # without it). Sampling noise then follows the model's own uncertainty: an idle is sampled with
+    # the small noise of a standing creature, not the pooled noise of every action.
+    learned_spread: bool = False
+
+
+LOG_SPREAD_RANGE = (-4.0, 1.5)  # the spread head's log-ratios are clamped here: stds within e^-4 .. e^1.5 of the pooled
+
+
+class MotionOutputs(NamedTuple):
+    """Teacher-forced outputs of :meth:`MotionTransformer.outputs`."""
+
+    mean: torch.Tensor  # (B, T, D) z_hat: mean of each next token
+    futures: list[torch.Tensor]  # each (B, T, D): the training-only heads of config.future_offsets
+    log_spread: torch.Tensor  # (B, T, D) log of each step's std over sigma * noise_scale (0 without the head)
 
 
 class CausalSelfAttention(nn.Module):
@@ -131,12 +150,16 @@ class MotionTransformer(nn.Module):
         self.ln_f = nn.LayerNorm(c.n_embd)
         self.head = nn.Linear(c.n_embd, c.latent_dim)
         self.future_heads = nn.ModuleList([nn.Linear(c.n_embd, c.latent_dim) for _ in c.future_offsets])
+        self.spread_head = nn.Linear(c.n_embd, c.latent_dim) if c.learned_spread else None
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
             if name.endswith("attn.proj.weight") or name.endswith("ffn.2.weight"):
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * c.n_layer))
         nn.init.zeros_(self.head.weight)  # start at the mean token (or, residual, at repeating the last one)
         nn.init.zeros_(self.head.bias)
+        if self.spread_head is not None:  # starts at the pooled std of every dimension
+            nn.init.zeros_(self.spread_head.weight)
+            nn.init.zeros_(self.spread_head.bias)
         # (D,) the copy gate starts closed (the mean token); the data opens it toward each
         # dimension's lag-1 autocorrelation, the AR(1) predictor, which decays in a rollout.
         self.copy = nn.Parameter(torch.zeros(c.latent_dim)) if c.copy_gate and not c.residual else None
@@ -170,11 +193,17 @@ class MotionTransformer(nn.Module):
     def forward(
         self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None, futures: bool = False
     ) -> torch.Tensor | tuple[torch.Tensor, list[torch.Tensor]]:
+        """Teacher-forced means z_hat (B, T, D) (with ``futures``: and the future heads' predictions),
+        see :meth:`outputs`."""
+        out = self.outputs(text, z, state_offset)
+        return (out.mean, out.futures) if futures else out.mean
+
+    def outputs(self, text: torch.Tensor, z: torch.Tensor, state_offset: torch.Tensor | None = None) -> MotionOutputs:
         """Teacher-forced predictions.
 
         text : (B, C) text embeddings; z : (B, T, D) standardised latents of frames 1..T;
         state_offset : (B, state_dims) the summed tokens before ``z[:, 0]`` (a window that slid)
-        returns z_hat : (B, T, D), z_hat[:, t] predicts z[:, t] from text and z[:, :t]
+        returns :class:`MotionOutputs`; ``mean[:, t]`` predicts z[:, t] from text and z[:, :t]
 
         The tokens are frame changes, so their running sum tells how far the motion has got from
         its anchor (for an AE trained to be linear in changes, the latent of ``P_t - P_1``): the
@@ -187,12 +216,15 @@ class MotionTransformer(nn.Module):
         x = self._slot_inputs(c_text, z, 0, T, state_offset)
         for block in self.blocks:
             x = block(x)
+        h = self.ln_f(x)
         prev = torch.cat([torch.zeros_like(z[:, :1]), z[:, :-1]], dim=1)  # z_0 := 0 for the text slot
-        z_hat = self._predict(x, prev)
-        if not futures:
-            return z_hat
-        h = self.ln_f(x) if len(self.future_heads) else x
-        return z_hat, [head(h) for head in self.future_heads]
+        return MotionOutputs(self._predict(h, prev), [head(h) for head in self.future_heads], self._log_spread(h))
+
+    def _log_spread(self, h: torch.Tensor) -> torch.Tensor:
+        """Final hidden states (B, T, n_embd) -> (B, T, D) log std ratios (zeros without the head)."""
+        if self.spread_head is None:
+            return h.new_zeros(h.shape[:-1] + (self.config.latent_dim,))
+        return self.spread_head(h.detach()).clamp(*LOG_SPREAD_RANGE)
 
     def _slot_inputs(
         self,
@@ -225,9 +257,9 @@ class MotionTransformer(nn.Module):
             x = x + self.state_in(state)
         return x
 
-    def _predict(self, x: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-        """The blocks' outputs (B, T, n_embd) and each slot's last token ``prev`` (B, T, D) -> (B, T, D)."""
-        delta = self.head(self.ln_f(x))  # (B, T, D)
+    def _predict(self, h: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+        """Final hidden states (B, T, n_embd) and each slot's last token ``prev`` (B, T, D) -> (B, T, D)."""
+        delta = self.head(h)  # (B, T, D)
         if not self.config.residual and self.copy is None:
             return delta
         if self.config.residual:
@@ -246,28 +278,38 @@ class MotionTransformer(nn.Module):
         return 0 if over <= 0 else slide * math.ceil(over / slide)
 
     def next_mean(self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0) -> torch.Tensor:
-        """Mean of the next latent given ``history`` (B, t, D) -> (B, D), read through the window a
-        rollout holds (:meth:`window_start`); the frames before it enter as the summed state.
+        """Mean of the next latent given ``history`` (B, t, D) -> (B, D): :meth:`next_distribution`'s."""
+        return self.next_distribution(text, history, guidance)[0]
+
+    def next_distribution(
+        self, text: torch.Tensor, history: torch.Tensor, guidance: float = 1.0
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log spread (each (B, D)) of the next latent given ``history`` (B, t, D), read
+        through the window a rollout holds (:meth:`window_start`); the frames before it enter as the
+        summed state.
 
         One full forward pass per call: the simple twin of :meth:`rollout`'s cached steps (tests
         compare them), and the one-off query for a given history.
 
-        ``guidance`` w != 1: classifier-free guidance ``mu_0 + w (mu_text - mu_0)``, ``mu_0`` the
-        prediction for a zero text embedding (what training with text dropout sees).
+        ``guidance`` w != 1: classifier-free guidance of the mean ``mu_0 + w (mu_text - mu_0)``,
+        ``mu_0`` the prediction for a zero text embedding (what training with text dropout sees);
+        the spread is the prompted branch's.
         """
+        B = history.shape[0]
         start = self.window_start(history.shape[1])
         window = history[:, start:]
         offset = history[:, :start, : self.config.state_dims].sum(1) if start else None
-        # Append a dummy slot: forward() predicts frame k from frames < k, so the last output is the next frame.
+        # Append a dummy slot: outputs() predicts frame k from frames < k, so the last output is the next frame.
         padded = torch.cat([window, torch.zeros_like(window[:, :1])], dim=1)
         if guidance == 1.0:
-            return self.forward(text, padded, offset)[:, -1]
-        both = self.forward(
+            out = self.outputs(text, padded, offset)
+            return out.mean[:, -1], out.log_spread[:, -1]
+        out = self.outputs(
             torch.cat([text, torch.zeros_like(text)]),
             padded.repeat(2, 1, 1),
             None if offset is None else offset.repeat(2, 1),
-        )[:, -1]
-        return _guided(both, guidance)
+        )
+        return _guided(out.mean[:, -1], guidance), out.log_spread[:B, -1]
 
     def rollout(
         self,
@@ -279,8 +321,9 @@ class MotionTransformer(nn.Module):
         guidance: float = 1.0,
         grad: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample ``steps`` latents after ``context`` (B, t0, D): ``z ~ N(mu, diag(sigma * noise_scale)^2)``,
-        sigma 0 = greedy.
+        """Sample ``steps`` latents after ``context`` (B, t0, D): ``z ~ N(mu, diag(sigma * noise_scale * spread)^2)``,
+        sigma 0 = greedy; ``spread`` the spread head's std ratio of each step (1 without it; with
+        guidance the prompted branch's).
 
         ``guidance``: see :meth:`next_mean` (1, the default, is the plain policy GRPO trains).
         ``grad``: leave autograd as it is (training backpropagates through free rollouts); else no_grad.
@@ -312,11 +355,15 @@ class MotionTransformer(nn.Module):
             for block, cache in zip(self.blocks, caches):
                 x = block(x, cache)
             cached = window.shape[1] + 1
-            mu = self._predict(x[:, -1:], history[:, -1:])[:, 0]
+            h = self.ln_f(x[:, -1:])
+            mu = self._predict(h, history[:, -1:])[:, 0]
             if guidance != 1.0:
                 mu = _guided(mu, guidance)
-            noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype) if sigma > 0 else 0.0
-            z = torch.cat([z, (mu + sigma * self.noise_scale * noise).unsqueeze(1)], dim=1)
+            z_next = mu
+            if sigma > 0:
+                std = sigma * self.noise_scale * self._log_spread(h)[: mu.shape[0], 0].exp()  # (B, D)
+                z_next = mu + std * torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            z = torch.cat([z, z_next.unsqueeze(1)], dim=1)
             means.append(mu)
         return z, torch.stack(means, dim=1) if means else context[:, :0]
 
@@ -334,20 +381,41 @@ def masked_latent_mse(pred: torch.Tensor, truth: torch.Tensor, time_mask: torch.
     return ((pred.float() - truth.float()).pow(2) * w).sum() / (w.sum().clamp(min=1) * truth.shape[-1])
 
 
+def spread_nll(
+    log_spread: torch.Tensor, pred: torch.Tensor, truth: torch.Tensor, time_mask: torch.Tensor
+) -> torch.Tensor:
+    """Gaussian negative log-likelihood (less its constant) of the residuals ``truth - pred`` under stds
+    ``exp(log_spread)`` times the batch's own RMS residual per dimension.
+
+    log_spread, pred, truth : (B, T, D); time_mask : (B, T) valid frames. ``pred`` is detached: the
+    loss trains the spread alone, whose minimiser is each step's residual std over the pooled one.
+    returns a scalar: mean over valid frames and D.
+    """
+    w = time_mask.float().unsqueeze(-1)  # (B, T, 1)
+    r = truth.float() - pred.detach().float()
+    rms = ((r.pow(2) * w).sum((0, 1)) / w.sum().clamp(min=1)).sqrt().clamp(min=1e-6)  # (D,)
+    s = log_spread.float()
+    nll = s + 0.5 * (r / rms).pow(2) * torch.exp(-2.0 * s)
+    return (nll * w).sum() / (w.sum().clamp(min=1) * truth.shape[-1])
+
+
 def latent_losses(
     model: MotionTransformer,
     text: torch.Tensor,
     z: torch.Tensor,
     time_mask: torch.Tensor,
     z_in: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """-> (z_hat (B, T, D), L_feat, L_future): MSE to the frozen encoder's latents over valid frames (mean
-    over D), and the mean over ``future_offsets`` of head k's MSE (slot t -> z_{t+k-1}; 0 without heads).
+    state_offset: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-> (z_hat (B, T, D), L_feat, L_future, L_spread): MSE to the frozen encoder's latents over valid
+    frames (mean over D), the mean over ``future_offsets`` of head k's MSE (slot t -> z_{t+k-1}; 0
+    without heads), and the spread head's :func:`spread_nll` (0 without it).
 
     ``z_in`` (default ``z``) is what the model reads as history, e.g. a noised copy: predicting the
     clean next latent from a perturbed past teaches the rollout to pull back instead of drifting.
+    ``state_offset``: as :meth:`MotionTransformer.outputs` (a window that starts past its anchor).
     """
-    z_hat, futures = model(text, z if z_in is None else z_in, futures=True)
+    z_hat, futures, log_spread = model.outputs(text, z if z_in is None else z_in, state_offset)
     T = z.shape[1]
     future = [
         masked_latent_mse(pred[:, : T - k + 1], z[:, k - 1 :], time_mask[:, k - 1 :])
@@ -355,7 +423,8 @@ def latent_losses(
         if k <= T
     ]
     l_future = torch.stack(future).mean() if future else z_hat.new_zeros(())
-    return z_hat, masked_latent_mse(z_hat, z, time_mask), l_future
+    l_spread = spread_nll(log_spread, z_hat, z, time_mask) if model.spread_head is not None else z_hat.new_zeros(())
+    return z_hat, masked_latent_mse(z_hat, z, time_mask), l_future, l_spread
 
 
 def amplitude_loss(pred: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -394,7 +463,12 @@ def free_rollout_losses(
 
 
 def own_history(
-    model: MotionTransformer, text: torch.Tensor, z: torch.Tensor, swap: torch.Tensor, passes: int = 1
+    model: MotionTransformer,
+    text: torch.Tensor,
+    z: torch.Tensor,
+    swap: torch.Tensor,
+    passes: int = 1,
+    state_offset: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The history a rollout-trained step reads: ``z`` with the ``swap``ped tokens replaced by the
     model's own predictions, made ``passes`` times (parallel scheduled sampling).
@@ -403,13 +477,14 @@ def own_history(
     used (position 0, the anchor, should stay False). Pass k predicts from pass k-1's mixed history,
     so a swapped token carries up to k steps of compounding error; with every later token swapped
     and ``passes >= T - 1`` the history is the model's greedy rollout from the anchor.
+    ``state_offset`` (B, state_dims): the summed tokens before ``z[:, 0]``, as :meth:`MotionTransformer.outputs`.
     Gradients flow through the model's own tokens (a loss on predictions from this history also
     trains the predictions it is made of) unless the caller runs it under ``torch.no_grad()``.
     returns (B, T, D)
     """
     mixed = z
     for _ in range(max(1, passes)):
-        mixed = torch.where(swap.unsqueeze(-1), model(text, mixed), z)
+        mixed = torch.where(swap.unsqueeze(-1), model(text, mixed, state_offset), z)
     return mixed
 
 

@@ -43,6 +43,27 @@ from ...models.skeleton_ae import (
 from .data import Batch, PoseStats
 
 
+def steps_to_units(steps: torch.Tensor, power: float) -> torch.Tensor:
+    """(..., 2) root steps in units of their RMS -> token units ``u |u|^(power - 1)`` (1: ``u`` itself).
+
+    Why: a standing creature's steps are about 0.005 of the RMS step that a gallop sets, so a token
+    error that a walk does not notice made an idle glide. With ``power`` < 1 the same token error
+    moves a standing root far less than a running one (0.5: an error e at rest is a step e^2), and
+    the map grows no faster than linearly back out, so large tokens cannot blow up. The direction is
+    kept, so the map does not depend on which way the creature faces.
+    """
+    if power == 1.0:
+        return steps
+    return steps * steps.norm(dim=-1, keepdim=True).clamp(min=1e-12).pow(power - 1.0)
+
+
+def units_to_steps(units: torch.Tensor, power: float) -> torch.Tensor:
+    """Inverse of :func:`steps_to_units`: (..., 2) token units -> steps in units of their RMS."""
+    if power == 1.0:
+        return units
+    return units * units.norm(dim=-1, keepdim=True).clamp(min=1e-12).pow(1.0 / power - 1.0)
+
+
 def positions_from_poses(poses: torch.Tensor, parents) -> torch.Tensor:
     """(..., J, 6) raw local poses -> (..., J, 3) global joint positions (FK)."""
     return forward_kinematics(pose_to_local(poses), parents)[..., :3, 3]
@@ -59,6 +80,7 @@ class MotionCodec:
         token_mean: torch.Tensor | None = None,
         token_std: torch.Tensor | None = None,
         freeze: bool = True,
+        step_power: float = 1.0,
     ):
         self.ae = ae.to(device)
         if freeze:  # the AE stage itself trains through a codec that is not frozen
@@ -66,6 +88,7 @@ class MotionCodec:
             for p in self.ae.parameters():
                 p.requires_grad_(False)
         self.stats, self.device = stats, device
+        self.step_power = float(step_power)  # :func:`steps_to_units` (1: linear steps, checkpoints from before)
 
         def t(x):
             return torch.as_tensor(x, dtype=torch.float32, device=device)
@@ -101,7 +124,9 @@ class MotionCodec:
         """The codec stored in a transformer or GRPO checkpoint."""
         ae = SkeletonAE(SkeletonAEConfig(**state["ae_config"]))
         ae.load_state_dict(state["ae_model"])
-        return MotionCodec(ae, PoseStats.from_state(state["stats"]), device, state["token_mean"], state["token_std"])
+        stats = PoseStats.from_state(state["stats"])
+        power = float(state.get("step_power", 1.0))
+        return MotionCodec(ae, stats, device, state["token_mean"], state["token_std"], step_power=power)
 
     # ---- poses <-> AE inputs -----------------------------------------------------------------
 
@@ -136,7 +161,8 @@ class MotionCodec:
         z = self.ae.encode(self.frames_in(poses, anchor), code.unsqueeze(1), mask)
         if not self.anchored:
             return z
-        return torch.cat([z, root_displacements(poses, self.heading) / self.step_std], dim=-1)
+        steps = steps_to_units(root_displacements(poses, self.heading) / self.step_std, self.step_power)
+        return torch.cat([z, steps], dim=-1)
 
     def standardise(self, tokens: torch.Tensor) -> torch.Tensor:
         """Raw tokens -> standardised ones (the transformer's space)."""
@@ -174,7 +200,11 @@ class MotionCodec:
         if not self.anchored:
             return self.frames_out(out)
         change = self.frames_out(out, self.zero_change_output(code, mask) if zero_out is None else zero_out)
-        return assemble_poses(anchor, change, raw[..., D:] * self.step_std, previous, self.leak, self.heading)
+        return assemble_poses(anchor, change, self.raw_steps(raw), previous, self.leak, self.heading)
+
+    def raw_steps(self, raw_tokens: torch.Tensor) -> torch.Tensor:
+        """Unstandardised tokens (..., K) -> the root's raw steps (..., 2)."""
+        return units_to_steps(raw_tokens[..., self.ae.config.total_dim :], self.step_power) * self.step_std
 
     def decoded_changes(self, tokens: torch.Tensor, code: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Standardised tokens (B, T, K) -> the decoder's raw changes (B, T, J, 6), the root's steps in place.
@@ -186,7 +216,7 @@ class MotionCodec:
         D = self.ae.config.total_dim
         out = self.ae.decode(raw[..., :D], code.unsqueeze(1), mask.unsqueeze(1))
         change = out * self.change_scale(out.shape[-2])
-        steps = raw[..., D:] * self.step_std
+        steps = self.raw_steps(raw)
         change[..., 0, ROOT_PLANAR[0]] = steps[..., 0]
         change[..., 0, ROOT_PLANAR[1]] = steps[..., 1]
         return change

@@ -6,7 +6,8 @@ positions, and the policy gradient with group-normalised advantages plus ``beta 
 reference is taken. Before/after figures (each reward term) on held-out conditions sit beside the
 same terms of the data itself, so one sees whether fine-tuning moves each term toward the data.
 
-The policy (:class:`GaussianPolicy`) is the transformer's mean and one learned std. With the std
+The policy (:class:`GaussianPolicy`) is the transformer's mean and one learned std (times the
+transformer's per-dimension shares and, with a spread head, its ratio for each step). With the std
 fixed at the transformer's, fine-tuning cannot change what roughens sampled motion: a frame token
 is a change, so the sampling noise is velocity noise, and the reference's greedy rollout is about
 as smooth as the data while its samples are five times rougher. The dynamics reward is capped at
@@ -96,11 +97,21 @@ class GaussianPolicy(torch.nn.Module):
         """Teacher-forced means, as :meth:`MotionTransformer.forward`."""
         return self.transformer(text, z)
 
+    def distribution(
+        self, text: torch.Tensor, z: torch.Tensor, sigma: float | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher-forced (means (N, T, D), stds (N, T, D)) along ``z``: :meth:`std` times the
+        transformer's spread ratio of each step (1 without a spread head). The ratio is detached:
+        fine-tuning moves the means and the shared sigma, the spread head stays the transformer's."""
+        out = self.transformer.outputs(text, z)
+        return out.mean, self.std(sigma) * out.log_spread.detach().exp()
+
 
 def transformer_from_state(state: dict) -> MotionTransformer:
     """The transformer stored in a transformer or GRPO checkpoint's payload (a GRPO checkpoint holds
     the whole :class:`GaussianPolicy`; its std is the checkpoint's ``sigma``)."""
-    tf = MotionTransformer(MotionTransformerConfig(**state["config"]["model"]))
+    # A checkpoint from before the spread head has none (its config does not name it).
+    tf = MotionTransformer(MotionTransformerConfig(**{"learned_spread": False, **state["config"]["model"]}))
     weights = state["model"]
     if "log_scale" in weights:
         weights = {k.removeprefix("transformer."): v for k, v in weights.items() if k.startswith("transformer.")}
@@ -162,8 +173,8 @@ def evaluate_policy(
         for name, v in _rewards_of(codec, cond, z, config.rewards).items():
             acc[name] = acc.get(name, 0.0) + float(v.mean())
         if ref is not None:
-            mu, mu_ref = policy(text, z)[:, 1:], ref(text, z)[:, 1:]
-            kl_sum += float(gaussian_kl(mu, mu_ref, policy.std(), ref.std()).mean())
+            (mu, std), (mu_ref, std_ref) = policy.distribution(text, z), ref.distribution(text, z)
+            kl_sum += float(gaussian_kl(mu[:, 1:], mu_ref[:, 1:], std[:, 1:], std_ref[:, 1:]).mean())
         zg, _ = policy.transformer.rollout(text[:1], z[:1, :1], config.horizon)
         greedy += float(_rewards_of(codec, cond, zg, config.rewards)["total"][0])
     n = max(len(conds), 1)
@@ -213,7 +224,9 @@ class _GRPOTrainer:
         self.model.eval()
         sigma_old = float(self.model.sigma.detach())
         text, z, means = _sample_groups(self.model.transformer, conds, K, c.horizon, sigma_old, gen)
-        std_old = self.model.std(sigma_old)  # (D,)
+        with torch.no_grad():
+            spread = self.model.transformer.outputs(text, z).log_spread[:, 1:].exp()  # (G*K, horizon, D)
+        std_old = self.model.std(sigma_old) * spread
         noise = (z[:, 1:] - means) / std_old if sigma_old > 0 else torch.zeros_like(means)
         self.model.train()
         # The std's gradient is the reparameterised one of the same group-normalised reward (the
@@ -221,7 +234,7 @@ class _GRPOTrainer:
         # scalar over horizon x D noise dimensions is far too noisy to move it in a short run.
         learn = self.model.log_scale.requires_grad
         with torch.set_grad_enabled(learn):
-            z_sigma = torch.cat([z[:, :1], means + self.model.std().float() * noise], dim=1) if learn else z
+            z_sigma = torch.cat([z[:, :1], means + self.model.std().float() * spread * noise], dim=1) if learn else z
             rewards = [
                 _rewards_of(self.codec, cd, z_sigma[g * K : (g + 1) * K], c.rewards) for g, cd in enumerate(conds)
             ]
@@ -229,7 +242,7 @@ class _GRPOTrainer:
         with torch.no_grad():
             adv = group_advantages(total.detach(), c.grpo.adv_eps)
             logp_old = gaussian_log_prob(z[:, 1:], means, std_old).view(G, K, -1)
-            mu_ref = self.ref(text, z)[:, 1:]
+            mu_ref, std_ref = (t[:, 1:] for t in self.ref.distribution(text, z))
         spread = total.detach().std(-1, unbiased=False, keepdim=True) + c.grpo.adv_eps
         sigma_loss = -(total / spread).mean() if learn else None
         logged = {"reward": float(total.detach().mean()), "sigma": sigma_old}
@@ -237,10 +250,9 @@ class _GRPOTrainer:
             logged[f"reward_{name}"] = float(torch.stack([r[name].detach() for r in rewards]).mean())
         for epoch in range(c.grpo.ppo_epochs):
             with autocast(dev):
-                mu = self.model(text, z)[:, 1:]  # teacher-forced means along the sampled tokens
-                std = self.model.std().float()
-                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), std.detach()).view(G, K, -1)
-                kl = gaussian_kl(mu.float(), mu_ref.float(), std, self.ref.std().float()).view(G, K)
+                mu, std = (t[:, 1:] for t in self.model.distribution(text, z))  # along the sampled tokens
+                logp = gaussian_log_prob(z[:, 1:].float(), mu.float(), std.detach().float()).view(G, K, -1)
+                kl = gaussian_kl(mu.float(), mu_ref.float(), std.float(), std_ref.float()).view(G, K)
                 loss = grpo_loss(logp, adv, kl, c.grpo.beta, logp_old, c.grpo.clip_eps)
             if sigma_loss is not None and epoch == 0:
                 loss = loss + sigma_loss
@@ -286,6 +298,7 @@ class _GRPOTrainer:
             "grpo_config": plain(self.config),
             "before": self.before,
             **{k: s[k] for k in ("stats", "token_mean", "token_std", "ae_model", "ae_config", "text_encoder_id")},
+            "step_power": float(s.get("step_power", 1.0)),
             "sigma": float(self.model.sigma.detach()) / self.config.grpo.temperature,  # what generation samples with
             "reference_sigma": float(s["sigma"]),
         }

@@ -7,7 +7,9 @@ sampling in one extra pass), so that errors made in a rollout are states it has 
 backpropagates through those predictions too (``own_rollout_backprop``): each one is trained to be
 a history the next step can build on, not only to be close to its own target. Optionally a step
 also rolls the model out freely and scores the motion amplitude it keeps and the path it follows
-(``free_rollout_frames``; README: "Free rollouts in training").
+(``free_rollout_frames``; README: "Free rollouts in training"). A share of the batches is read as
+generation reads its window once it has slid (``slid_windows``), and a spread head learns each
+step's std by the residuals' likelihood (``MotionTransformerConfig.learned_spread``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ...data_schemas.hashing import plain
@@ -60,6 +63,12 @@ class TransformerTrainConfig:
     # generated past it was predicted from them). Generation slides the window beyond it.
     crop: int = 48
     from_start: float = 0.5  # share of training windows that start at the clip's first frame, as generation does
+    # Share of training batches read as generation reads its window once it has slid: crops of twice
+    # ``crop`` frames, anchored at their first frame, of which the model reads ``crop`` frames from a
+    # random later one with the summed tokens before them as its state (:func:`slid_windows`).
+    # Without them every window the model is trained on starts at its anchor, and past frame ``crop``
+    # generation reads windows unlike any it was trained on.
+    slid_windows: float = 0.0
     recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
@@ -86,6 +95,8 @@ class TransformerTrainConfig:
     # The most of the last token the root's steps copy (MotionTransformerConfig.copy_rest_max; 1: as the
     # latent's dimensions, 0: their head alone predicts them).
     step_copy_max: float = 0.9
+    # The root's steps enter the tokens as |u|^power along their direction (codec.steps_to_units; 1: linear).
+    step_power: float = 1.0
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05
@@ -150,6 +161,26 @@ def _extrapolated(seq: torch.Tensor, context: int) -> tuple[torch.Tensor, torch.
     )
     last, vel = seq[context - 1], seq[context - 1] - seq[context - 2]
     return last.expand_as(seq), last + k * vel
+
+
+def take_windows(x: torch.Tensor, offsets: torch.Tensor, frames: int) -> torch.Tensor:
+    """(B, T, ...) -> (B, frames, ...): row b's frames ``offsets[b] .. offsets[b] + frames - 1``
+    (indices past T repeat its last frame: mask them)."""
+    idx = (offsets[:, None] + torch.arange(frames, device=x.device)).clamp(max=x.shape[1] - 1)  # (B, frames)
+    return x[torch.arange(x.shape[0], device=x.device)[:, None], idx]
+
+
+def slid_windows(time_mask: torch.Tensor, frames: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each row's window of ``frames`` frames starts in a longer crop: uniformly in
+    ``1 .. valid - frames`` (a window past the anchor that still fits), 0 where the crop has no room.
+
+    time_mask (B, T) valid frames -> (offsets (B,) long, window time mask (B, frames)).
+    """
+    room = time_mask.sum(1) - frames  # (B,)
+    draw = torch.rand(room.shape, generator=generator).to(room.device)
+    offsets = torch.where(room > 0, 1 + (draw * room.clamp(min=1)).long().clamp(max=room.clamp(min=1) - 1), 0)
+    inside = offsets[:, None] + torch.arange(frames, device=time_mask.device) < time_mask.shape[1]
+    return offsets, take_windows(time_mask, offsets, frames) & inside
 
 
 class SequenceCondition:
@@ -297,16 +328,18 @@ def policy_noise(
 
     The RMS residual of each dimension is the MLE of a diagonal Gaussian's std; ``sigma`` is their
     RMS over dimensions (the shared std's MLE) and ``noise_scale`` each dimension's share of it (RMS
-    1 before the floor of ``NOISE_SCALE_FLOOR``).
+    1 before the floor of ``NOISE_SCALE_FLOOR``). With a spread head each residual is first divided
+    by its step's predicted std ratio, so ``sigma * noise_scale * spread`` is the MLE of each step's std.
     """
     tf.eval()
     se, n = None, 0.0
     for recs in stream.batches(batch_size):
         batch = collate([r.head(tf.config.block_size) for r in recs]).trimmed().to(codec.device)
         z, _, _, _ = codec.batch_tokens(batch)
-        z_hat = tf(text_encoder.encode(batch.prompts).to(codec.device), z)
+        out = tf.outputs(text_encoder.encode(batch.prompts).to(codec.device), z)
         w = batch.time_mask[:, 1:].unsqueeze(-1).double()  # skip frame 1 (the anchor, predicted from text alone)
-        part = ((z_hat - z)[:, 1:].double().pow(2) * w).sum((0, 1))
+        residual = (out.mean - z) / out.log_spread.exp()
+        part = (residual[:, 1:].double().pow(2) * w).sum((0, 1))
         se = part if se is None else se + part
         n += float(w.sum())
     if se is None or n == 0:
@@ -329,7 +362,11 @@ class _TransformerTrainer:
 
     def batches(self, start: int):
         c = self.config
-        return batch_stream(self.splits.train, c.batch_size, c.seed, start, crop=c.crop, from_start=c.from_start)
+        for step, batch in batch_stream(self.splits.train, c.batch_size, c.seed, start, c.crop, c.from_start):
+            rng = np.random.default_rng([int(c.seed), step, 29])
+            if c.slid_windows > 0 and rng.random() < c.slid_windows:  # decided by (seed, step): resumable
+                batch = collate(batch.records, self.splits.train.max_joints, 2 * c.crop, rng, c.from_start)
+            yield step, batch
 
     def losses(self, step: int, batch):
         c, codec, dev = self.config, self.codec, self.device
@@ -337,45 +374,59 @@ class _TransformerTrainer:
         z, code = self.window_tokens.tokens(batch)  # (B, T, K) targets from the frozen encoder
         text = self.text_encoder.encode(batch.prompts).to(dev)
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + step)
+        anchor, poses, time_mask = batch.poses[:, 0], batch.poses, batch.time_mask
+        changes = frame_changes(batch.poses, codec.leak)  # relative to the crop's first frame, the anchor
+        offset, feat_mask, slid = None, time_mask, z.shape[1] > c.crop
+        if slid:  # the window starts past the anchor
+            starts, time_mask = slid_windows(batch.time_mask, c.crop, gen)
+            S = self.model.config.state_dims
+            if S:
+                summed = torch.cat([torch.zeros_like(z[:, :1, :S]), torch.cumsum(z[..., :S], dim=1)], dim=1)
+                offset = summed[torch.arange(z.shape[0], device=dev), starts]  # (B, S): the tokens before it
+            z, poses, changes = (take_windows(x, starts, c.crop) for x in (z, poses, changes))
+            feat_mask = time_mask.clone()
+            feat_mask[starts > 0, 0] = False  # nothing in the window precedes its first token
         if c.text_dropout > 0:
             keep = (torch.rand(text.shape[0], generator=gen) >= c.text_dropout).to(dev)
             text = text * keep.unsqueeze(-1).to(text.dtype)
         z_in = z
         if c.own_rollout > 0:
             swap = (torch.rand(z.shape[:2], generator=gen) < c.own_rollout).to(dev)
-            swap[:, 0] = False  # the anchor frame is always given
+            swap[:, 0] = False  # the window's first frame is always given
             with contextlib.nullcontext() if c.own_rollout_backprop else torch.no_grad():
-                z_in = own_history(self.model, text, z, swap, c.own_rollout_passes)
+                z_in = own_history(self.model, text, z, swap, c.own_rollout_passes, offset)
         if c.input_noise > 0:
             z_in = z_in + c.input_noise * torch.randn(z.shape, generator=gen).to(dev)
         with autocast(dev):
-            z_hat, l_feat, l_future = latent_losses(self.model, text, z, batch.time_mask, z_in)
-            later = batch.time_mask.clone()
-            later[:, 0] = False  # frame 1 is the anchor: given, never decoded
+            z_hat, l_feat, l_future, l_spread = latent_losses(self.model, text, z, feat_mask, z_in, offset)
+            later = time_mask.clone()
+            later[:, 0] = False  # the window's first frame: given, never decoded
             b_idx, t_idx = torch.nonzero(later, as_tuple=True)
             pick = torch.randperm(b_idx.numel(), generator=gen)[: c.recon_frames].to(dev)
             b_idx, t_idx = b_idx[pick], t_idx[pick]
-            changes = frame_changes(batch.poses, codec.leak)
             pred = codec.relative_next(
                 z_hat[b_idx, t_idx][:, None].float(),
                 z[b_idx, t_idx - 1][:, None],
-                batch.poses[b_idx, t_idx - 1][:, None],
+                poses[b_idx, t_idx - 1][:, None],
                 changes[b_idx, t_idx - 1][:, None],
                 code[b_idx],
                 batch.joint_mask[b_idx],
-                batch.poses[b_idx, 0][:, None],
+                anchor[b_idx][:, None],
             )[:, 0]
-            truth = batch.poses[b_idx, t_idx]
+            truth = poses[b_idx, t_idx]
             l_recon = masked_pose_mse(codec.normalised(pred), codec.normalised(truth), batch.joint_mask[b_idx])
             loss = c.lambda_feat * l_feat + c.lambda_recon * l_recon
             logs = {"feat": float(l_feat.detach()), "recon": float(l_recon.detach())}
             if c.model.future_offsets:
                 loss = loss + c.lambda_future * l_future
                 logs["future"] = float(l_future.detach())
+            if c.model.learned_spread:  # trains the spread head alone (it reads detached features)
+                loss = loss + l_spread
+                logs["spread"] = float(l_spread.detach())
             K = min(c.free_rollout_frames, z.shape[1] - 1)
-            if K > 0 and step % c.free_rollout_every == 0:
+            if K > 0 and not slid and step % c.free_rollout_every == 0:  # free rollouts start at the anchor
                 t0 = 1 if c.free_rollout_from_anchor else int(torch.randint(1, z.shape[1] - K + 1, (1,), generator=gen))
-                l_amp, l_track = free_rollout_losses(self.model, text, z, batch.time_mask, t0, K)
+                l_amp, l_track = free_rollout_losses(self.model, text, z, time_mask, t0, K)
                 loss = loss + c.lambda_amplitude * l_amp + c.lambda_free_track * l_track
                 logs |= {"amplitude": float(l_amp.detach()), "free_track": float(l_track.detach())}
         yield loss, logs
@@ -417,6 +468,7 @@ class _TransformerTrainer:
             "stats": self.codec.stats.to_state(),
             "token_mean": self.codec.token_mean.cpu(),
             "token_std": self.codec.token_std.cpu(),
+            "step_power": self.codec.step_power,
             "sigma": self.sigma,
             "ae_model": self.codec.ae.state_dict(),
             "ae_config": plain(self.codec.ae.config),
@@ -449,7 +501,7 @@ def train_transformer(
     config = copy.deepcopy(config)
     config.text_encoder = encoder_name
     dev = resolve_device(device)
-    codec = MotionCodec(ae, stats, dev)
+    codec = MotionCodec(ae, stats, dev, step_power=config.step_power)
     config.model.latent_dim, config.model.text_dim = codec.token_dim, text_encoder.dim
     config.model.block_size = config.crop
     if config.state_input:  # the state sums the frame-change latents, not the root's steps (where it stands)

@@ -82,6 +82,18 @@ def test_per_dimension_stds_match_torch_in_log_prob_and_kl() -> None:
         torch.testing.assert_close(gaussian_kl(mu, mu_ref, scale * std, std), expected)
 
 
+def test_per_step_stds_match_torch_in_log_prob_and_kl() -> None:
+    """A std for every step and dimension (the spread head's) broadcasts like a per-dimension one."""
+    g = torch.Generator().manual_seed(3)
+    z, mu, mu_ref = (torch.randn(2, 3, 4, generator=g) for _ in range(3))
+    std, std_ref = (0.05 + torch.rand(2, 3, 4, generator=g) for _ in range(2))
+    torch.testing.assert_close(gaussian_log_prob(z, mu, std), torch.distributions.Normal(mu, std).log_prob(z).sum(-1))
+    expected = torch.distributions.kl_divergence(
+        torch.distributions.Normal(mu, std), torch.distributions.Normal(mu_ref, std_ref)
+    ).sum((-1, -2))
+    torch.testing.assert_close(gaussian_kl(mu, mu_ref, std, std_ref), expected)
+
+
 def _chain_motion(frames: int = 30, joints: int = 5, amplitude: float = 0.4) -> tuple[torch.Tensor, np.ndarray]:
     """A planar chain swinging sinusoidally: rigid by construction (FK of local rotations)."""
     parents = np.arange(joints) - 1

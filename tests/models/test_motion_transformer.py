@@ -18,6 +18,7 @@ from skelgen4d.models.motion_transformer import (
     free_rollout_losses,
     latent_losses,
     own_history,
+    spread_nll,
 )
 from skelgen4d.models.text_encoders import HashingTextEncoder, prompt_whitening
 
@@ -50,9 +51,9 @@ def _reference_rollout(tf: MotionTransformer, text, context, steps, sigma, seed,
     """The rollout's simple twin: every step recomputes the whole window through ``next_mean``."""
     gen, z = torch.Generator().manual_seed(seed), context
     for _ in range(steps):
-        mu = tf.next_mean(text, z, guidance)
+        mu, log_spread = tf.next_distribution(text, z, guidance)
         noise = torch.randn(mu.shape, generator=gen) if sigma > 0 else 0.0
-        z = torch.cat([z, (mu + sigma * tf.noise_scale * noise).unsqueeze(1)], dim=1)
+        z = torch.cat([z, (mu + sigma * tf.noise_scale * log_spread.exp() * noise).unsqueeze(1)], dim=1)
     return z
 
 
@@ -76,11 +77,14 @@ def test_the_window_slides_by_whole_chunks_and_never_overflows() -> None:
 def test_the_cached_rollout_equals_recomputing_every_window() -> None:
     """Incremental decoding (keys and values of the window's slots kept until it slides, then
     recomputed once) gives the twin's rollout: greedy and sampled, with and without guidance, with
-    the state input and the copy gate, across several slides and frame by frame."""
+    the state input, the copy gate and the spread head, across several slides and frame by frame."""
     torch.manual_seed(0)
-    for dims, guidance, sigma, slide in ((6, 1.0, 0.0, 8), (6, 3.0, 0.5, 8), (0, 2.0, 0.0, 8), (6, 1.0, 0.0, 1)):
-        tf = MotionTransformer(replace(TINY, state_dims=dims, slide=slide)).eval()
+    cases = ((6, 1.0, 0.0, 8, False), (6, 3.0, 0.5, 8, False), (0, 2.0, 0.0, 8, False), (6, 1.0, 0.0, 1, False))
+    for dims, guidance, sigma, slide, spread in (*cases, (6, 3.0, 0.5, 8, True), (6, 1.0, 0.5, 1, True)):
+        tf = MotionTransformer(replace(TINY, state_dims=dims, slide=slide, learned_spread=spread)).eval()
         torch.nn.init.normal_(tf.head.weight, std=0.1)
+        if spread:
+            torch.nn.init.normal_(tf.spread_head.weight, std=0.3)
         text, context = torch.randn(3, 16), torch.randn(3, 2, 10)
         steps = TINY.block_size + 2 * slide + 5  # through two slides of the window
         fast, means = tf.rollout(text, context, steps, sigma, torch.Generator().manual_seed(7), guidance)
@@ -255,7 +259,7 @@ def test_future_heads_score_each_offset_and_leave_generation_alone() -> None:
     text, z = torch.randn(2, 16), torch.randn(2, 9, 10)
     mask = torch.ones(2, 9, dtype=torch.bool)
     mask[1, 6:] = False
-    z_hat, _, l_future = latent_losses(tf, text, z, mask)
+    z_hat, _, l_future, _ = latent_losses(tf, text, z, mask)
     _, futures = tf(text, z, futures=True)
     per_offset = []
     for k, pred in zip((2, 4), futures):
@@ -292,3 +296,41 @@ def test_the_copy_gate_caps_the_dimensions_past_copy_dims() -> None:
         if dims is not None:
             gate[dims:] = gate[dims:].clamp(max=cap)
         assert torch.allclose(pred, gate * prev, atol=1e-6), (dims, cap)
+
+
+def test_the_spread_head_starts_at_the_pooled_std_and_sets_each_steps_noise() -> None:
+    """Zero-initialised, the spread head samples exactly as a model without it; with its log-ratio
+    at log 0.25 every sampled step lies a quarter as far from its mean. Its features are detached:
+    the spread's loss leaves the rest of the model alone."""
+    torch.manual_seed(0)
+    plain = MotionTransformer(TINY).eval()
+    torch.nn.init.normal_(plain.head.weight, std=0.1)
+    spread = MotionTransformer(replace(TINY, learned_spread=True)).eval()
+    spread.load_state_dict(plain.state_dict(), strict=False)
+    text, context = torch.randn(3, 16), torch.randn(3, 2, 10)
+    sample = lambda tf: tf.rollout(text, context, 12, 0.5, torch.Generator().manual_seed(3))  # noqa: E731
+    torch.testing.assert_close(sample(spread)[0], sample(plain)[0])
+    torch.nn.init.constant_(spread.spread_head.bias, torch.log(torch.tensor(0.25)).item())
+    (z_plain, mu_plain), (z_narrow, mu_narrow) = sample(plain), sample(spread)
+    torch.testing.assert_close(mu_narrow[:, 0], mu_plain[:, 0])  # the first step's mean is the same
+    torch.testing.assert_close(z_narrow[:, 2] - mu_narrow[:, 0], 0.25 * (z_plain[:, 2] - mu_plain[:, 0]))
+    out = spread.train().outputs(text, torch.randn(3, 8, 10))
+    spread_nll(out.log_spread, out.mean, torch.randn(3, 8, 10), torch.ones(3, 8, dtype=torch.bool)).backward()
+    assert spread.spread_head.weight.grad is not None
+    assert all(p.grad is None for n, p in spread.named_parameters() if not n.startswith("spread_head"))
+
+
+def test_the_spread_loss_is_least_at_each_residuals_own_size() -> None:
+    """spread_nll is a Gaussian likelihood in the log-ratio to the batch's RMS residual per dimension:
+    its gradient vanishes at log(|r| / rms) element by element, and any other spread costs more."""
+    g = torch.Generator().manual_seed(4)
+    pred, truth = torch.randn(2, 6, 3, generator=g), torch.randn(2, 6, 3, generator=g)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    r = truth - pred
+    rms = r.pow(2).mean((0, 1)).sqrt()
+    best = torch.log(r.abs() / rms).requires_grad_(True)
+    value = spread_nll(best, pred, truth, mask)
+    value.backward()
+    assert float(best.grad.abs().max()) < 1e-6
+    for shift in (-0.3, 0.3):
+        assert float(spread_nll(best.detach() + shift, pred, truth, mask)) > float(value.detach())

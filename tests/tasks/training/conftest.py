@@ -75,17 +75,18 @@ def tiny() -> SimpleNamespace:
 
 @pytest.fixture
 def random_codec(shards: Path):
-    """``random_codec(leak=1.0, heading=False)``: a codec of an untrained tiny AE with random token
-    statistics, and a batch of two sequences."""
+    """``random_codec(leak=1.0, heading=False, step_power=1.0)``: a codec of an untrained tiny AE with
+    random token statistics, and a batch of two sequences."""
     from skelgen4d.tasks.training.ae import identity_codec
 
-    def make(leak: float = 1.0, heading: bool = False):
+    def make(leak: float = 1.0, heading: bool = False, step_power: float = 1.0):
         stream = training.ShardStream(training.shard_files(shards), "train")
         torch.manual_seed(0)
         ae = SkeletonAE(replace(TINY_AE, leak=leak, heading_steps=heading)).eval()
         codec = identity_codec(ae, training.compute_pose_stats(stream, leak, heading=heading), torch.device("cpu"))
         codec.token_mean = torch.randn(codec.token_dim)
         codec.token_std = torch.rand(codec.token_dim) + 0.5
+        codec.step_power = step_power
         batch = training.collate([r.head(20) for r in list(stream.sequences())[:2]]).trimmed()
         return codec, batch
 

@@ -160,3 +160,30 @@ def test_unseen_creatures_are_held_out_whole(shards: Path) -> None:
     assert records["unseen"] and all(r.category in unseen for r in records["unseen"])
     assert not any(r.category in unseen for r in records["train"] + records["val"])
     assert {r.category for r in records["val"]} <= {r.category for r in records["train"]}
+
+
+def test_slid_windows_start_past_the_anchor_and_fit_inside_each_crop() -> None:
+    """slid_windows: a row with room gets a window starting in 1 .. valid - frames (every start
+    drawn), a row without room starts at 0; take_windows is slicing, and the window's mask says
+    which of its frames are real."""
+    from skelgen4d.tasks.training.transformer import slid_windows, take_windows
+
+    valid = torch.tensor([30, 12, 10, 11])
+    time_mask = torch.arange(30)[None] < valid[:, None]  # (4, 30)
+    gen = torch.Generator().manual_seed(0)
+    seen = set()
+    for _ in range(300):
+        offsets, mask = slid_windows(time_mask, 10, gen)
+        assert 1 <= int(offsets[0]) <= 20 and int(offsets[1]) in (1, 2) and int(offsets[2]) == 0
+        assert int(offsets[3]) == 1
+        torch.testing.assert_close(mask, take_windows(time_mask, offsets, 10))
+        assert bool(mask.all())  # every window fits in its crop's valid frames
+        seen.add(int(offsets[0]))
+    assert seen == set(range(1, 21))
+    x = torch.arange(4 * 30 * 2).view(4, 30, 2)
+    offsets = torch.tensor([3, 0, 25, 7])
+    got = take_windows(x, offsets, 8)
+    for b, o in enumerate(offsets.tolist()):
+        n = min(8, 30 - o)
+        assert torch.equal(got[b, :n], x[b, o : o + n])
+        assert torch.equal(got[b, n:], x[b, -1:].expand(8 - n, -1))  # past the end: the last frame (masked)

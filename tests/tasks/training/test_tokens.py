@@ -4,6 +4,7 @@ the prompt's share of the teacher-forced predictions."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,6 +39,36 @@ def test_generated_motion_starts_at_p1_and_a_zero_change_decodes_to_no_change(sh
     torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
 
 
+def test_companded_steps_invert_keep_their_direction_and_shrink_errors_at_rest() -> None:
+    """steps_to_units: power 1 is the identity; otherwise units_to_steps inverts it, the direction is
+    kept, the length is |u|^power, and at power 0.5 a token error e at rest is a step of length e^2."""
+    from skelgen4d.tasks.training.codec import steps_to_units, units_to_steps
+
+    torch.manual_seed(0)
+    u = torch.randn(500, 2, dtype=torch.float64) * torch.logspace(-5, 1, 500, dtype=torch.float64)[:, None]
+    assert torch.equal(steps_to_units(u, 1.0), u) and torch.equal(units_to_steps(u, 1.0), u)
+    t = steps_to_units(u, 0.5)
+    torch.testing.assert_close(units_to_steps(t, 0.5), u, atol=1e-12, rtol=1e-9)
+    cos = (t * u).sum(-1) / (t.norm(dim=-1) * u.norm(dim=-1))
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+    torch.testing.assert_close(t.norm(dim=-1), u.norm(dim=-1).sqrt())
+    error = torch.tensor([[0.03, -0.04]], dtype=torch.float64)  # length 0.05
+    torch.testing.assert_close(units_to_steps(error, 0.5).norm(dim=-1), torch.tensor([0.0025], dtype=torch.float64))
+    assert torch.equal(steps_to_units(torch.zeros(1, 2), 0.5), torch.zeros(1, 2))
+
+
+def test_companded_step_tokens_carry_the_roots_path_exactly(random_codec) -> None:
+    """With companded steps, the true tokens decoded from the anchor still put the root where the data has it."""
+    codec, batch = random_codec(step_power=0.5)
+    tokens, code, _, anchor = codec.batch_tokens(batch)
+    rolled = codec.decode(tokens, code, batch.joint_mask, anchor)
+    valid = batch.time_mask
+    root = batch.poses[:, :, 0][..., [3, 5]]
+    torch.testing.assert_close(rolled[:, :, 0][..., [3, 5]][valid], root[valid], atol=1e-5, rtol=0)
+    linear, _ = random_codec()
+    assert (linear.batch_tokens(batch)[0][..., -2:] - tokens[..., -2:]).abs().max() > 1e-2  # the map acts
+
+
 def _leak_twin(leak: float, joints: int) -> torch.Tensor:
     """(J, 6) per-channel leak: ``leak`` on the non-root joints' rotations, 1 elsewhere."""
     lam = torch.ones(joints, 6, dtype=torch.float64)
@@ -45,10 +76,12 @@ def _leak_twin(leak: float, joints: int) -> torch.Tensor:
     return lam
 
 
-def test_a_copied_token_decodes_to_constant_velocity_exactly(random_codec) -> None:
+@pytest.mark.parametrize("step_power", [1.0, 0.5])
+def test_a_copied_token_decodes_to_constant_velocity_exactly(random_codec, step_power: float) -> None:
     """Relative decoding: predicting the previous token is constant velocity, teacher-forced and in a
-    rollout; only a difference of tokens passes through the decoder."""
-    codec, batch = random_codec()
+    rollout; only a difference of tokens passes through the decoder. Companded steps too: a copied
+    token repeats its step."""
+    codec, batch = random_codec(step_power=step_power)
     tokens, code, _, _ = codec.batch_tokens(batch)
     P = batch.poses.double()
     copied = torch.cat([tokens[:, :1], tokens[:, :-1]], dim=1)  # z^_t = z_{t-1}
@@ -209,6 +242,27 @@ def test_the_policy_noise_is_each_token_dimensions_own_residual(shards: Path, ti
     )
     spread = (z[:, 1] - means[:, 0]).std(0)
     torch.testing.assert_close(spread, 0.5 * scale, rtol=0.08, atol=1e-4)
+
+
+def test_with_a_spread_head_the_policy_noise_is_measured_against_each_steps_spread(
+    shards: Path, tiny, random_codec
+) -> None:
+    """A spread head that predicts twice the pooled std everywhere halves sigma and leaves each
+    dimension's share as it was: sigma * noise_scale * spread is the residuals' std either way."""
+    codec, _ = random_codec()
+    train = training.ShardStream(training.shard_files(shards), "train")
+    encoder = make_text_encoder("hash")
+    torch.manual_seed(0)
+    cfg = replace(tiny.tf, latent_dim=codec.token_dim, text_dim=encoder.dim)
+    plain = MotionTransformer(cfg).eval()
+    torch.nn.init.normal_(plain.head.weight, std=0.3)
+    wide = MotionTransformer(replace(cfg, learned_spread=True)).eval()
+    wide.load_state_dict(plain.state_dict(), strict=False)
+    torch.nn.init.constant_(wide.spread_head.bias, math.log(2.0))
+    sigma, scale = training.policy_noise(plain, codec, train, encoder)
+    sigma_wide, scale_wide = training.policy_noise(wide, codec, train, encoder)
+    assert sigma_wide == pytest.approx(sigma / 2, rel=1e-5)
+    torch.testing.assert_close(scale_wide, scale)
 
 
 def test_prompt_reliance_is_zero_for_a_model_that_ignores_the_prompt(shards: Path, tiny, random_codec) -> None:

@@ -112,6 +112,25 @@ def test_the_multi_step_heads_train_and_generation_loads_without_them(small_shar
     assert poses.shape[1] == 5 and np.isfinite(poses).all()
 
 
+def test_slid_windows_and_the_spread_head_train_and_generate(small_shards: Path, tmp_path: Path, tiny) -> None:
+    """With ``slid_windows`` 1 every batch is read from past its crops' anchors, with companded root
+    steps and a spread head: the losses stay finite, the spread's is logged, the checkpoint carries
+    the head and the steps' power, and sampled generation from it is finite and seeded."""
+    files = training.shard_files(small_shards)
+    ae = training.train_ae(files, tmp_path, tiny.ae_config(4), device="cpu", log=quiet)
+    config = replace(tiny.tf_config(4, slid_windows=1.0, step_power=0.5), model=replace(tiny.tf, learned_spread=True))
+    tf = training.train_transformer(files, ae["checkpoint"], tmp_path, config, device="cpu", log=quiet)
+    history = [r for r in json.loads(Path(tf["files"]["json"]).read_text())["history"] if "loss" in r]
+    assert len(history) >= 4 and all(np.isfinite(r["loss"]) and np.isfinite(r["spread"]) for r in history)
+    state = training.load_checkpoint(tf["checkpoint"])
+    assert state["step_power"] == 0.5 and any(k.startswith("spread_head.") for k in state["model"])
+    rec = next(iter(training.ShardStream(files).sequences()))
+    gen = training.MotionGenerator(tf["checkpoint"], "cpu")
+    assert gen.codec.step_power == 0.5
+    a, b = (gen.generate(rec.poses[0], rec.parents, rec.prompt, 40, temperature=1.0, seed=s) for s in (0, 1))
+    assert np.isfinite(a).all() and not np.array_equal(a, b)
+
+
 def test_an_empty_validation_split_is_a_clear_error(small_shards: Path, tmp_path: Path, tiny) -> None:
     from skelgen4d.data_schemas.errors import InputError
 
