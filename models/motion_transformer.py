@@ -81,7 +81,7 @@ class MotionTransformerConfig:
     # (trained by the Gaussian likelihood of the residuals, on detached features: the means train as
     # without it). Sampling noise then follows the model's own uncertainty: an idle is sampled with
     # the small noise of a standing creature, not the pooled noise of every action.
-    learned_spread: bool = False
+    learned_spread: bool = True
 
 
 LOG_SPREAD_RANGE = (-4.0, 1.5)  # the spread head's log-ratios are clamped here: stds within e^-4 .. e^1.5 of the pooled

@@ -68,7 +68,7 @@ class TransformerTrainConfig:
     # random later one with the summed tokens before them as its state (:func:`slid_windows`).
     # Without them every window the model is trained on starts at its anchor, and past frame ``crop``
     # generation reads windows unlike any it was trained on.
-    slid_windows: float = 0.0
+    slid_windows: float = 0.5
     recon_frames: int = 96  # frames per step that L_recon decodes (an unbiased subsample: decoding is the cost)
     lambda_feat: float = 1.0  # l1
     lambda_recon: float = 1.0  # l2
@@ -96,7 +96,7 @@ class TransformerTrainConfig:
     # latent's dimensions, 0: their head alone predicts them).
     step_copy_max: float = 0.9
     # The root's steps enter the tokens as |u|^power along their direction (codec.steps_to_units; 1: linear).
-    step_power: float = 1.0
+    step_power: float = 0.5
     rollout_frames: int = 120  # evaluation rollouts: up to 4 s at 30 fps
     lr: float = 2e-3
     min_lr_ratio: float = 0.05

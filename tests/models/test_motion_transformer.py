@@ -303,7 +303,7 @@ def test_the_spread_head_starts_at_the_pooled_std_and_sets_each_steps_noise() ->
     at log 0.25 every sampled step lies a quarter as far from its mean. Its features are detached:
     the spread's loss leaves the rest of the model alone."""
     torch.manual_seed(0)
-    plain = MotionTransformer(TINY).eval()
+    plain = MotionTransformer(replace(TINY, learned_spread=False)).eval()
     torch.nn.init.normal_(plain.head.weight, std=0.1)
     spread = MotionTransformer(replace(TINY, learned_spread=True)).eval()
     spread.load_state_dict(plain.state_dict(), strict=False)

@@ -254,7 +254,7 @@ def test_with_a_spread_head_the_policy_noise_is_measured_against_each_steps_spre
     encoder = make_text_encoder("hash")
     torch.manual_seed(0)
     cfg = replace(tiny.tf, latent_dim=codec.token_dim, text_dim=encoder.dim)
-    plain = MotionTransformer(cfg).eval()
+    plain = MotionTransformer(replace(cfg, learned_spread=False)).eval()
     torch.nn.init.normal_(plain.head.weight, std=0.3)
     wide = MotionTransformer(replace(cfg, learned_spread=True)).eval()
     wide.load_state_dict(plain.state_dict(), strict=False)
