@@ -43,6 +43,13 @@ from ...models.skeleton_ae import (
 from .data import Batch, PoseStats
 
 
+def _radial_power(x: torch.Tensor, power: float) -> torch.Tensor:
+    """(..., 2) vectors -> ``x |x|^(power - 1)``: the length raised to ``power``, the direction kept."""
+    if power == 1.0:
+        return x
+    return x * x.norm(dim=-1, keepdim=True).clamp(min=1e-12).pow(power - 1.0)
+
+
 def steps_to_units(steps: torch.Tensor, power: float) -> torch.Tensor:
     """(..., 2) root steps in units of their RMS -> token units ``u |u|^(power - 1)`` (1: ``u`` itself).
 
@@ -52,16 +59,12 @@ def steps_to_units(steps: torch.Tensor, power: float) -> torch.Tensor:
     the map grows no faster than linearly back out, so large tokens cannot blow up. The direction is
     kept, so the map does not depend on which way the creature faces.
     """
-    if power == 1.0:
-        return steps
-    return steps * steps.norm(dim=-1, keepdim=True).clamp(min=1e-12).pow(power - 1.0)
+    return _radial_power(steps, power)
 
 
 def units_to_steps(units: torch.Tensor, power: float) -> torch.Tensor:
     """Inverse of :func:`steps_to_units`: (..., 2) token units -> steps in units of their RMS."""
-    if power == 1.0:
-        return units
-    return units * units.norm(dim=-1, keepdim=True).clamp(min=1e-12).pow(1.0 / power - 1.0)
+    return _radial_power(units, 1.0 / power)
 
 
 def positions_from_poses(poses: torch.Tensor, parents) -> torch.Tensor:

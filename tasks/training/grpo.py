@@ -224,8 +224,10 @@ class _GRPOTrainer:
         self.model.eval()
         sigma_old = float(self.model.sigma.detach())
         text, z, means = _sample_groups(self.model.transformer, conds, K, c.horizon, sigma_old, gen)
-        with torch.no_grad():
-            spread = self.model.transformer.outputs(text, z).log_spread[:, 1:].exp()  # (G*K, horizon, D)
+        spread = torch.ones_like(means)  # (G*K, horizon, D): each sampled step's std ratio
+        if self.model.transformer.spread_head is not None:
+            with torch.no_grad():
+                spread = self.model.transformer.outputs(text, z).log_spread[:, 1:].exp()
         std_old = self.model.std(sigma_old) * spread
         noise = (z[:, 1:] - means) / std_old if sigma_old > 0 else torch.zeros_like(means)
         self.model.train()
