@@ -36,7 +36,9 @@ from .evaluation import (
 )
 from .evaluation.text_control import (
     FEATURE,
+    RATIO_FLOOR,
     action_accuracy,
+    feature_ratios,
     ground_truth_control,
     pair_accuracy,
     pooled_accuracy,
@@ -330,6 +332,7 @@ def model_figures(
         "unseen_creatures": sorted(unseen),
         "per_action": action_accuracy(control, rows, seen),
         "ground_truth_per_action": action_accuracy(truth, rows, seen),
+        "feature_ratio_per_action": feature_ratios(control, rows, seen),
         "per_character": control,
         "ground_truth_per_character": truth,
         "feature": FEATURE,
@@ -529,6 +532,19 @@ def report_markdown(report: dict) -> str:
                 f"| {_fmt(truth_per_action.get(action, {}).get('accuracy'))} |"
                 for action, v in tc["per_action"].items()
             ]
+        ratios = tc.get("feature_ratio_per_action")
+        if ratios:
+            names = list(next(iter(ratios.values())))
+            lines += [
+                "",
+                "What each generated action gets wrong, seen creatures: generated over reference motion features "
+                "(geometric mean over the action's motions; each against its prompt's own reference; 1 = the data's "
+                f"value; {RATIO_FLOOR} mean bone lengths added to both sides).",
+                "",
+                "| action | " + " | ".join(names) + " |",
+                "|---|" + "---:|" * len(names),
+            ]
+            lines += [f"| {action} | " + " | ".join(_fmt(v[n]) for n in names) + " |" for action, v in ratios.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -28,6 +28,22 @@ FEATURE = (
     "first frames of the generated length"
 )
 
+FEATURE_NAMES = (
+    "root speed",
+    "height std",
+    "swing q25",
+    "swing q50",
+    "swing q75",
+    "swing max",
+    "pace q25",
+    "pace q50",
+    "pace q75",
+    "pace max",
+)
+# Added to both sides of a feature ratio (mean bone lengths): a thousandth of a bone is below what a
+# viewer sees, and a still reference (an idle's root speed, 0.001-0.003) keeps the ratio finite.
+RATIO_FLOOR = 1e-3
+
 Row = tuple[str, str, str, np.ndarray, np.ndarray, tuple[int, ...], str]  # successful_rows' entries
 
 
@@ -37,7 +53,8 @@ def motion_features(positions: np.ndarray, parents: np.ndarray) -> np.ndarray:
     positions (T, J, 3) global joint positions -> (10,) in units of the skeleton's mean bone length
     (frame 1): the root's mean horizontal speed per frame and the std of its height, then the
     quartiles and maximum over joints of each joint's swing (std over time of its root-relative
-    position) and of its pace (mean root-relative speed per frame). Distances are Euclidean.
+    position) and of its pace (mean root-relative speed per frame), named by :data:`FEATURE_NAMES`.
+    Distances are Euclidean.
     """
     x = np.asarray(positions, dtype=np.float64)
     parents = np.asarray(parents)
@@ -110,7 +127,11 @@ def text_control(generator, rows: list[Row], frames: int, samples: int, temperat
 
     generator : a :class:`~skelgen4d.tasks.training.MotionGenerator`; rows :
     :func:`~skelgen4d.tasks.evaluation.successful_rows`. Returns character -> {actions, correct,
-    total, accuracy, chance}; characters with one action are skipped (nothing to tell apart).
+    total, accuracy, chance, correct_per_prompt, total_per_prompt, feature_log_ratio_per_prompt};
+    the last is each prompt's mean over its motions of ``log((f + floor) / (r + floor))`` per feature,
+    ``r`` the features of the prompt's own reference (its first sequence), ``floor``
+    :data:`RATIO_FLOOR`: which features a generated action gets wrong, and by how much. Characters
+    with one action are skipped (nothing to tell apart).
     """
     from ..training import positions_from_poses
 
@@ -124,13 +145,18 @@ def text_control(generator, rows: list[Row], frames: int, samples: int, temperat
             np.repeat(np.asarray(first)[None], len(asked), axis=0), parents, asked, frames, temperature, seed + 1000
         )
         motions = positions_from_poses(torch.as_tensor(poses), parents).numpy()
+        own = {prompt: refs[[r[2] for r in mine].index(prompt)] for prompt in actions}  # (10,) each
         per_prompt = dict.fromkeys(actions, 0)
+        log_ratios: dict[str, list[np.ndarray]] = {prompt: [] for prompt in actions}
         for prompt, motion in zip(asked, motions):
-            per_prompt[prompt] += int(_nearest_action(refs, mine, motion_features(motion, parents)) == prompt)
+            features = motion_features(motion, parents)
+            per_prompt[prompt] += int(_nearest_action(refs, mine, features) == prompt)
+            log_ratios[prompt].append(np.log((features + RATIO_FLOOR) / (own[prompt] + RATIO_FLOOR)))
         correct = int(sum(per_prompt.values()))
         out[name] = _entry(len(actions), correct, samples * len(actions)) | {
             "correct_per_prompt": per_prompt,
             "total_per_prompt": dict.fromkeys(actions, samples),
+            "feature_log_ratio_per_prompt": {p: np.mean(v, axis=0).tolist() for p, v in log_ratios.items()},
         }
     return out
 
@@ -165,6 +191,23 @@ def action_accuracy(per_character: dict[str, dict], rows: list[Row], names: set[
             correct[action] += entry["correct_per_prompt"].get(prompt, 0)
             total[action] += n
     return {a: {"correct": correct[a], "total": total[a], "accuracy": correct[a] / total[a]} for a in sorted(total)}
+
+
+def feature_ratios(per_character: dict[str, dict], rows: list[Row], names: set[str]) -> dict[str, dict[str, float]]:
+    """Generated over reference features per action (the rows' ``action``, as :func:`action_accuracy`),
+    pooled over the characters in ``names``: the geometric mean over their prompts of that action of
+    :func:`text_control`'s ``feature_log_ratio_per_prompt``. Returns action -> {feature name: ratio}
+    (1: the generated motions have the data's value), actions sorted; characters without the entry
+    (a :func:`ground_truth_control` result) add nothing.
+    """
+    action_of = {(r[0], r[2]): r[6] or r[2] for r in rows}
+    pooled: dict[str, list[np.ndarray]] = {}
+    for name, entry in per_character.items():
+        if name not in names:
+            continue
+        for prompt, logs in entry.get("feature_log_ratio_per_prompt", {}).items():
+            pooled.setdefault(action_of.get((name, prompt), prompt), []).append(np.asarray(logs))
+    return {a: dict(zip(FEATURE_NAMES, np.exp(np.mean(v, axis=0)).tolist())) for a, v in sorted(pooled.items())}
 
 
 def pooled_accuracy(per_character: dict[str, dict], names: set[str]) -> float | None:

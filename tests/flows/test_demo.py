@@ -177,6 +177,10 @@ def test_evaluation_report_holds_stage1_grpo_and_anytop(demo):
         )
         assert set(control["ground_truth_per_action"]) == set(control["per_action"])
         assert "| action | correct / total |" in markdown
+        # What each generated action gets wrong: its features over its reference's, per action.
+        assert set(control["feature_ratio_per_action"]) == set(control["per_action"])
+        assert all(v > 0 for ratios in control["feature_ratio_per_action"].values() for v in ratios.values())
+        assert "| action | root speed | height std |" in markdown
     assert {"gt_action_accuracy", "gt_unseen_action_accuracy", "frames", "samples"} <= set(
         first["evaluation"]["text_control"]
     )

@@ -504,6 +504,53 @@ def test_action_accuracy_pools_each_action_over_the_named_characters():
     assert action_accuracy(control, rows, set()) == {}
 
 
+def test_text_control_reports_each_prompts_feature_log_ratios_to_its_own_reference():
+    """A generator that holds the first pose still: every feature of its motions is 0, so each prompt's
+    log ratio is ``log(floor / (r + floor))`` against that prompt's own reference ``r``, and the pooled
+    ratio per action is its exponential."""
+    from skelgen4d.tasks.evaluation.text_control import (
+        RATIO_FLOOR,
+        feature_ratios,
+        motion_features,
+        text_control,
+    )
+
+    class StandStill:
+        def generate_batch(self, first_poses, parents, prompts, frames, temperature, seed):
+            return np.repeat(np.asarray(first_poses)[:, None], frames, axis=1)
+
+    walk, idle = creature(speed=0.02, amp=0.6), creature(speed=0.0, amp=0.05)
+    rows = [_control_row("Dog", "a", "walk", walk), _control_row("Dog", "b", "idle", idle)]
+    control = text_control(StandStill(), rows, 60, samples=2, temperature=0.0, seed=0)
+    logs = control["Dog"]["feature_log_ratio_per_prompt"]
+    for prompt, motion in (("... the action walk.", walk), ("... the action idle.", idle)):
+        reference = motion_features(motion[:60], np.asarray(PARENTS))
+        np.testing.assert_allclose(logs[prompt], np.log(RATIO_FLOOR / (reference + RATIO_FLOOR)), rtol=1e-9)
+    ratios = feature_ratios(control, rows, {"Dog"})
+    assert list(ratios) == ["idle", "walk"] and ratios["walk"]["root speed"] < 0.1  # standing is far below a walk
+    np.testing.assert_allclose(list(ratios["walk"].values()), np.exp(logs["... the action walk."]), rtol=1e-5)
+    assert feature_ratios(control, rows, set()) == {}
+
+
+def test_feature_ratios_pool_each_action_geometrically_over_the_named_characters():
+    from skelgen4d.tasks.evaluation.text_control import FEATURE_NAMES, feature_ratios
+
+    still = creature(speed=0.0, amp=0.05)
+    rows = [_control_row(c, i, a, still) for c in ("Dog", "Cat", "Eel") for i, a in (("a", "walk"), ("b", "idle"))]
+    control = {
+        "Dog": {"feature_log_ratio_per_prompt": {"... the action walk.": [np.log(4.0)] * 10}},
+        "Cat": {
+            "feature_log_ratio_per_prompt": {"... the action walk.": [0.0] * 10, "... the action idle.": [1.0] * 10}
+        },
+        "Eel": {"feature_log_ratio_per_prompt": {"... the action walk.": [9.0] * 10}},
+        "Ant": {"correct_per_prompt": {}},  # a ground-truth entry: no ratios
+    }
+    ratios = feature_ratios(control, rows, {"Dog", "Cat", "Ant"})
+    assert list(ratios) == ["idle", "walk"] and list(ratios["walk"]) == list(FEATURE_NAMES)
+    assert ratios["walk"]["root speed"] == pytest.approx(2.0)  # sqrt(4 * 1)
+    assert ratios["idle"]["pace max"] == pytest.approx(np.e)
+
+
 def test_pair_accuracy_pools_the_named_character_prompt_pairs_only():
     from skelgen4d.tasks.evaluation.text_control import pair_accuracy, pooled_accuracy
 
