@@ -173,6 +173,11 @@ def pair_accuracy(per_character: dict[str, dict], pairs: set[tuple[str, str]]) -
     return correct / total if total else None
 
 
+def _actions_of_prompts(rows: list[Row]) -> dict[tuple[str, str], str]:
+    """(character, prompt) -> the rows' ``action`` (the prompt itself where a row names none)."""
+    return {(r[0], r[2]): r[6] or r[2] for r in rows}
+
+
 def action_accuracy(per_character: dict[str, dict], rows: list[Row], names: set[str]) -> dict[str, dict]:
     """Correct over total per action (the rows' ``action``; the prompt itself where a row names none),
     pooled over the characters in ``names``: which actions the prompt chooses and which it does not.
@@ -180,7 +185,7 @@ def action_accuracy(per_character: dict[str, dict], rows: list[Row], names: set[
     per_character : :func:`text_control`'s or :func:`ground_truth_control`'s result. Returns action ->
     {correct, total, accuracy}, actions sorted.
     """
-    action_of = {(r[0], r[2]): r[6] or r[2] for r in rows}
+    action_of = _actions_of_prompts(rows)
     correct: Counter = Counter()
     total: Counter = Counter()
     for name, entry in per_character.items():
@@ -200,7 +205,7 @@ def feature_ratios(per_character: dict[str, dict], rows: list[Row], names: set[s
     (1: the generated motions have the data's value), actions sorted; characters without the entry
     (a :func:`ground_truth_control` result) add nothing.
     """
-    action_of = {(r[0], r[2]): r[6] or r[2] for r in rows}
+    action_of = _actions_of_prompts(rows)
     pooled: dict[str, list[np.ndarray]] = {}
     for name, entry in per_character.items():
         if name not in names:
