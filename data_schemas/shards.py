@@ -13,10 +13,11 @@ All geometry is in the sequence's frame-0 unit-cube frame.
 A row is either a fit (``kind = "fitted"``: a pseudo-skeleton fitted to a mesh sequence) or
 ground-truth skeleton motion (``kind = "skeleton"``: a BVH without a mesh, normalised by its
 frame-0 joint positions' bounding box). ``success`` is the dataset run's verdict (the same as its
-report and manifest): a fitted row succeeds when its MSE is below the threshold, its largest vertex
-error is at most a stated fraction of the motion's own amplitude (``relative_error``, the largest
-vertex error over ``max_displacement``, the largest vertex distance from frame 0), and it is not
-``static``. Rows are built only by :func:`build_row` and decoded only by :func:`row_arrays` /
+report and manifest): a fitted row succeeds when its MSE is below the threshold, its RMS vertex
+error is at most a stated fraction of the motion's own amplitude (``relative_error``: ``sqrt(mse)``
+over ``rms_displacement``, the RMS vertex distance from frame 0 over every vertex and frame), and it
+is not ``static`` (``max_displacement``, the largest vertex distance from frame 0, below a
+tolerance). Rows are built only by :func:`build_row` and decoded only by :func:`row_arrays` /
 :func:`read_shard`.
 """
 
@@ -32,7 +33,9 @@ from pydantic import BaseModel, Field
 
 from .errors import InputError
 
-SHARD_SCHEMA_VERSION = 2  # 2: kind, clip, window, frames_available, max_displacement, relative_error, static
+# 2: kind, clip, window, frames_available, max_displacement, relative_error, static;
+# 3: rms_displacement, relative_error = sqrt(mse) / rms_displacement (was max_error / max_displacement)
+SHARD_SCHEMA_VERSION = 3
 
 
 def _vec(n: int, t: pa.DataType = pa.float32()) -> pa.DataType:
@@ -72,6 +75,7 @@ SHARD_SCHEMA = pa.schema(
         pa.field("window", pa.int32()),
         pa.field("frames_available", pa.int32()),
         pa.field("max_displacement", pa.float64()),
+        pa.field("rms_displacement", pa.float64()),
         pa.field("relative_error", pa.float64()),
         pa.field("static", pa.bool_()),
     ],
@@ -112,6 +116,7 @@ class ShardRow(BaseModel):
     window: int = 0
     frames_available: int = 0
     max_displacement: float = 0.0
+    rms_displacement: float = 0.0
     relative_error: float = 0.0
     static: bool = False
 
@@ -134,6 +139,7 @@ ROW_DEFAULTS = {
     "clip": "",
     "window": 0,
     "max_displacement": 0.0,
+    "rms_displacement": 0.0,
     "relative_error": 0.0,
     "static": False,
 }
@@ -193,7 +199,7 @@ def build_row(fields: dict, source: str = "shard row") -> dict:
         elif isinstance(value, np.generic):
             value = value.item()
         out[field.name] = value
-    for name in ("mse", "max_error", "max_displacement", "relative_error"):
+    for name in ("mse", "max_error", "max_displacement", "rms_displacement", "relative_error"):
         if out[name] is None or not np.isfinite(out[name]):
             raise InputError(source, f"shard row {row['id']!r}: {name} is not a finite number ({out[name]})")
     return out

@@ -184,7 +184,7 @@ def rig_command(source, method, out, export_glb, clip, fps, frames, window, as_j
     type=float,
     default=0.1,
     show_default=True,
-    help="Verdict: max vertex error at most this fraction of the motion's max displacement.",
+    help="Verdict: RMS vertex error at most this fraction of the motion's RMS displacement from frame 0.",
 )
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write the PoseTrack (.npz).")
 @click.option("--json", "as_json", is_flag=True)
@@ -269,7 +269,7 @@ def dataset() -> None:
     type=float,
     default=0.1,
     show_default=True,
-    help="Verdict: max vertex error at most this fraction of the motion's max displacement from frame 0.",
+    help="Verdict: RMS vertex error at most this fraction of the motion's RMS displacement from frame 0.",
 )
 @click.option("--only-failed", is_flag=True, help="Re-process exactly the sequences the manifest marks failed.")
 @click.option("--objaverse-cache", default=None)

@@ -53,7 +53,9 @@ class DatasetRunParams(BaseModel):
         "all", description="Every window of --frames frames of a long clip (all), or only its first"
     )
     success_mse: float = 1e-3
-    success_ratio: float = Field(0.1, description="Max vertex error / the motion's max displacement, at most")
+    success_ratio: float = Field(
+        0.1, description="RMS vertex error / the motion's RMS displacement from frame 0, at most"
+    )
     runner: Literal["threads", "processes", "dask"] = "threads"
     workers: int = 2
     dask_address: str | None = None

@@ -403,7 +403,9 @@ def report_markdown(report: dict) -> str:
         f"Dataset run `{s1['run_id']}` (rig {s1['config']['rig']}, solver {s1['config']['solver']}): "
         f"**{o['succeeded']} / {o['total']} succeeded ({100 * o['success_rate']:.1f}%)**; "
         f"valid rig {100 * o['valid_rig_rate']:.1f}% (criterion i), "
-        f"MSE below {s1['config']['success_mse']:g}: {100 * o['error_below_threshold_rate']:.1f}% (criterion ii).",
+        f"MSE below {s1['config']['success_mse']:g}: {100 * o['error_below_threshold_rate']:.1f}% (criterion ii), "
+        f"RMS error at most {s1['config']['success_ratio']:g} of the motion's RMS displacement: "
+        f"{100 * o['explains_motion_rate']:.1f}% (criterion iii).",
         "",
         "| scope | total | succeeded | success rate | valid rig | error below threshold |",
         "|---|---:|---:|---:|---:|---:|",

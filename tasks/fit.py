@@ -15,7 +15,7 @@ from ..data_schemas.errors import InputError
 from ..data_schemas.pose import PoseTrack
 from ..data_schemas.rig import Rig
 from ..data_schemas.sequence import MeshSequence, load_sequence, sidecar_path
-from .dataset.stages import StageConfig, fit_stage, judge_fit, max_displacement, rig_stage
+from .dataset.stages import StageConfig, fit_stage, judge_fit, motion_amplitude, rig_stage
 from .ingest.base import SampleSpec
 from .ingest.pipeline import read_item
 from .ingest.sources import MESH_EXTENSIONS, STATIC_EXTENSIONS, SourceItem, detect_kind
@@ -129,11 +129,12 @@ def fit_source(
     track = fit_stage(sequence, rig, config, source)
     if out is not None:
         track.save(out)
-    verdict = judge_fit(track.mse, track.max_vertex_error, max_displacement(sequence.normalized_vertices()), config)
+    verdict = judge_fit(track.mse, track.max_vertex_error, motion_amplitude(sequence.normalized_vertices()), config)
     summary.update(
         mse=verdict.mse,
         max_vertex_error=verdict.max_error,
         max_displacement=verdict.max_displacement,
+        rms_displacement=verdict.rms_displacement,
         relative_error=verdict.relative_error,
         static=verdict.static,
         success=verdict.success,

@@ -311,8 +311,8 @@ def report_markdown(report: dict) -> str:
         f"({o['total']} sequences in all).",
         "",
         f"Success: valid rig ({100 * o['valid_rig_rate']:.1f}%), reconstruction MSE below {c['success_mse']:g} "
-        f"({100 * o['error_below_threshold_rate']:.1f}%) and max vertex error at most {c['success_ratio']:g} of the "
-        f"motion's max displacement ({100 * o['explains_motion_rate']:.1f}%); clips moving less than "
+        f"({100 * o['error_below_threshold_rate']:.1f}%) and RMS vertex error at most {c['success_ratio']:g} of the "
+        f"motion's RMS displacement from frame 0 ({100 * o['explains_motion_rate']:.1f}%); clips moving less than "
         f"{c['static_tolerance']:g} are static.",
         "",
         f"Frames used: {f['frames_used']} of {f['frames_available']} available in {f['clips']} clips "

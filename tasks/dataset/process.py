@@ -28,7 +28,7 @@ from ...data_schemas.shards import read_shard, rows_to_table
 from ..ingest.pipeline import ingest_item, output_sha256, sequence_id, verify_outputs
 from ..ingest.sources import Discovery, SourceItem, discover_source
 from .records import SequenceOutcome, StageOutput, StageRecord, read_outcome, read_record, write_outcome
-from .stages import StageConfig, fit_stage, fitted_row, judge_fit, max_displacement, rig_stage, skeleton_row
+from .stages import Amplitude, StageConfig, fit_stage, fitted_row, judge_fit, motion_amplitude, rig_stage, skeleton_row
 
 
 def discover_items(
@@ -162,7 +162,8 @@ def _skeleton(
         outcome.stages["fit"].rebuilt = rebuilt
     outcome.outputs["row"] = served
     outcome.fit_row = str(path)
-    outcome.max_displacement, outcome.static = row["max_displacement"], row["static"]
+    outcome.max_displacement, outcome.rms_displacement = row["max_displacement"], row["rms_displacement"]
+    outcome.static = row["static"]
     outcome.mse, outcome.max_error, outcome.relative_error = 0.0, 0.0, 0.0
     outcome.joints, outcome.success = row["joints"], row["success"]
     outcome.status = "static" if row["static"] else "skeleton"
@@ -212,13 +213,13 @@ def process_item(
         stage = "rig"
         start = time.perf_counter()
         sequence, meta = load_sequence_meta(record)
-        displacement = max_displacement(sequence.normalized_vertices())
-        if displacement < config.static_tolerance:  # nothing moves: no motion to rig or fit
-            verdict = judge_fit(0.0, 0.0, displacement, config)
+        amplitude = motion_amplitude(sequence.normalized_vertices())
+        if amplitude.max < config.static_tolerance:  # nothing moves: no motion to rig or fit
+            verdict = judge_fit(0.0, 0.0, amplitude, config)
             for name in ("rig", "fit"):
                 outcome.stages[name] = StageRecord(status="skipped", reason=verdict.reason)
             outcome.status, outcome.static, outcome.reason = "static", True, verdict.reason
-            outcome.max_displacement = displacement
+            outcome.max_displacement, outcome.rms_displacement = amplitude
             write_outcome(root, outcome)
             return outcome
         ingest_files = outcome.outputs["ingest"].files
@@ -258,12 +259,14 @@ def process_item(
             row = read_shard(fit_path)[0]
         else:
             track = fit_stage(sequence, rig, config, item.source)
-            verdict = judge_fit(track.mse, track.max_vertex_error, displacement, config)
+            verdict = judge_fit(track.mse, track.max_vertex_error, amplitude, config)
             row = fitted_row(seq_id, meta, sequence, rig, track, verdict, config, record.frames_available, item.window)
             fit_served = StageOutput(key=fit_key, files=_write_row(fit_path, row))
         outcome.outputs["fit"] = fit_served
         # The verdict is cheap: judge again so a changed threshold needs no re-fit.
-        verdict = judge_fit(row["mse"], row["max_error"], row["max_displacement"], config)
+        verdict = judge_fit(
+            row["mse"], row["max_error"], Amplitude(row["max_displacement"], row["rms_displacement"]), config
+        )
         outcome.stages["fit"] = StageRecord(
             status="succeeded" if verdict.success else "failed",
             reason=verdict.reason,
@@ -273,7 +276,8 @@ def process_item(
         )
         outcome.fit_row = str(fit_path)
         outcome.mse, outcome.max_error = verdict.mse, verdict.max_error
-        outcome.max_displacement, outcome.relative_error = verdict.max_displacement, verdict.relative_error
+        outcome.max_displacement, outcome.rms_displacement = verdict.max_displacement, verdict.rms_displacement
+        outcome.relative_error = verdict.relative_error
         outcome.static, outcome.success, outcome.frames = verdict.static, verdict.success, row["frames"]
         outcome.status = "succeeded" if verdict.success else "static" if verdict.static else "failed"
         outcome.failed_stage = None if verdict.success or verdict.static else "fit"

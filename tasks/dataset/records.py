@@ -61,6 +61,7 @@ class SequenceOutcome(BaseModel):
     mse: float | None = None
     max_error: float | None = None
     max_displacement: float | None = None
+    rms_displacement: float | None = None
     relative_error: float | None = None
     static: bool = False
     success: bool = False

@@ -12,7 +12,7 @@ it (:meth:`StageConfig.rig_key`, :meth:`StageConfig.fit_key`) change whenever an
 from __future__ import annotations
 
 import os
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -28,8 +28,9 @@ from ..ingest.base import SampleSpec
 from ..ingest.pipeline import rest_world_transforms
 
 # Bump when a stage's output for the same input and config changes.
-# 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps; 1.6: light bones
-CODE_VERSION = f"{__version__}+stage1.7"
+# 1.4: motion-rig rounds, sparse LM; 1.5: geometric joints by mesh size, relaxed sweeps; 1.6: light bones;
+# 1.8: the verdict's relative error is RMS over RMS (rows carry rms_displacement)
+CODE_VERSION = f"{__version__}+stage1.8"
 
 
 class StageConfig(BaseModel):
@@ -44,7 +45,7 @@ class StageConfig(BaseModel):
     temporal_weight: float = 0.0
     success_mse: float = Field(1e-3, description="sequence MSE (frame-0 unit cube) must be below this")
     success_ratio: float = Field(
-        0.1, description="largest vertex error must be at most this fraction of the motion's largest displacement"
+        0.1, description="RMS vertex error must be at most this fraction of the motion's RMS displacement from frame 0"
     )
     static_tolerance: float = Field(
         1e-3, description="a clip whose vertices move less than this (frame-0 unit cube) is static"
@@ -81,37 +82,55 @@ class Verdict(BaseModel):
     mse: float
     max_error: float
     max_displacement: float
+    rms_displacement: float
     relative_error: float
     reason: str = ""
 
 
-def max_displacement(positions: np.ndarray) -> float:
-    """Largest distance of any point from where it is in frame 0.
+class Amplitude(NamedTuple):
+    """How far a motion's points move from where they are in frame 0 (frame-0 unit cube)."""
+
+    max: float  # the largest distance of any point in any frame
+    rms: float  # the root mean square distance over every point and frame
+
+
+def motion_amplitude(positions: np.ndarray) -> Amplitude:
+    """The :class:`Amplitude` of a motion.
 
     Parameters
     ----------
     positions : (T, N, 3) vertices or joint positions (frame-0 unit cube)
     """
-    return float(np.sqrt(((positions - positions[:1]) ** 2).sum(axis=-1).max())) if positions.size else 0.0
+    if not positions.size:
+        return Amplitude(0.0, 0.0)
+    squared = ((positions - positions[:1]) ** 2).sum(axis=-1)  # (T, N)
+    return Amplitude(float(np.sqrt(squared.max())), float(np.sqrt(squared.mean())))
 
 
-def judge_fit(mse: float, max_error: float, displacement: float, config: StageConfig) -> Verdict:
+def judge_fit(mse: float, max_error: float, amplitude: Amplitude, config: StageConfig) -> Verdict:
     """The success verdict of a fit (the same for shards, manifest, report and the CLI).
 
-    A fit succeeds when its MSE is below ``config.success_mse`` and its largest vertex error is at
-    most ``config.success_ratio`` of the motion's largest displacement from frame 0; a clip that
-    moves less than ``config.static_tolerance`` is static (no motion to explain: not a success).
+    A fit succeeds when its MSE is below ``config.success_mse`` and it explains the motion: its RMS
+    vertex error ``sqrt(mse)`` is at most ``config.success_ratio`` of the motion's RMS displacement
+    from frame 0 (both over every vertex and frame, so ``relative_error**2`` is the fraction of the
+    motion's mean squared displacement the fit leaves unexplained). RMS, not the largest error over
+    the largest displacement: one badly weighted vertex near a joint (a rig's floor, independent of
+    the motion) must not reject a small motion the fit follows everywhere else, and a clip whose one
+    moving part has a large excursion must not pass a fit that misses its small motions elsewhere.
+    A clip that moves less than ``config.static_tolerance`` is static (no motion to explain: not a
+    success).
     """
-    relative = max_error / displacement if displacement > 0 else float("inf") if max_error > 0 else 0.0
-    static = displacement < config.static_tolerance
+    rms_error = float(np.sqrt(max(mse, 0.0)))
+    relative = rms_error / amplitude.rms if amplitude.rms > 0 else float("inf") if rms_error > 0 else 0.0
+    static = amplitude.max < config.static_tolerance
     if static:
-        reason = f"static clip (vertices move at most {displacement:.3g} < {config.static_tolerance:g})"
+        reason = f"static clip (vertices move at most {amplitude.max:.3g} < {config.static_tolerance:g})"
     elif not mse < config.success_mse:
         reason = f"reconstruction MSE {mse:.3g} >= {config.success_mse:g}"
     elif not relative <= config.success_ratio:
         reason = (
-            f"fit does not explain the motion: max vertex error {max_error:.3g} is {relative:.3g} "
-            f"of the motion's max displacement {displacement:.3g} (> {config.success_ratio:g})"
+            f"fit does not explain the motion: RMS vertex error {rms_error:.3g} is {relative:.3g} "
+            f"of the motion's RMS displacement {amplitude.rms:.3g} (> {config.success_ratio:g})"
         )
     else:
         reason = ""
@@ -120,7 +139,8 @@ def judge_fit(mse: float, max_error: float, displacement: float, config: StageCo
         static=static,
         mse=float(mse),
         max_error=float(max_error),
-        max_displacement=float(displacement),
+        max_displacement=amplitude.max,
+        rms_displacement=amplitude.rms,
         relative_error=float(min(relative, 1e30)),
         reason=reason,
     )
@@ -231,6 +251,7 @@ def verdict_columns(verdict: Verdict) -> dict:
         "mse": verdict.mse,
         "max_error": verdict.max_error,
         "max_displacement": verdict.max_displacement,
+        "rms_displacement": verdict.rms_displacement,
         "relative_error": verdict.relative_error,
         "static": verdict.static,
         "success": verdict.success,
@@ -252,7 +273,7 @@ def skeleton_verdict(motion: SkeletonMotion, config: StageConfig) -> tuple[np.nd
     world[..., :3, 3] = (world[..., :3, 3] + offset) * scale
     rest_world = rest_world_transforms(motion)
     rest = (rest_world[:, :3, 3] + offset) * scale
-    verdict = judge_fit(0.0, 0.0, max_displacement(world[..., :3, 3]), config)
+    verdict = judge_fit(0.0, 0.0, motion_amplitude(world[..., :3, 3]), config)
     return world, rest, verdict
 
 

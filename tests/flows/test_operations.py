@@ -451,6 +451,7 @@ def test_dask_and_process_runners_give_the_same_shards_as_threads(server, tiny_z
         "max_error",
         "relative_error",
         "max_displacement",
+        "rms_displacement",
     )
     for seq_id, row in tables["threads"].items():
         for other in (tables["dask"][seq_id], tables["processes"][seq_id]):

@@ -120,14 +120,58 @@ def test_every_clip_is_a_sequence_and_windows_cover_the_clip(shared_file, tmp_pa
 
 def test_verdict_needs_the_fit_to_explain_the_motion():
     config = dataset.StageConfig()
-    good = dataset.judge_fit(1e-8, 0.01, 0.5, config)
-    assert good.success and good.relative_error == pytest.approx(0.02)
-    # A small MSE is not enough when the error is large against the motion (issue 12's flat bird).
-    bird = dataset.judge_fit(1.9e-4, 0.157, 0.335, config)
-    assert not bird.success and "does not explain the motion" in bird.reason
-    assert not dataset.judge_fit(2e-3, 0.0, 0.5, config).success
-    still = dataset.judge_fit(0.0, 0.0, 1e-5, config)
+    good = dataset.judge_fit(1e-4, 0.05, dataset.Amplitude(0.5, 0.2), config)
+    assert good.success and good.relative_error == pytest.approx(0.05) and good.rms_displacement == 0.2
+    # A small MSE is not enough when the error is large against the motion (issue 12's flat bird,
+    # its RMS displacement taken as a fifth of its largest, as the Parrot's is).
+    bird = dataset.judge_fit(1.9e-4, 0.157, dataset.Amplitude(0.335, 0.065), config)
+    assert not bird.success and "does not explain the motion" in bird.reason and bird.relative_error > 0.2
+    assert not dataset.judge_fit(2e-3, 0.0, dataset.Amplitude(0.5, 0.3), config).success
+    still = dataset.judge_fit(0.0, 0.0, dataset.Amplitude(1e-5, 1e-6), config)
     assert still.static and not still.success and "static" in still.reason
+
+
+def test_verdict_is_rms_over_rms_so_a_rig_floor_at_one_vertex_does_not_reject_a_small_motion():
+    # A breathing idle: every vertex moves a little, the fit follows it (1% of the motion) except
+    # one vertex by a joint that its weights cannot follow (0.04, a fixed rig floor).
+    t, n = 40, 500
+    phase = np.sin(np.linspace(0, 2 * np.pi, t))[:, None, None]
+    rest = np.random.default_rng(0).normal(size=(1, n, 3))
+    motion = rest + 0.05 * phase * rest  # (T, N, 3)
+    fitted = motion + 0.01 * (motion - rest)
+    fitted[:, 0] += 0.04 * np.abs(phase[:, 0])
+    error = np.linalg.norm(fitted - motion, axis=-1)  # (T, N)
+    amplitude = dataset.motion_amplitude(motion)
+    assert amplitude.max == pytest.approx(np.linalg.norm(motion - motion[:1], axis=-1).max())
+    assert amplitude.rms == pytest.approx(np.sqrt(((motion - motion[:1]) ** 2).sum(-1).mean()))
+    verdict = dataset.judge_fit(float((error**2).mean()), float(error.max()), amplitude, dataset.StageConfig())
+    assert verdict.success, verdict.reason
+    assert error.max() / amplitude.max > 0.1  # the largest error over the largest motion would reject it
+    # The rest pose everywhere (nothing of the motion explained) is rejected whatever its MSE.
+    idle = dataset.judge_fit(float(((motion - rest) ** 2).sum(-1).mean()), 0.0, amplitude, dataset.StageConfig())
+    assert not idle.success and idle.relative_error == pytest.approx(1.0)
+
+
+def test_verdict_on_a_real_bird_rejects_too_few_joints_and_passes_enough(shared_file):
+    """The morph-animated Parrot (no skeleton): 3 motion clusters miss its wings (RMS error 0.14 of
+    its motion, max 0.15: both measures reject it), 8 follow them (0.045)."""
+    from skelgen4d.models.fitting import FitConfig, FitProblem, fit
+    from skelgen4d.tasks.fit import load_sequence_and_rig
+    from skelgen4d.tasks.ingest.base import SampleSpec
+    from skelgen4d.tasks.rigging import RigConfig
+    from skelgen4d.tasks.rigging.motion import rig_motion
+
+    sequence, _ = load_sequence_and_rig(shared_file("real/Parrot.glb"), "geometric", SampleSpec(frames=24))
+    amplitude = dataset.motion_amplitude(sequence.normalized_vertices())
+    verdicts = []
+    for clusters in (3, 8):
+        rig = rig_motion(sequence, RigConfig(method="motion", motion_clusters=clusters, motion_relative_error=1.0))
+        track = fit(FitProblem.from_sequence(sequence, rig), FitConfig())
+        verdicts.append(dataset.judge_fit(track.mse, track.max_vertex_error, amplitude, dataset.StageConfig()))
+    few, enough = verdicts
+    assert not few.success and "does not explain the motion" in few.reason and few.mse < 1e-3
+    assert few.relative_error > 0.12 and few.max_error / few.max_displacement > 0.12
+    assert enough.success and enough.relative_error < 0.07
 
 
 def test_skeleton_only_bvh_gives_ground_truth_rows(shared_file, tmp_path):
