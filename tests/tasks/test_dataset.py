@@ -156,12 +156,12 @@ def test_verdict_on_a_real_bird_rejects_too_few_joints_and_passes_enough(shared_
     """The morph-animated Parrot (no skeleton): 3 motion clusters miss its wings (RMS error 0.14 of
     its motion, max 0.15: both measures reject it), 8 follow them (0.045)."""
     from skelgen4d.models.fitting import FitConfig, FitProblem, fit
-    from skelgen4d.tasks.fit import load_sequence_and_rig
     from skelgen4d.tasks.ingest.base import SampleSpec
+    from skelgen4d.tasks.ingest.gltf import read_gltf
     from skelgen4d.tasks.rigging import RigConfig
     from skelgen4d.tasks.rigging.motion import rig_motion
 
-    sequence, _ = load_sequence_and_rig(shared_file("real/Parrot.glb"), "geometric", SampleSpec(frames=24))
+    sequence = read_gltf(shared_file("real/Parrot.glb"), SampleSpec(frames=24)).sequence
     amplitude = dataset.motion_amplitude(sequence.normalized_vertices())
     verdicts = []
     for clusters in (3, 8):
